@@ -1,0 +1,100 @@
+"""Model files: safetensors weights with the full configuration in the header.
+
+A model file loads without executing pickled code and needs nothing else:
+``load_model(path)`` rebuilds the network from the ModelConfig stored inside it.
+Writes are atomic (temporary file + ``os.replace``), so a killed run never leaves a
+truncated model that looks valid.
+"""
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors import SafetensorError, safe_open
+from safetensors.torch import load_file, save_file
+
+from .config import ModelConfig, from_dict, to_dict
+from .model import KeypointNet
+
+MODEL_SUFFIX = ".safetensors"
+
+
+class CheckpointError(ValueError):
+    """A model file is missing or unreadable; the message names it."""
+
+
+def resolve_model_path(path: str | os.PathLike) -> Path:
+    """Accept ``RUN/model``, ``RUN/model.safetensors`` or a run directory ``RUN``."""
+    p = Path(path)
+    for candidate in (p, p.with_name(p.name + MODEL_SUFFIX), p / ("model" + MODEL_SUFFIX)):
+        if candidate.is_file():
+            return candidate
+    raise CheckpointError(f"{path}: no model file there (expected a {MODEL_SUFFIX} file or a run directory)")
+
+
+def atomic_write(path: Path, write) -> None:
+    """Call ``write(tmp_path)`` and move the result to ``path`` atomically."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        write(Path(tmp))
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def save_model(path: str | os.PathLike, model: KeypointNet, info: dict[str, Any] | None = None) -> Path:
+    """Write a model file.
+
+    Args:
+        path: destination (``.safetensors`` is appended if missing).
+        model: the network; its ``cfg`` is stored.
+        info: extra JSON-able facts (training config, step, metrics).
+    Returns:
+        the path written.
+    """
+    path = Path(path)
+    if path.suffix != MODEL_SUFFIX:
+        path = path.with_name(path.name + MODEL_SUFFIX)
+    model = getattr(model, "module", model)  # unwrap DistributedDataParallel
+    tensors = {k: v.detach().to("cpu").contiguous() for k, v in model.state_dict().items()}
+    header = {"kpn_model_config": json.dumps(to_dict(model.cfg)), "kpn_info": json.dumps(info or {})}
+    atomic_write(path, lambda tmp: save_file(tensors, str(tmp), metadata=header))
+    return path
+
+
+def read_header(path: str | os.PathLike) -> tuple[ModelConfig, dict]:
+    """The ModelConfig and info dict stored in a model file, without loading weights."""
+    p = resolve_model_path(path)
+    try:
+        with safe_open(str(p), framework="pt") as f:
+            meta = f.metadata() or {}
+    except (SafetensorError, OSError) as e:
+        raise CheckpointError(f"{p}: not a readable model file ({e})") from None
+    if "kpn_model_config" not in meta:
+        raise CheckpointError(f"{p}: safetensors file without a kpn model configuration")
+    cfg = from_dict(ModelConfig, json.loads(meta["kpn_model_config"]))
+    return cfg, json.loads(meta.get("kpn_info", "{}"))
+
+
+def load_model(path: str | os.PathLike, device: str | torch.device = "cpu") -> tuple[KeypointNet, dict]:
+    """Rebuild a network from a model file, in eval mode.
+
+    Returns:
+        (model, info) where info is the dict given to :func:`save_model`.
+    """
+    p = resolve_model_path(path)
+    cfg, info = read_header(p)
+    model = KeypointNet(cfg)
+    try:
+        state = load_file(str(p), device="cpu")
+        model.load_state_dict(state)
+    except (SafetensorError, RuntimeError, OSError) as e:
+        raise CheckpointError(f"{p}: weights do not match the stored configuration ({str(e).splitlines()[0]})") from None
+    return model.to(device).eval(), info

@@ -1,0 +1,56 @@
+"""The ``kpn`` command: one subcommand per module in this package.
+
+Each subcommand module defines ``add_parser(subparsers)`` returning its parser with
+``func`` set to a handler ``(args) -> int``. Handlers are thin: they build a config
+from the flags and call a library function. Expected failures (bad input, missing
+files) are raised as the exceptions in ``USER_ERRORS`` and reported here as one line
+on stderr with exit status 2.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import importlib.util
+import logging
+import sys
+
+from ..checkpoint import CheckpointError
+from ..dataset import DatasetError
+
+# Order shown in --help. A subcommand appears once its module exists.
+SUBCOMMANDS = ("render", "train", "eval", "predict", "export", "finetune")
+USER_ERRORS = (DatasetError, CheckpointError, FileExistsError, FileNotFoundError, ValueError)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="kpn",
+        description="KeypointNet: learn category-specific 3D keypoints from pairs of views with known relative pose.",
+    )
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in SUBCOMMANDS:
+        if importlib.util.find_spec(f"{__name__}.{name}") is not None:
+            importlib.import_module(f"{__name__}.{name}").add_parser(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except USER_ERRORS as e:
+        print(f"kpn {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"kpn {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,107 @@
+"""Configuration dataclasses: the one place where defaults live.
+
+Every checkpoint stores the resolved :class:`ModelConfig` (and the training run's
+:class:`TrainConfig`) as JSON, so a model file is self-describing. CLIs build these
+from flags; tests check that CLI defaults equal the dataclass defaults.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from typing import Any
+
+# Camera used for renders, and the distance SfM scenes are scaled to. A 20-degree
+# horizontal field of view at distance 7 frames an object whose longest side is 2
+# (the canonical frame) with a margin, like a detector crop of a real camera frame.
+DEFAULT_CAMERA_DISTANCE = 7.0
+DEFAULT_FOV_DEG = 20.0
+
+PAPER_DILATIONS = (1, 1, 2, 4, 8, 16, 1, 2, 4, 8, 16, 1)
+SMALL_DILATIONS = (1, 2, 4, 8, 1, 2, 4, 8)
+
+
+@dataclass
+class ModelConfig:
+    """Network shape. ``paper()`` is the paper's network; ``small()`` trains on a CPU."""
+
+    image_size: int = 128
+    num_keypoints: int = 10
+    channels: int = 64
+    dilations: tuple[int, ...] = PAPER_DILATIONS
+    onet_channels: int = 32  # the orientation network is the same backbone at half width
+    use_onet: bool = True
+    depth_offset: float = DEFAULT_CAMERA_DISTANCE  # added to the depth maps (paper: camera distance 30)
+    bn_momentum: float = 0.001  # PyTorch momentum = 1 - TF decay 0.999
+    bn_eps: float = 1e-3
+    leaky_slope: float = 0.1
+
+    @classmethod
+    def paper(cls, **kw: Any) -> "ModelConfig":
+        return cls(**kw)
+
+    @classmethod
+    def small(cls, **kw: Any) -> "ModelConfig":
+        base = dict(image_size=64, channels=32, onet_channels=16, dilations=SMALL_DILATIONS)
+        base.update(kw)
+        return cls(**base)
+
+
+@dataclass
+class LossConfig:
+    """Loss weights and constants; defaults are the reference implementation's."""
+
+    pose: float = 0.2
+    consistency: float = 1.0
+    separation: float = 1.0
+    silhouette: float = 1.0
+    orientation: float = 1.0
+    variance: float = 0.5
+    separation_delta: float = 0.05  # threshold on the squared 3D distance, object units (longest side 2)
+    pose_noise: float = 0.1  # std of the Gaussian noise added to both keypoint sets before Procrustes
+
+
+@dataclass
+class TrainConfig:
+    """One training run. Saved with every checkpoint of the run."""
+
+    model: ModelConfig = field(default_factory=ModelConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    steps: int = 200_000
+    batch_size: int = 8  # per process; the paper used 8 x 32 replicas
+    lr: float = 1e-3
+    grad_clip: float = 5.0
+    onet_mode: str = "joint"  # joint | pretrained | none
+    onet_checkpoint: str | None = None  # for onet_mode = pretrained
+    flag_switch_fraction: float = 0.225  # joint mode: feed the true flag until this fraction of steps (45k / 200k)
+    supervised: bool = False  # baseline: L2 to ground-truth landmarks instead of the unsupervised losses
+    seed: int = 0
+    precision: str = "auto"  # auto | fp32 | bf16
+    num_workers: int = 2
+    log_every: int = 50
+    checkpoint_every: int = 1000
+    val_every: int = 1000
+    val_pairs: int = 256
+
+
+def to_dict(cfg: Any) -> dict:
+    """A JSON-ready dict of a (nested) config dataclass."""
+    return json.loads(json.dumps(dataclasses.asdict(cfg)))
+
+
+def from_dict(cls: type, data: dict) -> Any:
+    """Build a (nested) config dataclass from a dict, rejecting unknown keys."""
+    names = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = set(data) - set(names)
+    if unknown:
+        raise ValueError(f"unknown {cls.__name__} keys: {sorted(unknown)}")
+    kwargs = {}
+    for key, value in data.items():
+        f = names[key]
+        sub = {"model": ModelConfig, "loss": LossConfig}.get(key) if cls is TrainConfig else None
+        if sub is not None and isinstance(value, dict):
+            value = from_dict(sub, value)
+        elif key == "dilations":
+            value = tuple(int(d) for d in value)
+        kwargs[key] = value
+    return cls(**kwargs)

@@ -1,0 +1,102 @@
+"""Torch-side loading of kpn datasets: image pairs with their geometry.
+
+One code path for renders and SfM labels: everything comes from the dataset
+format (kpn_core.dataset), so a real view is used exactly like a rendered one.
+"""
+from __future__ import annotations
+
+import os
+
+import cv2
+import numpy as np
+import torch
+from torch import Tensor
+from torch.utils.data import Dataset as TorchDataset
+
+from .dataset import Dataset, View, load_dataset
+from .geometry import orientation_points, project, relative_pose, scale_intrinsics, transform_points
+
+
+def read_rgb(path: str | os.PathLike) -> np.ndarray:
+    """(H, W, 3) uint8 RGB; raises ValueError naming the file if unreadable."""
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise ValueError(f"{path}: not a readable image")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def read_mask(path: str | os.PathLike) -> np.ndarray:
+    """(H, W) bool silhouette (nonzero = object); raises ValueError naming the file."""
+    m = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    if m is None:
+        raise ValueError(f"{path}: not a readable mask")
+    return m > 0
+
+
+def load_view(view: View, size: int | None = None) -> dict[str, Tensor]:
+    """Image, mask and camera of one view as tensors, optionally resized to size x size.
+
+    Returns:
+        ``image`` (3, S, S) float32 in [0, 1]; ``mask`` (S, S) float32 0/1 (all ones
+        when the view has no mask); ``K`` (3, 3) float32 for the returned image;
+        ``cam_from_world`` (4, 4) float32.
+    """
+    rgb = read_rgb(view.image)
+    mask = read_mask(view.mask) if view.mask is not None else np.ones(rgb.shape[:2], bool)
+    K = torch.from_numpy(view.K)
+    h, w = rgb.shape[:2]
+    if size is not None and (h, w) != (size, size):
+        rgb = cv2.resize(rgb, (size, size), interpolation=cv2.INTER_AREA)
+        mask = cv2.resize(mask.astype(np.uint8), (size, size), interpolation=cv2.INTER_NEAREST) > 0
+        K = scale_intrinsics(K, size / w, size / h)
+    return {
+        "image": torch.from_numpy(rgb).permute(2, 0, 1).float().div_(255.0),
+        "mask": torch.from_numpy(mask.astype(np.float32)),
+        "K": K.float(),
+        "cam_from_world": torch.from_numpy(view.cam_from_world).float(),
+    }
+
+
+class PairDataset(TorchDataset):
+    """Training pairs of a kpn dataset.
+
+    Each item is a dict (shapes for one item; the DataLoader adds B):
+
+    * ``image_a``, ``image_b``: (3, S, S) RGB in [0, 1]
+    * ``mask_a``, ``mask_b``: (S, S) silhouettes
+    * ``K_a``, ``K_b``: (3, 3) intrinsics of the returned images
+    * ``cam_from_world_a``, ``cam_from_world_b``: (4, 4)
+    * ``T_b_a``: (4, 4) camera-a to camera-b transform (``relative_pose``)
+    * ``flag_a``, ``flag_b``: () orientation flags; ``onet_uv_a``, ``onet_uv_b``: (2, 2)
+      projections of the front/back points. Meaningful when the world frame is the
+      canonical object frame (renders); see ``canonical``.
+    * ``landmarks_a``, ``landmarks_b``: (L, 3) landmarks in each camera frame (L = 0 if none)
+    """
+
+    def __init__(self, data: Dataset | str | os.PathLike, size: int | None = None, pairs: list | None = None):
+        self.data = data if isinstance(data, Dataset) else load_dataset(data)
+        self.size = size
+        self.pairs = list(self.data.pairs if pairs is None else pairs)
+        self.canonical = self.data.meta["source"] == "render"
+        self._front_back = orientation_points(torch.float32)
+
+    def __len__(self) -> int:
+        return len(self.pairs)
+
+    def _view(self, view: View, tag: str) -> dict[str, Tensor]:
+        v = load_view(view, self.size)
+        T, K = v["cam_from_world"], v["K"]
+        uv = project(transform_points(T, self._front_back), K)  # (2, 2)
+        lm = torch.zeros(0, 3) if view.landmarks is None else transform_points(T, torch.from_numpy(view.landmarks).float())
+        v.update(flag=(uv[0, 0] > uv[1, 0]).float(), onet_uv=uv, landmarks=lm)
+        return {f"{k}_{tag}": x for k, x in v.items()}
+
+    def __getitem__(self, i: int) -> dict[str, Tensor]:
+        a, b = self.pairs[i]
+        item = self._view(self.data.views[a], "a")
+        item.update(self._view(self.data.views[b], "b"))
+        T_b_a = relative_pose(
+            torch.from_numpy(self.data.views[a].cam_from_world), torch.from_numpy(self.data.views[b].cam_from_world)
+        )  # in float64, then stored as float32
+        item["T_b_a"] = T_b_a.float()
+        return item

@@ -1,0 +1,140 @@
+"""KeypointNet and its orientation network (O-Net), readable top to bottom.
+
+Both are stride-1, full-resolution stacks of dilated 3x3 convolutions, so a shift
+of the input image shifts every output map by the same amount (translation
+equivariance, paper Sec. 5). Keypoints are expectations under a spatial softmax:
+
+    prob_i = softmax over all pixels of logit map i          (B, N, H, W)
+    (u_i, v_i) = sum_pixels prob_i * pixel_grid               (B, N, 2), pixels
+    z_i = sum_pixels prob_i * (depth map i + depth_offset)    (B, N), camera z
+
+Pixel coordinates follow kpn_core.geometry: (0, 0) is the centre of the top-left pixel.
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from .config import ModelConfig
+from .geometry import pixel_grid
+
+
+class DilatedBackbone(nn.Sequential):
+    """conv3x3(dilation d, no bias) -> BatchNorm -> LeakyReLU, once per dilation."""
+
+    def __init__(self, in_channels: int, channels: int, cfg: ModelConfig):
+        layers: list[nn.Module] = []
+        for i, d in enumerate(cfg.dilations):
+            layers += [
+                nn.Conv2d(in_channels if i == 0 else channels, channels, 3, padding=d, dilation=d, bias=False),
+                nn.BatchNorm2d(channels, eps=cfg.bn_eps, momentum=cfg.bn_momentum),
+                nn.LeakyReLU(cfg.leaky_slope),
+            ]
+        super().__init__(*layers)
+
+
+def spatial_softmax(logits: Tensor) -> Tensor:
+    """Softmax over all pixels of each map.
+
+    Args:
+        logits: (B, N, H, W).
+    Returns:
+        (B, N, H, W) probabilities summing to 1 over (H, W), computed in float32.
+    """
+    B, N, H, W = logits.shape
+    return F.softmax(logits.float().reshape(B, N, H * W), dim=-1).reshape(B, N, H, W)
+
+
+def expected_uv(prob: Tensor) -> Tensor:
+    """Expected pixel position under each map.
+
+    Args:
+        prob: (B, N, H, W) spatial distributions.
+    Returns:
+        (B, N, 2) (u, v) in pixels.
+    """
+    H, W = prob.shape[-2:]
+    grid = pixel_grid(H, W, dtype=prob.dtype, device=prob.device)  # (H, W, 2)
+    return torch.einsum("bnhw,hwc->bnc", prob, grid)
+
+
+class OrientationNet(nn.Module):
+    """Predicts where the object's front (+1,0,0) and back (-1,0,0) points project.
+
+    The flag is 1 where the front projects right of the back (larger u).
+    """
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.backbone = DilatedBackbone(3, cfg.onet_channels, cfg)
+        self.head = nn.Conv2d(cfg.onet_channels, 2, 3, padding=1)
+
+    def forward(self, image: Tensor) -> dict[str, Tensor]:
+        """
+        Args:
+            image: (B, 3, H, W) RGB in [0, 1].
+        Returns:
+            dict with ``uv`` (B, 2, 2) front/back pixel positions, ``prob`` (B, 2, H, W)
+            and ``flag`` (B,) float 0/1 (no gradient).
+        """
+        prob = spatial_softmax(self.head(self.backbone(image)))
+        uv = expected_uv(prob)
+        flag = (uv[:, 0, 0] > uv[:, 1, 0]).float().detach()
+        return {"uv": uv, "prob": prob, "flag": flag}
+
+
+class KeypointNet(nn.Module):
+    """The keypoint network, conditioned on an orientation flag, plus its O-Net."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.cfg = cfg
+        # RGB plus one constant channel holding the orientation flag.
+        self.backbone = DilatedBackbone(4, cfg.channels, cfg)
+        self.logit_head = nn.Conv2d(cfg.channels, cfg.num_keypoints, 3, padding=1)
+        self.depth_head = nn.Conv2d(cfg.channels, cfg.num_keypoints, 3, padding=1)
+        self.onet = OrientationNet(cfg) if cfg.use_onet else None
+
+    def keypoints(self, image: Tensor, flag: Tensor) -> dict[str, Tensor]:
+        """Keypoints for a given orientation flag.
+
+        Args:
+            image: (B, 3, H, W) RGB in [0, 1].
+            flag: (B,) 0/1 orientation flags.
+        Returns:
+            dict with ``uv`` (B, N, 2) pixels, ``z`` (B, N) camera depth and
+            ``prob`` (B, N, H, W).
+        """
+        B, _, H, W = image.shape
+        flag_plane = flag.to(image.dtype).view(B, 1, 1, 1).expand(B, 1, H, W)
+        feat = self.backbone(torch.cat([image, flag_plane], dim=1))
+        prob = spatial_softmax(self.logit_head(feat))
+        depth = self.depth_head(feat).float() + self.cfg.depth_offset
+        return {
+            "uv": expected_uv(prob),
+            "z": (prob * depth).sum(dim=(-2, -1)),
+            "prob": prob,
+        }
+
+    def forward(self, image: Tensor, flag: Tensor | None = None) -> dict[str, Tensor]:
+        """Keypoints of a batch; the flag comes from the O-Net unless given.
+
+        Args:
+            image: (B, 3, H, W) RGB in [0, 1].
+            flag: optional (B,) true orientation flags (training with ground truth).
+        Returns:
+            the :meth:`keypoints` dict, plus ``flag`` (B,) used, and when the O-Net
+            ran, ``onet_uv`` (B, 2, 2).
+        """
+        out: dict[str, Tensor] = {}
+        if self.onet is not None:
+            o = self.onet(image)
+            out["onet_uv"] = o["uv"]
+            if flag is None:
+                flag = o["flag"]
+        if flag is None:  # no O-Net and no flag given: the flag channel is constant
+            flag = torch.zeros(image.shape[0], device=image.device)
+        out.update(self.keypoints(image, flag))
+        out["flag"] = flag
+        return out
