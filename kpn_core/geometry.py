@@ -237,3 +237,38 @@ def orientation_flag(cam_from_object: Tensor, K: Tensor) -> Tensor:
     pts = orientation_points(cam_from_object.dtype, cam_from_object.device)
     uv = project(transform_points(cam_from_object, pts), K)
     return (uv[..., 0, 0] > uv[..., 1, 0]).to(cam_from_object.dtype)
+
+
+def procrustes(points_a: Tensor, points_b: Tensor, weights: Tensor | None = None) -> Tensor:
+    """Least-squares rigid transform aligning two corresponding point sets (Kabsch/Umeyama).
+
+    Finds ``T_b_a`` minimising ``sum_i w_i ||R a_i + t - b_i||^2`` with ``det(R) = +1``
+    (the determinant fix flips the axis of the smallest singular value). The 3x3 SVD
+    runs in float64: its backward pass divides by differences of singular values, and
+    float32 turns near-degenerate sets into NaN gradients. Callers that differentiate
+    through this should keep point sets non-degenerate (e.g. the paper's pose noise).
+
+    Args:
+        points_a: (*, N, 3).
+        points_b: (*, N, 3) corresponding points.
+        weights: optional (*, N) non-negative weights.
+    Returns:
+        (*, 4, 4) T_b_a in the dtype of ``points_a``.
+    """
+    dtype = points_a.dtype
+    a, b = points_a.double(), points_b.double()
+    w = torch.ones(a.shape[:-1], dtype=a.dtype, device=a.device) if weights is None else weights.double()
+    w = (w / w.sum(dim=-1, keepdim=True).clamp(min=1e-12)).unsqueeze(-1)  # (*, N, 1)
+    ca, cb = (w * a).sum(dim=-2, keepdim=True), (w * b).sum(dim=-2, keepdim=True)
+    cov = ((b - cb) * w).transpose(-1, -2) @ (a - ca)  # (*, 3, 3) = sum w (b - cb)(a - ca)^T
+    U, _, Vh = torch.linalg.svd(cov)
+    d = torch.det(U @ Vh).sign()
+    d = torch.where(d == 0, torch.ones_like(d), d)
+    D = torch.diag_embed(torch.stack([torch.ones_like(d), torch.ones_like(d), d], dim=-1))
+    R = U @ D @ Vh
+    t = cb.squeeze(-2) - (R @ ca.squeeze(-2).unsqueeze(-1)).squeeze(-1)
+    T = torch.zeros(a.shape[:-2] + (4, 4), dtype=a.dtype, device=a.device)
+    T[..., :3, :3] = R
+    T[..., :3, 3] = t
+    T[..., 3, 3] = 1.0
+    return T.to(dtype)
