@@ -147,7 +147,7 @@ def look_at(eye: Tensor, target: Tensor, up: Tensor) -> Tensor:
     """
     z = target - eye
     z = z / torch.linalg.vector_norm(z, dim=-1, keepdim=True)
-    x = torch.linalg.cross(z, -up)  # right = forward x down
+    x = torch.linalg.cross(-up, z)  # right = down x forward (x = y cross z in a right-handed frame)
     x = x / torch.linalg.vector_norm(x, dim=-1, keepdim=True)
     y = torch.linalg.cross(z, x)
     R = torch.stack([x, y, z], dim=-2)  # rows are the camera axes in world coordinates
