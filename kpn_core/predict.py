@@ -1,0 +1,389 @@
+"""Keypoints for images of any size: the one Python entry point, :class:`Detector`.
+
+    from kpn_core.predict import Detector
+    det = Detector.from_checkpoint("runs/cars/model", device="cpu")
+    pred = det(rgb)                    # (H, W, 3) uint8 RGB, any size
+    pred.uv, pred.z, pred.points_cam   # (N, 2) input pixels, (N,), (N, 3) camera frame
+    T_b_a, rms = relative_pose(det(rgb_a), det(rgb_b))
+
+**Crop policy.** The network sees an S x S image (S = the model's ``image_size``). An
+input image is cut to a crop box ``(x0, y0, w, h)`` in input pixels (integers; the
+default is the largest centred square, ``s = min(H, W)``, ``x0 = (W - s) // 2``,
+``y0 = (H - s) // 2``), then resized to S x S. A box may reach past the image border
+(e.g. a detector box with margin): the outside is filled with black, the background
+of the renders. Keypoints map back to input pixels with the inverse of that affine
+map (pixel-centre convention of kpn_core.geometry)::
+
+    u_input = (u_model + 0.5) * w / S - 0.5 + x0          (same for v with h, y0)
+
+and the intrinsics the network saw are ``scale_intrinsics(crop_intrinsics(K, x0, y0),
+S / w, S / h)``.
+
+**Intrinsics and depth.** With ``K`` given (intrinsics of the input image), 3D points
+are in that camera's frame. Without it, the model's default intrinsics (the camera
+it was trained with, at S x S) are assumed for the network input and mapped back to
+the input image (``intrinsics_source = "model_default"``). The network predicts depth
+from apparent size under its training focal length ``f_train``; a camera whose crop
+has focal length ``f`` (geometric mean of fx, fy at S x S) sees the same pixels at
+``f / f_train`` times that depth, so ``z = z_net * f / f_train`` (``depth_scale``).
+Units are object units (the canonical object's longest side is 2), not metres.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import os
+from dataclasses import dataclass, field
+from typing import Any, Sequence
+
+import cv2
+import numpy as np
+import torch
+
+from .checkpoint import load_model
+from .config import DEFAULT_FOV_DEG
+from .data import read_rgb
+from .fast import compile_for_inference
+from .geometry import crop_intrinsics, intrinsics_from_fov, scale_intrinsics, unproject
+from .geometry import procrustes as _procrustes
+from .model import KeypointNet
+
+log = logging.getLogger(__name__)
+
+Crop = tuple[int, int, int, int]  # (x0, y0, w, h) in input pixels
+
+
+# ----------------------------------------------------------------------------- the crop map
+
+
+def centre_square_crop(height: int, width: int) -> Crop:
+    """The default crop box: the largest centred square of an H x W image, (x0, y0, s, s)."""
+    s = min(height, width)
+    return ((width - s) // 2, (height - s) // 2, s, s)
+
+
+def validate_crop(crop: Sequence[float], where: str = "crop") -> Crop:
+    """Check a crop box ``(x0, y0, w, h)``: integers, positive size. Returns it as ints."""
+    if len(crop) != 4:
+        raise ValueError(f"{where} must be (x0, y0, w, h), got {tuple(crop)!r}")
+    if any(float(c) != int(c) for c in crop):
+        raise ValueError(f"{where} must hold whole pixels, got {tuple(crop)!r}")
+    x0, y0, w, h = (int(c) for c in crop)
+    if w <= 0 or h <= 0:
+        raise ValueError(f"{where} must have a positive width and height, got {tuple(crop)!r}")
+    return x0, y0, w, h
+
+
+def model_to_input_uv(uv_model: np.ndarray, crop: Crop, size: int) -> np.ndarray:
+    """Map pixels of the S x S network input back to the input image.
+
+    Args:
+        uv_model: (*, 2) pixel coordinates in the network input.
+        crop: (x0, y0, w, h) box the network input was resized from.
+        size: S.
+    Returns:
+        (*, 2) input-image pixel coordinates.
+    """
+    x0, y0, w, h = crop
+    scale = np.array([w / size, h / size])
+    return (np.asarray(uv_model, dtype=np.float64) + 0.5) * scale - 0.5 + np.array([x0, y0], dtype=np.float64)
+
+
+def input_to_model_uv(uv_input: np.ndarray, crop: Crop, size: int) -> np.ndarray:
+    """Inverse of :func:`model_to_input_uv`: (*, 2) input pixels -> network-input pixels."""
+    x0, y0, w, h = crop
+    scale = np.array([size / w, size / h])
+    return (np.asarray(uv_input, dtype=np.float64) - np.array([x0, y0], dtype=np.float64) + 0.5) * scale - 0.5
+
+
+def input_to_model_K(K_input: np.ndarray, crop: Crop, size: int) -> np.ndarray:
+    """Intrinsics of the network input, given those of the input image. (3, 3) float64."""
+    x0, y0, w, h = crop
+    K = crop_intrinsics(torch.as_tensor(K_input, dtype=torch.float64), x0, y0)
+    return scale_intrinsics(K, size / w, size / h).numpy()
+
+
+def model_to_input_K(K_model: np.ndarray, crop: Crop, size: int) -> np.ndarray:
+    """Inverse of :func:`input_to_model_K`: intrinsics of the input image. (3, 3) float64."""
+    x0, y0, w, h = crop
+    K = scale_intrinsics(torch.as_tensor(K_model, dtype=torch.float64), w / size, h / size)
+    return crop_intrinsics(K, -x0, -y0).numpy()
+
+
+def crop_and_resize(image: np.ndarray, crop: Crop, size: int) -> np.ndarray:
+    """Cut ``crop`` out of an RGB image (black outside the image) and resize to size x size.
+
+    Args:
+        image: (H, W, 3) uint8 RGB.
+    Returns:
+        (size, size, 3) uint8 RGB. Area averaging when shrinking (no aliasing), bilinear
+        when enlarging; both follow the pixel-centre map of :func:`model_to_input_uv`.
+    """
+    x0, y0, w, h = crop
+    H, W = image.shape[:2]
+    pad = (max(0, -y0), max(0, y0 + h - H), max(0, -x0), max(0, x0 + w - W))  # top, bottom, left, right
+    if any(pad):
+        image = cv2.copyMakeBorder(image, *pad, cv2.BORDER_CONSTANT, value=(0, 0, 0))
+        x0, y0 = x0 + pad[2], y0 + pad[0]
+    patch = image[y0 : y0 + h, x0 : x0 + w]
+    if (w, h) == (size, size):
+        return np.ascontiguousarray(patch)
+    interp = cv2.INTER_AREA if w >= size and h >= size else cv2.INTER_LINEAR
+    return cv2.resize(patch, (size, size), interpolation=interp)
+
+
+# ----------------------------------------------------------------------------- results
+
+
+@dataclass
+class Prediction:
+    """Keypoints of one image.
+
+    Attributes:
+        uv: (N, 2) keypoint pixels in the INPUT image (pixel-centre convention).
+        z: (N,) depth in the camera frame of ``K`` (``points_cam[:, 2]``), object units.
+        points_cam: (N, 3) OpenCV camera-frame points; ``project(points_cam, K) == uv``.
+        flag: orientation flag the keypoint network was given (from the O-Net; 0 without one).
+        K: (3, 3) intrinsics of the input image used for ``points_cam``.
+        intrinsics_source: ``"given"`` or ``"model_default"``.
+        crop: (x0, y0, w, h) box of the input that the network saw.
+        depth_scale: ``f / f_train`` applied to the network's depth (see module doc).
+        image_size: (H, W) of the input image.
+        uv_model: (N, 2) keypoint pixels in the S x S network input.
+    """
+
+    uv: np.ndarray
+    z: np.ndarray
+    points_cam: np.ndarray
+    flag: int
+    K: np.ndarray
+    intrinsics_source: str
+    crop: Crop
+    depth_scale: float
+    image_size: tuple[int, int]
+    uv_model: np.ndarray = field(repr=False)
+
+    @property
+    def num_keypoints(self) -> int:
+        return len(self.uv)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dict (plain lists and numbers)."""
+        return {
+            "image_size": [int(s) for s in self.image_size],
+            "flag": int(self.flag),
+            "uv": self.uv.tolist(),
+            "z": self.z.tolist(),
+            "points_cam": self.points_cam.tolist(),
+            "K": self.K.tolist(),
+            "intrinsics_source": self.intrinsics_source,
+            "crop": [int(c) for c in self.crop],
+            "depth_scale": float(self.depth_scale),
+        }
+
+
+def _check_image(image: Any, where: str) -> np.ndarray:
+    if not isinstance(image, np.ndarray) or image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
+        desc = f"{image.dtype} array of shape {image.shape}" if isinstance(image, np.ndarray) else type(image).__name__
+        raise ValueError(f"{where}: expected an (H, W, 3) uint8 RGB array, got a {desc}")
+    if min(image.shape[:2]) < 1:
+        raise ValueError(f"{where}: empty image of shape {image.shape}")
+    return image
+
+
+def _check_K(K: Any, where: str) -> np.ndarray:
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0 or not np.allclose(K[2], [0, 0, 1]):
+        raise ValueError(f"{where}: K must be a finite 3x3 [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0, got {K.tolist()}")
+    return K
+
+
+def _mean_focal(K: np.ndarray) -> float:
+    return math.sqrt(K[0, 0] * K[1, 1])
+
+
+# ----------------------------------------------------------------------------- the detector
+
+
+class Detector:
+    """A trained KeypointNet wrapped for images of any size.
+
+    Call it with one (H, W, 3) uint8 RGB image or a list of them; see the module
+    docstring for the crop policy and the intrinsics. Thread-unsafe like the model.
+    """
+
+    def __init__(
+        self,
+        model: KeypointNet,
+        info: dict | None = None,
+        device: str | torch.device = "cpu",
+        precision: str = "fp32",
+        batch_size: int = 16,
+    ):
+        self.model = model
+        self.info = dict(info or {})
+        self.device = torch.device(device)
+        self.precision = precision
+        self.batch_size = int(batch_size)
+        self.size = int(model.cfg.image_size)
+        self.num_keypoints = int(model.cfg.num_keypoints)
+        self.K_model = default_model_intrinsics(self.size, self.info)
+        self._fn = compile_for_inference(model, self.device, precision)
+
+    @classmethod
+    def from_checkpoint(
+        cls, path: str | os.PathLike, device: str | torch.device = "cpu", precision: str = "fp32", batch_size: int = 16
+    ) -> "Detector":
+        """Load ``RUN/model``, ``RUN/model.safetensors`` or a run directory ``RUN``."""
+        model, info = load_model(path, device="cpu")
+        return cls(model, info, device=device, precision=precision, batch_size=batch_size)
+
+    def __call__(self, images, K=None, crop=None):
+        """Keypoints of one image or a list of images.
+
+        Args:
+            images: (H, W, 3) uint8 RGB, or a list of them (sizes may differ).
+            K: None (model default intrinsics), one (3, 3) for all images, or a list
+                with one (3, 3) or None per image. Intrinsics of the INPUT image.
+            crop: None (centred square), one (x0, y0, w, h) for all images, or a list.
+        Returns:
+            a :class:`Prediction`, or a list of them for a list input.
+        """
+        single = isinstance(images, np.ndarray)
+        imgs = [images] if single else list(images)
+        n = len(imgs)
+        Ks = _per_image(K, n, "K", single_shape=(3, 3))
+        crops = _per_image(crop, n, "crop", single_shape=(4,))
+        preds = self.predict_batch(imgs, Ks, crops)
+        return preds[0] if single else preds
+
+    def predict_paths(self, paths: Sequence[str | os.PathLike], K=None, crop=None) -> list[Prediction]:
+        """Read image files (ValueError naming an unreadable one) and predict each."""
+        return self([read_rgb(p) for p in paths], K=K, crop=crop)
+
+    def predict_batch(self, images: list[np.ndarray], Ks: list, crops: list) -> list[Prediction]:
+        """Predict a list of images, ``batch_size`` network inputs at a time."""
+        if not images:
+            return []
+        prepared = []
+        for i, (img, K, crop) in enumerate(zip(images, Ks, crops)):
+            where = f"image {i}"
+            img = _check_image(img, where)
+            H, W = img.shape[:2]
+            box = centre_square_crop(H, W) if crop is None else validate_crop(crop, f"{where}: crop")
+            prepared.append((img, None if K is None else _check_K(K, where), box))
+        out: list[Prediction] = []
+        for start in range(0, len(prepared), self.batch_size):
+            chunk = prepared[start : start + self.batch_size]
+            batch = np.stack([crop_and_resize(img, box, self.size) for img, _, box in chunk])
+            x = torch.from_numpy(batch).permute(0, 3, 1, 2).float().div_(255.0)  # (B, 3, S, S)
+            res = self._fn(x)
+            uv, z, flag = (res[k].detach().cpu().double().numpy() for k in ("uv", "z", "flag"))
+            for j, (img, K, box) in enumerate(chunk):
+                out.append(self._finish(uv[j], z[j], flag[j], img.shape[:2], K, box))
+        return out
+
+    def _finish(self, uv_model: np.ndarray, z_net: np.ndarray, flag: float, hw, K_input, box: Crop) -> Prediction:
+        if K_input is None:
+            source, K_in, K_net = "model_default", model_to_input_K(self.K_model, box, self.size), self.K_model
+        else:
+            source, K_in, K_net = "given", K_input, input_to_model_K(K_input, box, self.size)
+        depth_scale = _mean_focal(K_net) / _mean_focal(self.K_model)
+        z = z_net * depth_scale
+        uv = model_to_input_uv(uv_model, box, self.size)
+        pts = unproject(torch.from_numpy(uv), torch.from_numpy(z), torch.from_numpy(K_in)).numpy()
+        return Prediction(uv, z, pts, int(round(float(flag))), K_in, source, box, float(depth_scale), tuple(hw), uv_model)
+
+
+def _per_image(value, n: int, what: str, single_shape: tuple[int, ...]) -> list:
+    """One value for all images, or a list with one (or None) per image."""
+    if value is None:
+        return [None] * n
+    try:
+        single = np.asarray(value, dtype=np.float64).shape == single_shape
+    except (TypeError, ValueError):  # a ragged list, e.g. [None, (0, 0, 64, 64)]
+        single = False
+    if single:
+        return [value] * n
+    values = list(value)
+    if len(values) != n:
+        raise ValueError(f"{what}: got {len(values)} values for {n} images")
+    return values
+
+
+def default_model_intrinsics(size: int, info: dict | None = None) -> np.ndarray:
+    """Intrinsics of the S x S network input the model was trained with.
+
+    Read from the checkpoint info when it says: ``info["intrinsics"]`` (a 3x3 list at
+    S x S) or ``info["fov_deg"]`` (horizontal field of view); otherwise
+    ``kpn_core.config.DEFAULT_FOV_DEG``, the renderer's camera.
+
+    Returns:
+        (3, 3) float64.
+    """
+    info = info or {}
+    if info.get("intrinsics") is not None:
+        return _check_K(info["intrinsics"], "checkpoint info 'intrinsics'")
+    fov = float(info.get("fov_deg", DEFAULT_FOV_DEG))
+    return intrinsics_from_fov(fov, size, size).numpy()
+
+
+# ----------------------------------------------------------------------------- relative pose
+
+
+def relative_pose(pred_a: Prediction, pred_b: Prediction) -> tuple[np.ndarray, float]:
+    """Rigid transform between two views from their keypoints (Procrustes, paper Sec. 4).
+
+    Args:
+        pred_a, pred_b: predictions of the same object in views a and b.
+    Returns:
+        (T_b_a (4, 4) float64 with ``points_b ~ T_b_a points_a``, residual RMS: the root
+        mean squared 3D distance ``||R a_i + t - b_i||`` after alignment, object units).
+    """
+    a, b = np.asarray(pred_a.points_cam, np.float64), np.asarray(pred_b.points_cam, np.float64)
+    if a.shape != b.shape or a.ndim != 2 or a.shape[1] != 3:
+        raise ValueError(f"relative_pose needs two (N, 3) point sets of one model, got {a.shape} and {b.shape}")
+    T = _procrustes(torch.from_numpy(a), torch.from_numpy(b)).numpy()
+    r = a @ T[:3, :3].T + T[:3, 3] - b
+    return T, float(np.sqrt(np.mean(np.sum(r**2, axis=1))))
+
+
+def pose_covariance(points_a: np.ndarray, T_b_a: np.ndarray, residual_rms: float) -> np.ndarray:
+    """First-order covariance of a Procrustes pose from its alignment residual.
+
+    Model: ``b_i = R a_i + t + e_i`` with isotropic noise ``e_i ~ N(0, sigma^2 I)``.
+    Perturb the estimate as ``R = exp([dtheta]_x) R_hat`` (rotation vector in frame b)
+    and ``t = t_hat + dt``; the residual Jacobian of point i is
+    ``J_i = [I, -[p_i]_x]`` with ``p_i = R_hat a_i`` (columns: dt, dtheta), and
+
+        Cov = sigma^2 (sum_i J_i^T J_i)^-1,   sigma^2 = N rms^2 / (N - 2)
+
+    where ``N rms^2 = sum_i ||r_i||^2`` spread over 3N coordinates minus 6 pose
+    parameters (the unbiased estimate 3N rms^2 / (3N - 6) per coordinate). Noise
+    in both point sets is folded into the one ``sigma``. A pseudo-inverse keeps
+    collinear sets finite (their unobservable rotation gets no information).
+
+    Args:
+        points_a: (N, 3) points of view a, N >= 3.
+        T_b_a: (4, 4) the estimate.
+        residual_rms: from :func:`relative_pose`.
+    Returns:
+        (6, 6) covariance ordered (tx, ty, tz, rx, ry, rz) as ROS PoseWithCovariance,
+        translation in object units, rotation in radians.
+    """
+    a = np.asarray(points_a, np.float64)
+    n = len(a)
+    if n < 3:
+        raise ValueError(f"pose_covariance needs at least 3 points, got {n}")
+    sigma2 = 3 * n * residual_rms**2 / (3 * n - 6)
+    p = a @ np.asarray(T_b_a, np.float64)[:3, :3].T  # (N, 3) rotated points, frame b
+    H = np.zeros((6, 6))
+    for q in p:
+        J = np.hstack([np.eye(3), -_skew(q)])  # d r_i / d (dt, dtheta)
+        H += J.T @ J
+    return sigma2 * np.linalg.pinv(H)
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    x, y, z = v
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
