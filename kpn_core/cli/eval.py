@@ -1,0 +1,62 @@
+"""``kpn eval``: the paper's pose and keypoint-consistency metrics for a model on a test set."""
+from __future__ import annotations
+
+import argparse
+import logging
+from pathlib import Path
+
+from ..checkpoint import load_model, resolve_model_path
+from ..eval import evaluate, write_report
+
+log = logging.getLogger(__name__)
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    p = subparsers.add_parser(
+        "eval",
+        help="rotation error, orientation accuracy and 3D-SE on a test set",
+        description="Predict keypoints for both views of every pair of DIR (O-Net flag, no pose noise), estimate the "
+        "relative rotation by Procrustes and compare it with the true one. Writes REPORT/metrics.json, pairs.csv, "
+        "errors_hist.png and keypoints_grid.png.",
+    )
+    p.add_argument("--ckpt", required=True, help="model file: RUN/model, RUN/model.safetensors or RUN")
+    p.add_argument("--data", required=True, help="test dataset directory (kpn dataset format)")
+    p.add_argument("--out", required=True, metavar="REPORT", help="report directory")
+    p.add_argument("--device", default="cpu", help="torch device (default: cpu)")
+    p.add_argument("--precision", default="fp32", help="inference precision passed to kpn_core.fast (default: fp32)")
+    p.add_argument("--batch", type=int, default=32, help="views per network call (default: 32)")
+    p.add_argument("--grid", type=int, default=32, metavar="N", help="views in keypoints_grid.png (0: none; default: 32)")
+    p.add_argument("--max-pairs", type=int, help="evaluate only the first pairs of pairs.jsonl")
+    p.add_argument("--force", action="store_true", help="overwrite an existing report")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+    return p
+
+
+def run(args) -> int:
+    if args.batch < 1:
+        raise ValueError(f"--batch must be at least 1, got {args.batch}")
+    if args.max_pairs is not None and args.max_pairs < 1:
+        raise ValueError(f"--max-pairs must be at least 1, got {args.max_pairs}")
+    out = Path(args.out)
+    if (out / "metrics.json").exists() and not args.force:
+        raise FileExistsError(f"{out / 'metrics.json'} already exists (pass --force to overwrite)")
+    model_path = resolve_model_path(args.ckpt)
+    model, info = load_model(model_path)
+    result = evaluate(
+        model, args.data, device=args.device, batch_size=args.batch, precision=args.precision,
+        info=info, max_pairs=args.max_pairs, progress=not args.no_progress,
+    )
+    result.metrics["model"]["path"] = str(model_path)
+    paths = write_report(result, out, grid=args.grid)
+    m = result.metrics
+    r = m["rotation_error_deg"]
+    orient = "n/a" if m["orientation_accuracy"] is None else f"{100 * m['orientation_accuracy']:.1f}%"
+    se = "n/a" if m["3d_se"] is None else f"{m['3d_se']:.4f}"
+    print(
+        f"{m['pairs']} pairs ({m['views']} views, {m['objects']} objects): rotation error mean {r['mean']:.2f} deg, "
+        f"median {r['median']:.2f} deg, acc@15 {100 * r['acc_15']:.1f}%; orientation {orient}; 3D-SE {se}"
+    )
+    for p in paths.values():
+        print(f"wrote {p}")
+    return 0

@@ -1,0 +1,215 @@
+"""Evaluation: the metric path against oracles (ground-truth landmarks, SciPy, naive loops), and kpn eval."""
+from __future__ import annotations
+
+import csv
+import json
+import math
+
+import cv2
+import numpy as np
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+
+from kpn_core.checkpoint import save_model
+from kpn_core.cli import main
+from kpn_core.config import DEFAULT_CAMERA_DISTANCE, DEFAULT_FOV_DEG, ModelConfig
+from kpn_core.data import PairDataset
+from kpn_core.dataset import DatasetWriter, load_dataset, view_record
+from kpn_core.eval import (
+    evaluate,
+    evaluate_predictions,
+    keypoint_spread_3d,
+    landmark_predictions,
+    pair_rotation_errors_deg,
+    rotation_error_summary,
+    rotation_errors_deg,
+)
+from kpn_core.fast import compile_for_inference
+from kpn_core.geometry import intrinsics_from_fov, look_at
+from kpn_core.model import KeypointNet
+from kpn_core.predict import Detector
+
+SIZE = 32
+OBJECTS, VIEWS_PER_OBJECT, LANDMARKS = 3, 4, 8
+
+
+def small_model(seed: int = 0) -> KeypointNet:
+    torch.manual_seed(seed)
+    model = KeypointNet(ModelConfig.small(image_size=SIZE, num_keypoints=6, channels=8, onet_channels=4, dilations=(1, 2, 4)))
+    for m in model.modules():  # random BN statistics: varied, image-dependent keypoints
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.uniform_(-0.2, 0.2)
+            m.running_var.uniform_(0.01, 0.05)
+    return model.eval()
+
+
+def make_dataset(root, size: int = SIZE, seed: int = 0):
+    """Random images with exact cameras and landmarks: views (0, 1) and (2, 3) of each object pair up."""
+    rng = np.random.default_rng(seed)
+    K = intrinsics_from_fov(DEFAULT_FOV_DEG, size, size).numpy()
+    meta = {"image_size": [size, size], "category": "test", "source": "render", "landmark_names": [f"l{i}" for i in range(LANDMARKS)]}
+    with DatasetWriter(root, meta) as w:
+        for o in range(OBJECTS):
+            landmarks = rng.uniform(-1, 1, (LANDMARKS, 3))
+            ids = []
+            for v in range(VIEWS_PER_OBJECT):
+                d = rng.normal(size=3)
+                d[2] = abs(d[2]) + 0.2  # upper hemisphere, never straight down
+                eye = DEFAULT_CAMERA_DISTANCE * d / np.linalg.norm(d)
+                T = look_at(torch.tensor(eye), torch.zeros(3, dtype=torch.float64), torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64))
+                vid = f"o{o}v{v}"
+                rel = w.write_image(f"images/{vid}.png", rng.integers(0, 256, (size, size, 3), dtype=np.uint8))
+                w.add_view(view_record(vid, rel, None, K, T.numpy(), f"obj{o}", landmarks))
+                ids.append(vid)
+            w.add_pair(ids[0], ids[1])
+            w.add_pair(ids[2], ids[3])
+    return load_dataset(root)
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    return make_dataset(tmp_path_factory.mktemp("data") / "test")
+
+
+@pytest.fixture(scope="module")
+def model_file(tmp_path_factory):
+    return save_model(tmp_path_factory.mktemp("run") / "model", small_model(), info={"step": 7})
+
+
+# ----------------------------------------------------------------------------- metric oracles
+
+
+def test_pair_rotation_error_equals_scipy_angle():
+    rng = np.random.default_rng(1)
+    a = rng.normal(size=(5, 10, 3)) + [0, 0, 7]
+    R_true = Rotation.random(5, random_state=2).as_matrix()
+    R_off = Rotation.from_rotvec(rng.normal(size=(5, 3)) * 0.4)
+    T = np.tile(np.eye(4), (5, 1, 1))
+    T[:, :3, :3] = R_true
+    # Points that moved by R_off * R_true: the estimate is off by exactly R_off.
+    b = np.einsum("pij,pnj->pni", R_off.as_matrix() @ R_true, a) + rng.normal(size=(5, 1, 3))
+    np.testing.assert_allclose(pair_rotation_errors_deg(a, b, T), np.degrees(R_off.magnitude()), atol=1e-8)
+    b_exact = np.einsum("pij,pnj->pni", R_true, a)
+    assert pair_rotation_errors_deg(a, b_exact, T).max() < 1e-6
+
+
+def test_rotation_error_summary_closed_form_and_auc_integral():
+    e = np.array([0.0, 10.0, 20.0, 100.0])
+    s = rotation_error_summary(e)
+    assert s["mean"] == 32.5 and s["median"] == 15.0 and s["max"] == 100.0
+    assert s["acc_5"] == 0.25 and s["acc_15"] == 0.5 and s["acc_30"] == 0.75 and s["over_90"] == 0.25
+    rng = np.random.default_rng(3)
+    e = rng.exponential(8.0, 500)
+    s = rotation_error_summary(e)
+    for t in (5, 10, 30):  # area under the empirical accuracy curve, integrated numerically
+        x = np.linspace(0, t, 20001)
+        acc = (e[None, :] <= x[:, None]).mean(axis=1)
+        assert s[f"auc_{t}"] == pytest.approx(np.trapezoid(acc, x) / t, abs=1e-3)
+    with pytest.raises(ValueError, match="no rotation errors"):
+        rotation_error_summary(np.zeros(0))
+
+
+def test_3d_se_matches_naive_loop():
+    rng = np.random.default_rng(4)
+    objects = ["a"] * 5 + ["b"] * 3 + ["c"] * 1 + ["d"] * 2  # "c" has one view: skipped
+    pts = rng.normal(size=(len(objects), 6, 3))
+    got = keypoint_spread_3d(pts, objects)
+    spreads = []
+    for o in ("a", "b", "d"):
+        rows = [i for i, x in enumerate(objects) if x == o]
+        for k in range(6):
+            total = 0.0
+            for axis in range(3):
+                total += np.var([pts[i, k, axis] for i in rows], ddof=1)
+            spreads.append(math.sqrt(total))
+    assert got["3d_se"] == pytest.approx(np.mean(spreads), rel=1e-12)
+    assert got["objects"] == 3 and got["views"] == 10
+    assert keypoint_spread_3d(pts[:1], objects[:1])["3d_se"] is None
+
+
+def test_ground_truth_keypoints_score_zero(dataset):
+    """The landmarks, projected with the true cameras, go through the metric path with ~0 error and ~0 3D-SE."""
+    views = list(dataset.views)
+    result = evaluate_predictions(dataset, landmark_predictions(dataset, views))
+    m = result.metrics
+    assert m["pairs"] == OBJECTS * VIEWS_PER_OBJECT // 2 and m["views"] == len(views)
+    assert m["rotation_error_deg"]["max"] < 1e-5
+    assert m["3d_se"] < 1e-9 and m["3d_se_detail"]["views"] == len(views)
+    assert m["orientation_accuracy"] == 1.0
+    # At another network size the same holds (intrinsics follow the resize).
+    m = evaluate_predictions(dataset, landmark_predictions(dataset, views, size=2 * SIZE)).metrics
+    assert m["rotation_error_deg"]["max"] < 1e-5 and m["3d_se"] < 1e-9
+
+
+def test_noisy_keypoints_and_the_90_degree_cut(dataset):
+    """3D-SE grows with noise like its definition, and a flipped view leaves the 3D-SE set."""
+    views = list(dataset.views)
+    preds = landmark_predictions(dataset, views)
+    rng = np.random.default_rng(5)
+    sigma = 0.02
+    preds.z = preds.z + rng.normal(scale=sigma, size=preds.z.shape)  # noise along the camera axis only
+    m = evaluate_predictions(dataset, preds).metrics
+    # Each object-frame position moves by N(0, sigma^2) along one direction: spread ~ sigma.
+    assert 0.5 * sigma < m["3d_se"] < 1.5 * sigma
+    assert 0 < m["rotation_error_deg"]["median"] < 5
+
+    flipped = landmark_predictions(dataset, views)
+    i = views.index("o1v3")
+    uv = flipped.uv[i]
+    flipped.uv[i] = 2 * uv.mean(axis=0) - uv  # 180 degrees about the viewing axis
+    flipped.flag[i] = 1 - flipped.flag[i]
+    result = evaluate_predictions(dataset, flipped)
+    bad = result.pairs.index(("o1v2", "o1v3"))
+    assert result.errors_deg[bad] > 90
+    assert result.metrics["3d_se_detail"]["views"] == len(views) - 2  # both views of the failed pair
+    assert result.metrics["3d_se"] < 1e-9
+    assert result.metrics["orientation_accuracy"] == pytest.approx(1 - 1 / len(views))
+
+
+# ----------------------------------------------------------------------------- evaluation of a model
+
+
+def test_evaluate_uses_the_inference_path_of_predict(dataset):
+    model = small_model()
+    result = evaluate(model, dataset, batch_size=5, progress=False)
+    det = Detector(model)
+    for k in (0, 7):
+        vid = result.predictions.view_ids[k]
+        img = cv2.cvtColor(cv2.imread(str(dataset.views[vid].image)), cv2.COLOR_BGR2RGB)
+        np.testing.assert_allclose(result.predictions.uv[k], det(img).uv_model, atol=1e-4)
+    fn = compile_for_inference(model)
+    np.testing.assert_allclose(rotation_errors_deg(fn, PairDataset(dataset, size=SIZE), batch_size=4), result.errors_deg, atol=1e-3)
+
+
+def test_cli_eval_writes_report(dataset, model_file, tmp_path, capsys):
+    out = tmp_path / "report"
+    rc = main(["eval", "--ckpt", str(model_file), "--data", str(dataset.root), "--out", str(out), "--batch", "4", "--grid", "5", "--no-progress"])
+    assert rc == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["pairs"] == 6 and m["keypoints"] == 6 and m["model"]["info"] == {"step": 7}
+    r = m["rotation_error_deg"]
+    assert 0 <= r["median"] <= 180 and 0 <= r["mean"] <= 180 and r["p90"] >= r["median"]
+    assert 0 <= m["orientation_accuracy"] <= 1
+    assert m["3d_se"] is None or m["3d_se"] >= 0
+    assert m["model"]["config"]["image_size"] == SIZE
+    hist = cv2.imread(str(out / "errors_hist.png"))
+    grid = cv2.imread(str(out / "keypoints_grid.png"))
+    assert hist is not None and hist.shape[1] > 300
+    assert grid is not None and grid.shape[1] > 5 * 128  # five tiles enlarged to 128 px
+    with open(out / "pairs.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 6 and {(x["a"], x["b"]) for x in rows} == set(dataset.pairs)
+    assert np.mean([float(x["rotation_error_deg"]) for x in rows]) == pytest.approx(r["mean"], abs=1e-3)
+    summary = capsys.readouterr().out
+    assert "6 pairs" in summary and "metrics.json" in summary
+    # An existing report is not overwritten without --force.
+    assert main(["eval", "--ckpt", str(model_file), "--data", str(dataset.root), "--out", str(out), "--no-progress"]) == 2
+    assert "--force" in capsys.readouterr().err
+    assert main(["eval", "--ckpt", str(model_file), "--data", str(dataset.root), "--out", str(out), "--no-progress", "--force", "--max-pairs", "2"]) == 0
+    assert json.loads((out / "metrics.json").read_text())["pairs"] == 2
+
+
+def test_cli_eval_bad_data_exit_2(model_file, tmp_path, capsys):
+    assert main(["eval", "--ckpt", str(model_file), "--data", str(tmp_path / "nope"), "--out", str(tmp_path / "r")]) == 2
+    assert "nope" in capsys.readouterr().err
