@@ -263,6 +263,14 @@ class EvalResult:
     size: int | None = None
 
 
+def is_canonical(dataset: Dataset) -> bool:
+    """Whether the world frame is the canonical object frame, so true orientation flags exist.
+
+    ``meta["canonical_frame"]`` when present, else renders are (``source == "render"``).
+    """
+    return bool(dataset.meta.get("canonical_frame", dataset.meta["source"] == "render"))
+
+
 def _as_dataset(data: Dataset | str | os.PathLike) -> Dataset:
     return data if isinstance(data, Dataset) else load_dataset(data)
 
@@ -309,7 +317,7 @@ def evaluate_predictions(
     objects = [dataset.views[v].object for v in preds.view_ids]
     spread = keypoint_spread_3d(object_frame_points(pts[kept], cfw[kept]), [o for o, k in zip(objects, kept) if k])
 
-    canonical = dataset.meta["source"] == "render"
+    canonical = is_canonical(dataset)
     true_flags = None
     if canonical:
         true_flags = np.array(

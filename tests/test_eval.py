@@ -73,6 +73,16 @@ def dataset(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
+def rendered(tmp_path_factory):
+    """A tiny real render: 2 procedural cars, 3 pairs each, 32 px."""
+    from kpn_core.render import render_dataset
+
+    root = tmp_path_factory.mktemp("render") / "cars"
+    render_dataset(root, category="car", models=2, pairs_per_model=3, size=SIZE, seed=1, backgrounds="none", progress=False)
+    return load_dataset(root)
+
+
+@pytest.fixture(scope="module")
 def model_file(tmp_path_factory):
     return save_model(tmp_path_factory.mktemp("run") / "model", small_model(), info={"step": 7})
 
@@ -128,12 +138,14 @@ def test_3d_se_matches_naive_loop():
     assert keypoint_spread_3d(pts[:1], objects[:1])["3d_se"] is None
 
 
-def test_ground_truth_keypoints_score_zero(dataset):
+@pytest.mark.parametrize("which", ["dataset", "rendered"])
+def test_ground_truth_keypoints_score_zero(which, request):
     """The landmarks, projected with the true cameras, go through the metric path with ~0 error and ~0 3D-SE."""
+    dataset = request.getfixturevalue(which)
     views = list(dataset.views)
     result = evaluate_predictions(dataset, landmark_predictions(dataset, views))
     m = result.metrics
-    assert m["pairs"] == OBJECTS * VIEWS_PER_OBJECT // 2 and m["views"] == len(views)
+    assert m["pairs"] == len(dataset.pairs) and m["views"] == len(views)
     assert m["rotation_error_deg"]["max"] < 1e-5
     assert m["3d_se"] < 1e-9 and m["3d_se_detail"]["views"] == len(views)
     assert m["orientation_accuracy"] == 1.0
@@ -182,12 +194,13 @@ def test_evaluate_uses_the_inference_path_of_predict(dataset):
     np.testing.assert_allclose(rotation_errors_deg(fn, PairDataset(dataset, size=SIZE), batch_size=4), result.errors_deg, atol=1e-3)
 
 
-def test_cli_eval_writes_report(dataset, model_file, tmp_path, capsys):
+def test_cli_eval_writes_report(rendered, model_file, tmp_path, capsys):
+    dataset = rendered
     out = tmp_path / "report"
     rc = main(["eval", "--ckpt", str(model_file), "--data", str(dataset.root), "--out", str(out), "--batch", "4", "--grid", "5", "--no-progress"])
     assert rc == 0
     m = json.loads((out / "metrics.json").read_text())
-    assert m["pairs"] == 6 and m["keypoints"] == 6 and m["model"]["info"] == {"step": 7}
+    assert m["pairs"] == len(dataset.pairs) and m["keypoints"] == 6 and m["model"]["info"] == {"step": 7}
     r = m["rotation_error_deg"]
     assert 0 <= r["median"] <= 180 and 0 <= r["mean"] <= 180 and r["p90"] >= r["median"]
     assert 0 <= m["orientation_accuracy"] <= 1
@@ -199,10 +212,10 @@ def test_cli_eval_writes_report(dataset, model_file, tmp_path, capsys):
     assert grid is not None and grid.shape[1] > 5 * 128  # five tiles enlarged to 128 px
     with open(out / "pairs.csv") as f:
         rows = list(csv.DictReader(f))
-    assert len(rows) == 6 and {(x["a"], x["b"]) for x in rows} == set(dataset.pairs)
+    assert len(rows) == len(dataset.pairs) and {(x["a"], x["b"]) for x in rows} == set(dataset.pairs)
     assert np.mean([float(x["rotation_error_deg"]) for x in rows]) == pytest.approx(r["mean"], abs=1e-3)
     summary = capsys.readouterr().out
-    assert "6 pairs" in summary and "metrics.json" in summary
+    assert f"{len(dataset.pairs)} pairs" in summary and "metrics.json" in summary
     # An existing report is not overwritten without --force.
     assert main(["eval", "--ckpt", str(model_file), "--data", str(dataset.root), "--out", str(out), "--no-progress"]) == 2
     assert "--force" in capsys.readouterr().err
