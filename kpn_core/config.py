@@ -59,6 +59,7 @@ class LossConfig:
     variance: float = 0.5
     separation_delta: float = 0.05  # threshold on the squared 3D distance, object units (longest side 2)
     pose_noise: float = 0.1  # std of the Gaussian noise added to both keypoint sets before Procrustes
+    landmarks: float = 1.0  # supervised baseline: weight of the L2 loss to ground-truth landmarks
 
 
 @dataclass
@@ -76,7 +77,8 @@ class TrainConfig:
     flag_switch_fraction: float = 0.225  # joint mode: feed the true flag until this fraction of steps (45k / 200k)
     supervised: bool = False  # baseline: L2 to ground-truth landmarks instead of the unsupervised losses
     seed: int = 0
-    precision: str = "auto"  # auto | fp32 | bf16
+    precision: str = "auto"  # auto | fp32 | bf16 (autocast; auto = bf16 where the hardware has it)
+    channels_last: bool = True  # NHWC convolutions: faster with bf16 on CPUs with AMX and on GPUs
     num_workers: int = 2
     log_every: int = 50
     checkpoint_every: int = 1000
