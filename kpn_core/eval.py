@@ -39,6 +39,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 import torch
 from torch.utils.data import DataLoader
+from torch.utils.data import Dataset as TorchDataset
 from tqdm import tqdm
 
 from .checkpoint import atomic_write
@@ -108,26 +109,45 @@ def _view_K(dataset: Dataset, view_id: str, size: int | None) -> np.ndarray:
     return K.numpy()
 
 
+class _Views(TorchDataset):
+    """Views of a dataset as network inputs: (3, S, S) image and (3, 3) K per item."""
+
+    def __init__(self, dataset: Dataset, view_ids: Sequence[str], size: int | None):
+        self.dataset, self.view_ids, self.size = dataset, list(view_ids), size
+
+    def __len__(self) -> int:
+        return len(self.view_ids)
+
+    def __getitem__(self, i: int) -> tuple[torch.Tensor, torch.Tensor]:
+        v = load_view(self.dataset.views[self.view_ids[i]], self.size)
+        return v["image"], v["K"].double()
+
+
 def predict_views(
-    fn: InferenceFn, dataset: Dataset, view_ids: Sequence[str], size: int, batch_size: int = 32, progress: bool = True
+    fn: InferenceFn,
+    dataset: Dataset,
+    view_ids: Sequence[str],
+    size: int,
+    batch_size: int = 32,
+    progress: bool = True,
+    workers: int = 0,
 ) -> ViewPredictions:
     """Run the inference function over views, ``batch_size`` at a time.
 
-    Images are loaded with :func:`kpn_core.data.load_view` at ``size`` (as in training).
+    Images are loaded with :func:`kpn_core.data.load_view` at ``size`` (as in
+    training), by ``workers`` background processes when > 0.
     """
     uv, z, flag, K = [], [], [], []
-    ids = list(view_ids)
-    bar = tqdm(total=len(ids), desc="eval", unit="view", disable=not progress, leave=False)
-    for start in range(0, len(ids), batch_size):
-        chunk = [load_view(dataset.views[v], size) for v in ids[start : start + batch_size]]
-        out = fn(torch.stack([c["image"] for c in chunk]))
-        uv.append(out["uv"].detach().cpu().double().numpy())
-        z.append(out["z"].detach().cpu().double().numpy())
-        flag.append(out["flag"].detach().cpu().numpy().round().astype(int))
-        K += [c["K"].double().numpy() for c in chunk]
-        bar.update(len(chunk))
-    bar.close()
-    return ViewPredictions(ids, np.concatenate(uv), np.concatenate(z), np.concatenate(flag), np.stack(K))
+    loader = DataLoader(_Views(dataset, view_ids, size), batch_size=batch_size, shuffle=False, num_workers=workers)
+    with tqdm(total=len(loader.dataset), desc="eval", unit="view", disable=not progress, leave=False) as bar:
+        for images, Ks in loader:
+            out = fn(images)
+            uv.append(out["uv"].detach().cpu().double().numpy())
+            z.append(out["z"].detach().cpu().double().numpy())
+            flag.append(out["flag"].detach().cpu().numpy().round().astype(int))
+            K.append(Ks.numpy())
+            bar.update(len(images))
+    return ViewPredictions(list(view_ids), np.concatenate(uv), np.concatenate(z), np.concatenate(flag), np.concatenate(K))
 
 
 def landmark_predictions(dataset: Dataset, view_ids: Sequence[str], size: int | None = None) -> ViewPredictions:
@@ -354,6 +374,7 @@ def evaluate(
     info: dict | None = None,
     max_pairs: int | None = None,
     progress: bool = True,
+    workers: int = 2,
 ) -> EvalResult:
     """Evaluate a model on a dataset's pairs, as ``kpn eval`` does.
 
@@ -366,6 +387,7 @@ def evaluate(
         data: a dataset directory or a loaded Dataset (pairs.jsonl defines the pairs).
         info: checkpoint facts to record under ``metrics["model"]``.
         max_pairs: evaluate only the first pairs (quick looks).
+        workers: image-loading processes (0: load in this process).
     Returns:
         an :class:`EvalResult`; ``result.metrics`` is the metrics.json dict.
     """
@@ -375,7 +397,7 @@ def evaluate(
     size = int(model.cfg.image_size)
     fn = compile_for_inference(model, device, precision)
     log.info("evaluating %d pairs (%d views) of %s on %s", len(pairs), len(view_ids), dataset.root, device)
-    preds = predict_views(fn, dataset, view_ids, size, batch_size, progress)
+    preds = predict_views(fn, dataset, view_ids, size, batch_size, progress, workers)
     result = evaluate_predictions(dataset, preds, pairs, has_onet=model.onet is not None, size=size)
     result.metrics["model"] = {"config": to_dict(model.cfg), "info": info or {}}
     result.metrics["inference"] = {"device": str(device), "precision": precision, "batch_size": batch_size}

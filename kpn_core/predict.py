@@ -62,6 +62,21 @@ def centre_square_crop(height: int, width: int) -> Crop:
     return ((width - s) // 2, (height - s) // 2, s, s)
 
 
+def square_box_around(box: Sequence[float], margin: float = 0.0) -> Crop:
+    """A square crop box centred on a (detector) box ``(x0, y0, w, h)``.
+
+    The network was trained on undistorted images, so a non-square box (which the
+    resize would stretch) should be squared first. The side is ``max(w, h) * (1 +
+    margin)`` rounded to whole pixels; the box may reach past the image (black fill).
+    """
+    x0, y0, w, h = (float(c) for c in box)
+    if w <= 0 or h <= 0 or margin < 0:
+        raise ValueError(f"box must have a positive size and margin >= 0, got box {tuple(box)!r}, margin {margin}")
+    side = max(1, int(round(max(w, h) * (1.0 + margin))))
+    cu, cv = x0 + w / 2.0, y0 + h / 2.0  # centre in edge coordinates (pixel i spans [i, i + 1))
+    return int(round(cu - side / 2.0)), int(round(cv - side / 2.0)), side, side
+
+
 def validate_crop(crop: Sequence[float], where: str = "crop") -> Crop:
     """Check a crop box ``(x0, y0, w, h)``: integers, positive size. Returns it as ints."""
     if len(crop) != 4:
@@ -209,7 +224,7 @@ class Detector:
     """A trained KeypointNet wrapped for images of any size.
 
     Call it with one (H, W, 3) uint8 RGB image or a list of them; see the module
-    docstring for the crop policy and the intrinsics. Thread-unsafe like the model.
+    docstring for the crop policy and the intrinsics.
     """
 
     def __init__(

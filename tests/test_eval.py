@@ -184,7 +184,7 @@ def test_noisy_keypoints_and_the_90_degree_cut(dataset):
 
 def test_evaluate_uses_the_inference_path_of_predict(dataset):
     model = small_model()
-    result = evaluate(model, dataset, batch_size=5, progress=False)
+    result = evaluate(model, dataset, batch_size=5, progress=False, workers=0)
     det = Detector(model)
     for k in (0, 7):
         vid = result.predictions.view_ids[k]
@@ -221,6 +221,21 @@ def test_cli_eval_writes_report(rendered, model_file, tmp_path, capsys):
     assert "--force" in capsys.readouterr().err
     assert main(["eval", "--ckpt", str(model_file), "--data", str(dataset.root), "--out", str(out), "--no-progress", "--force", "--max-pairs", "2"]) == 0
     assert json.loads((out / "metrics.json").read_text())["pairs"] == 2
+
+
+def test_cli_eval_defaults_equal_the_library_defaults():
+    import argparse
+    import inspect
+
+    from kpn_core.cli import eval as cli_eval
+    from kpn_core.eval import write_report
+
+    args = cli_eval.add_parser(argparse.ArgumentParser().add_subparsers()).parse_args(["--ckpt", "m", "--data", "d", "--out", "o"])
+    lib = inspect.signature(evaluate).parameters
+    assert (args.device, args.batch, args.precision, args.workers) == tuple(
+        lib[k].default for k in ("device", "batch_size", "precision", "workers")
+    )
+    assert args.grid == inspect.signature(write_report).parameters["grid"].default
 
 
 def test_cli_eval_bad_data_exit_2(model_file, tmp_path, capsys):

@@ -23,6 +23,7 @@ from kpn_core.predict import (
     model_to_input_uv,
     pose_covariance,
     relative_pose,
+    square_box_around,
 )
 
 SIZE = 32
@@ -106,6 +107,25 @@ def test_crop_outside_the_image_is_black():
     img = np.full((20, 20, 3), 200, np.uint8)
     out = crop_and_resize(img, (-10, -10, 20, 20), 20)
     assert (out[:10, :] == 0).all() and (out[:, :10] == 0).all() and (out[10:, 10:] == 200).all()
+
+
+def test_square_box_around():
+    assert square_box_around((10, 20, 40, 20)) == (10, 10, 40, 40)
+    x0, y0, w, h = square_box_around((10, 20, 41, 20), margin=0.5)
+    assert w == h == 62 and abs((x0 + w / 2) - 30.5) <= 0.5 and abs((y0 + h / 2) - 30) <= 0.5
+    with pytest.raises(ValueError, match="positive size"):
+        square_box_around((0, 0, 0, 10))
+
+
+def test_cli_predict_defaults_equal_the_library_defaults():
+    import argparse
+    import inspect
+
+    from kpn_core.cli import predict as cli_predict
+
+    args = cli_predict.add_parser(argparse.ArgumentParser().add_subparsers()).parse_args(["--ckpt", "m", "x.png"])
+    lib = inspect.signature(Detector.from_checkpoint).parameters
+    assert (args.device, args.precision, args.batch) == tuple(lib[k].default for k in ("device", "precision", "batch_size"))
 
 
 def test_centre_square_crop():

@@ -25,6 +25,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--device", default="cpu", help="torch device (default: cpu)")
     p.add_argument("--precision", default="fp32", help="inference precision passed to kpn_core.fast (default: fp32)")
     p.add_argument("--batch", type=int, default=32, help="views per network call (default: 32)")
+    p.add_argument("--workers", type=int, default=2, help="image-loading processes (default: 2)")
     p.add_argument("--grid", type=int, default=32, metavar="N", help="views in keypoints_grid.png (0: none; default: 32)")
     p.add_argument("--max-pairs", type=int, help="evaluate only the first pairs of pairs.jsonl")
     p.add_argument("--force", action="store_true", help="overwrite an existing report")
@@ -36,6 +37,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 def run(args) -> int:
     if args.batch < 1:
         raise ValueError(f"--batch must be at least 1, got {args.batch}")
+    if args.workers < 0:
+        raise ValueError(f"--workers must be at least 0, got {args.workers}")
     if args.max_pairs is not None and args.max_pairs < 1:
         raise ValueError(f"--max-pairs must be at least 1, got {args.max_pairs}")
     out = Path(args.out)
@@ -44,8 +47,15 @@ def run(args) -> int:
     model_path = resolve_model_path(args.ckpt)
     model, info = load_model(model_path)
     result = evaluate(
-        model, args.data, device=args.device, batch_size=args.batch, precision=args.precision,
-        info=info, max_pairs=args.max_pairs, progress=not args.no_progress,
+        model,
+        args.data,
+        device=args.device,
+        batch_size=args.batch,
+        precision=args.precision,
+        info=info,
+        max_pairs=args.max_pairs,
+        progress=not args.no_progress,
+        workers=args.workers,
     )
     result.metrics["model"]["path"] = str(model_path)
     paths = write_report(result, out, grid=args.grid)
