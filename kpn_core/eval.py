@@ -34,7 +34,7 @@ import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Sequence
 
 import numpy as np
 import torch
@@ -46,7 +46,7 @@ from .checkpoint import atomic_write
 from .config import to_dict
 from .data import PairDataset, load_view
 from .dataset import Dataset, load_dataset
-from .fast import compile_for_inference
+from .fast import InferenceFn, compile_for_inference
 from .geometry import (
     invert_rigid,
     orientation_flag,
@@ -61,8 +61,6 @@ from .geometry import (
 from .model import KeypointNet
 
 log = logging.getLogger(__name__)
-
-InferenceFn = Callable[[torch.Tensor], dict[str, torch.Tensor]]
 
 ACCURACY_THRESHOLDS_DEG = (5.0, 15.0, 30.0)
 AUC_THRESHOLDS_DEG = (5.0, 10.0, 30.0)
@@ -323,6 +321,9 @@ def evaluate_predictions(
     if not pairs:
         raise ValueError(f"{dataset.root}: no pairs to evaluate")
     idx = preds.index()
+    missing = [v for p in pairs for v in p if v not in idx]
+    if missing:
+        raise ValueError(f"no keypoints given for view {missing[0]!r} (and {len(missing) - 1} more) of the pairs")
     ia = np.array([idx[a] for a, _ in pairs])
     ib = np.array([idx[b] for _, b in pairs])
     pts = preds.points_cam()  # (V, N, 3)
