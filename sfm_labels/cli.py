@@ -1,0 +1,133 @@
+"""``sfm-labels``: relative-pose labels for real image sequences (a thin layer over pipeline.build).
+
+Exit status: 0 labels written; 2 bad arguments or input; 3 refused by the quality
+gates; 4 COLMAP crashed or timed out. The last line on stderr says why.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+from kpn_core.dataset import DatasetError
+
+from .camera import CAMERA_MODELS
+from .export import write_json
+from .gates import GateConfig
+from .images import InputError
+from .pipeline import BuildConfig, Refused, build
+from .reconstruct import ReconstructionError
+
+EXIT_OK, EXIT_INPUT, EXIT_REFUSED, EXIT_CRASH = 0, 2, 3, 4
+
+
+def _positive_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not v > 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be positive")
+    return v
+
+
+def build_parser() -> argparse.ArgumentParser:
+    d = BuildConfig(out=Path("."))
+    parser = argparse.ArgumentParser(
+        prog="sfm-labels",
+        description="Recover camera poses of an image sequence around a static object with "
+        "Structure-from-Motion (pycolmap) and write them as a kpn dataset of labelled pairs.",
+        epilog="exit status: 0 labels written, 2 bad arguments or input, 3 refused by the quality gates, "
+        "4 COLMAP crashed or timed out. See docs/sfm.md.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    b = sub.add_parser("build", help="reconstruct a sequence and write labelled pairs",
+                       description="Reconstruct a sequence and write it as a kpn dataset (source: sfm).")
+    src = b.add_argument_group("input")
+    src.add_argument("--images", type=Path, help="folder of images (with --video: folder that receives the frames)")
+    src.add_argument("--video", type=Path, help="video file; every --every-th frame is used")
+    src.add_argument("--every", type=int, default=d.every, help="video frame step (default %(default)s)")
+    src.add_argument("--masks", type=Path, help="folder of object masks named like the images (nonzero = object)")
+    b.add_argument("--out", type=Path, required=True, help="output dataset directory (must not exist, see --force)")
+    sfm = b.add_argument_group("structure from motion")
+    sfm.add_argument("--mapper", choices=("incremental", "global"), default=d.mapper,
+                     help="COLMAP incremental or GLOMAP global mapping (default %(default)s)")
+    sfm.add_argument("--camera-model", choices=CAMERA_MODELS, default=d.camera_model,
+                     help="camera model shared by all images (default %(default)s)")
+    sfm.add_argument("--focal", type=_positive_float, help="known focal length in pixels of the input images (held fixed)")
+    sfm.add_argument("--max-image-size", type=int, default=d.max_image_size,
+                     help="longer image side SfM works at, in pixels; 0 = full size (default %(default)s)")
+    sfm.add_argument("--threads", type=int, default=d.threads, help="CPU threads (default: all cores)")
+    sfm.add_argument("--timeout", type=_positive_float, default=d.timeout,
+                     help="seconds allowed per COLMAP stage (default %(default)g)")
+    out = b.add_argument_group("output")
+    out.add_argument("--size", type=int, default=d.size, help="side of the stored square views (default %(default)s)")
+    out.add_argument("--pairs", default=d.pairs,
+                     help="all | sequential | N (views at most N apart in input order) (default %(default)s)")
+    out.add_argument("--margin", type=float, default=d.margin,
+                     help="crop padding per side, fraction of the object's size (default %(default)s)")
+    out.add_argument("--category", default=d.category, help="category written to meta.json (default %(default)s)")
+    out.add_argument("--object", dest="object_id", help="object id of the views (default: the input's name)")
+    out.add_argument("--report", type=Path, help="also write report.json here (written even when refused)")
+    out.add_argument("--work", type=Path, help="keep COLMAP's workspace (database, models, logs) in this folder")
+    out.add_argument("--force", action="store_true", help="replace an existing --out once the new one is complete")
+    out.add_argument("--gate", action="append", default=[], metavar="NAME=VALUE",
+                     help="override a quality-gate threshold, e.g. --gate min_registered_fraction=0.4 (repeatable)")
+    out.add_argument("-v", "--verbose", action="store_true", help="log every stage")
+    b.set_defaults(func=cmd_build)
+    return parser
+
+
+def config_from_args(args: argparse.Namespace) -> BuildConfig:
+    """The :class:`BuildConfig` of parsed ``build`` arguments."""
+    return BuildConfig(
+        out=args.out, images=args.images, video=args.video, every=args.every, masks=args.masks,
+        mapper=args.mapper, size=args.size, camera_model=args.camera_model, focal=args.focal,
+        max_image_size=args.max_image_size, pairs=args.pairs, threads=args.threads, category=args.category,
+        object_id=args.object_id, timeout=args.timeout, work=args.work, force=args.force, margin=args.margin,
+        gates=GateConfig().override(args.gate),
+    )
+
+
+def _fail(code: int, message: str) -> int:
+    print(f"sfm-labels: {message}", file=sys.stderr)
+    return code
+
+
+def cmd_build(args: argparse.Namespace) -> int:
+    try:
+        cfg = config_from_args(args)
+        out, report = build(cfg)
+    except Refused as e:
+        if args.report:
+            write_json(args.report, e.report)
+        return _fail(EXIT_REFUSED, "refused: " + "; ".join(e.reasons))
+    except ReconstructionError as e:
+        return _fail(EXIT_CRASH, str(e))
+    except (InputError, DatasetError, FileExistsError, FileNotFoundError, ValueError) as e:
+        return _fail(EXIT_INPUT, str(e))
+    if args.report:
+        write_json(args.report, report)
+    rec = report["reconstruction"]
+    print(
+        f"sfm-labels: wrote {out}: {report['views']['written']} views, {report['pairs']['written']} pairs "
+        f"({rec['registered']}/{report['input']['images_used']} images registered, "
+        f"{rec['mean_reprojection_error_px']:.2f} px reprojection error)",
+        file=sys.stderr,
+    )
+    return EXIT_OK
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(
+        level=logging.INFO if getattr(args, "verbose", False) else logging.WARNING,
+        format="sfm-labels: %(message)s",
+    )
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,141 @@
+"""Output stage: pair selection, the kpn dataset, report.json and the trajectory picture."""
+from __future__ import annotations
+
+import json
+import os
+from itertools import combinations
+from pathlib import Path
+
+import numpy as np
+
+
+def parse_pairs(spec: str) -> str | int:
+    """``all``, ``sequential`` or a positive integer N (pairs at most N apart in input order).
+
+    Raises:
+        ValueError: anything else.
+    """
+    if spec in ("all", "sequential"):
+        return spec
+    try:
+        n = int(spec)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise ValueError(f"--pairs must be all, sequential or a positive integer, got {spec!r}")
+    return n
+
+
+def select_pairs(names: list[str], mode: str | int) -> list[tuple[str, str]]:
+    """Candidate training pairs among views in input order (each unordered pair once, a before b).
+
+    ``all``: every pair; ``sequential``: consecutive views; N: views at most N apart.
+    """
+    if mode == "all":
+        return list(combinations(names, 2))
+    gap = 1 if mode == "sequential" else int(mode)
+    return [(names[i], names[j]) for i in range(len(names)) for j in range(i + 1, min(i + gap + 1, len(names)))]
+
+
+def write_json(path: str | os.PathLike, data: dict) -> Path:
+    """Write JSON atomically (temporary file, then rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(data, indent=2, default=_json_default) + "\n")
+    os.replace(tmp, path)
+    return path
+
+
+def _json_default(o):
+    if isinstance(o, (np.integer,)):
+        return int(o)
+    if isinstance(o, (np.floating,)):
+        return float(o)
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON serializable: {type(o).__name__}")
+
+
+def plot_trajectory(
+    path: str | os.PathLike,
+    centers: np.ndarray,
+    view_dirs: np.ndarray,
+    points: np.ndarray,
+    object_mask: np.ndarray,
+    title: str = "",
+) -> Path:
+    """Top (x-y) and side (x-z) views of the camera path and the sparse points, as PNG.
+
+    Args:
+        centers: (N, 3) camera centres in input order (normalized world frame, z up).
+        view_dirs: (N, 3) unit viewing directions.
+        points: (P, 3) sparse points; object_mask: (P,) bool object points.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    extent = 1.5 * float(np.max(np.abs(centers))) if len(centers) else 1.0
+    near = np.all(np.abs(points) <= extent, axis=1)
+    arrow = 0.12 * extent
+    fig, axes = plt.subplots(1, 2, figsize=(9, 4.5), dpi=100)
+    for ax, (i, j, label) in zip(axes, [(0, 1, "top view (x, y)"), (0, 2, "side view (x, z)")]):
+        ax.scatter(points[near & ~object_mask, i], points[near & ~object_mask, j], s=1, c="0.7", lw=0, label="scene")
+        ax.scatter(points[object_mask, i], points[object_mask, j], s=3, c="tab:orange", lw=0, label="object")
+        ax.plot(centers[:, i], centers[:, j], "-", c="tab:blue", lw=0.8, alpha=0.6)
+        ax.quiver(centers[:, i], centers[:, j], view_dirs[:, i] * arrow, view_dirs[:, j] * arrow,
+                  color="tab:blue", angles="xy", scale_units="xy", scale=1, width=0.004)
+        ax.scatter(centers[:1, i], centers[:1, j], s=30, c="tab:green", zorder=3, label="first camera")
+        ax.scatter([0], [0], marker="+", s=80, c="k", zorder=3, label="object centre")
+        ax.set_aspect("equal")
+        ax.set_xlim(-extent, extent)
+        ax.set_ylim(-extent, extent)
+        ax.set_title(label, fontsize=10)
+        ax.grid(True, lw=0.3)
+    axes[0].legend(loc="lower left", fontsize=7)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def export_dataset(
+    out: str | os.PathLike,
+    meta: dict,
+    views,
+    pairs,
+    finish,
+    overwrite: bool = False,
+) -> Path:
+    """Write a kpn dataset atomically (``kpn_core.dataset.DatasetWriter``).
+
+    Args:
+        out: dataset directory; nothing appears there unless everything was written.
+        meta: meta.json fields besides format and version.
+        views: iterable of (view_id, rgb (S, S, 3) uint8, mask (S, S) bool or None,
+            K (3, 3), cam_from_world (4, 4), object_id, extra record fields).
+        pairs: iterable of (a, b) view ids, consumed after the views.
+        finish: callable(root: Path) that writes the extra files (report, picture)
+            into the temporary root just before the commit.
+    Returns:
+        ``out``.
+    """
+    from kpn_core.dataset import DatasetWriter, view_record
+
+    with DatasetWriter(out, meta, overwrite=overwrite) as w:
+        for view_id, rgb, mask, K, T, object_id, extra in views:
+            image = w.write_image(f"images/{view_id}.png", rgb)
+            mask_rel = None if mask is None else w.write_image(f"masks/{view_id}.png", mask.astype(np.uint8) * 255)
+            w.add_view(view_record(view_id, image, mask_rel, K, T, object_id, **extra))
+        for a, b in pairs:
+            w.add_pair(a, b)
+        finish(w.root)
+    return Path(out)

@@ -1,0 +1,207 @@
+"""Quality gates: decide whether a reconstruction is trustworthy enough to label with.
+
+Wrong labels poison fine-tuning, so every gate is a plain, reported number with a
+threshold (:class:`GateConfig`), and a sequence passes only when all of them pass.
+Two gates run before mapping (:func:`input_gates`: enough distinct images, and the
+camera moved, judged from raw feature matches), the rest on the model
+(:func:`model_gates`). Pairs are judged one by one (:func:`covisible_points`).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .camera import radial_displacement
+from .reconstruct import PairMotion, SparseModel
+
+
+@dataclass
+class GateConfig:
+    """Thresholds of the gates (defaults documented in docs/sfm.md).
+
+    Pixel thresholds are in pixels of the staged images (longer side at most
+    ``--max-image-size``).
+    """
+
+    min_images: int = 3  # distinct input images
+    min_registered: int = 3
+    min_registered_fraction: float = 0.5
+    max_reprojection_error_px: float = 1.5
+    min_track_length: float = 2.5  # mean number of views per 3D point
+    min_focal_ratio: float = 0.3  # focal length / longer image side
+    max_focal_ratio: float = 6.0
+    max_distortion: float = 0.15  # radial displacement at the farthest corner / its radius
+    min_covisible: int = 30  # 3D points seen by both views of a pair
+    min_baseline_ratio: float = 0.1  # largest camera-centre distance / median scene depth
+    min_rotation_spread_deg: float = 5.0  # largest relative rotation between two views
+    min_viewpoint_spread_deg: float = 10.0  # largest angle between two views seen from the object
+    static_px: float = 1.0  # a raw match that moved less than this did not move
+    max_static_match_fraction: float = 0.5  # a pair with more static matches is a static pair
+    max_static_pair_fraction: float = 0.5  # sequences with more static pairs are refused
+
+    def override(self, assignments: list[str]) -> "GateConfig":
+        """A copy with ``name=value`` assignments applied (values parsed by the field's type).
+
+        Raises:
+            ValueError: unknown name or a value of the wrong type.
+        """
+        fields = {f.name: f for f in dataclasses.fields(self)}
+        changes = {}
+        for item in assignments:
+            name, sep, value = item.partition("=")
+            name = name.strip().replace("-", "_")
+            if not sep or name not in fields:
+                raise ValueError(f"--gate {item!r}: expected NAME=VALUE with NAME one of {', '.join(fields)}")
+            typ = int if fields[name].type in (int, "int") else float
+            try:
+                changes[name] = typ(value)
+            except ValueError:
+                raise ValueError(f"--gate {item!r}: {value!r} is not a valid {typ.__name__}") from None
+        return dataclasses.replace(self, **changes)
+
+
+@dataclass
+class Gate:
+    """One gate's verdict: the measured value against its threshold."""
+
+    name: str
+    value: float
+    threshold: str  # e.g. ">= 0.5", "in [0.3, 6]"
+    passed: bool
+    reason: str  # why it failed ("" when passed)
+
+    def to_dict(self) -> dict:
+        v = None if self.value is None or not math.isfinite(self.value) else round(float(self.value), 6)
+        return {"name": self.name, "value": v, "threshold": self.threshold, "passed": self.passed, "reason": self.reason}
+
+
+def _at_least(name: str, value: float, lo: float, reason: str) -> Gate:
+    ok = bool(np.isfinite(value) and value >= lo)
+    return Gate(name, float(value), f">= {lo:g}", ok, "" if ok else reason)
+
+
+def _at_most(name: str, value: float, hi: float, reason: str) -> Gate:
+    ok = bool(np.isfinite(value) and value <= hi)
+    return Gate(name, float(value), f"<= {hi:g}", ok, "" if ok else reason)
+
+
+def static_pair_fraction(motions: list[PairMotion], cfg: GateConfig) -> tuple[float, int]:
+    """Fraction of matched pairs whose raw matches mostly stayed put, and the pair count."""
+    if not motions:
+        return 0.0, 0
+    static = [m.static_fraction > cfg.max_static_match_fraction for m in motions]
+    return float(np.mean(static)), len(motions)
+
+
+def input_gates(num_images: int, motions: list[PairMotion] | None, cfg: GateConfig) -> list[Gate]:
+    """Gates that need no model: enough distinct images, and a camera that moved.
+
+    A camera that did not move (or an object moved in front of a static camera and
+    a textured background) leaves most raw matches at the same pixel in both views.
+    """
+    gates = [
+        _at_least("distinct_images", num_images, cfg.min_images,
+                  f"only {num_images} distinct image(s); need at least {cfg.min_images} views from a moving camera")
+    ]
+    if motions is not None:
+        frac, n = static_pair_fraction(motions, cfg)
+        gates.append(_at_most(
+            "static_pair_fraction", frac, cfg.max_static_pair_fraction,
+            f"the camera did not move: in {round(frac * n)} of {n} matched image pairs most features stayed "
+            f"within {cfg.static_px:g} px (static camera, or only the object moved in front of it)",
+        ))
+    return gates
+
+
+def rotation_spread_deg(cam_from_world: np.ndarray) -> float:
+    """Largest rotation angle between two cameras, in degrees.
+
+    Args:
+        cam_from_world: (N, 4, 4).
+    """
+    R = cam_from_world[:, :3, :3]
+    rel = np.einsum("aji,bjk->abik", R, R)  # R_a^T R_b for all pairs
+    cos = np.clip((np.trace(rel, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0)
+    return float(np.degrees(np.arccos(cos.min()))) if len(R) > 1 else 0.0
+
+
+def baseline_ratio(model: SparseModel) -> float:
+    """Largest distance between two camera centres over the median depth of the observed points.
+
+    Scale-free: a tripod pan, or a camera that barely moved, gives a ratio near 0, so
+    the depth of the object (and any relative pose's translation) is not observable.
+    """
+    c = model.centers
+    if len(c) < 2:
+        return 0.0
+    spread = float(np.max(np.linalg.norm(c[:, None] - c[None], axis=-1)))
+    depths = []
+    for k, name in enumerate(model.names):
+        X = model.points[model.obs_point[name]]
+        depths.append(X @ model.cam_from_world[k, :3, :3].T[:, 2] + model.cam_from_world[k, 2, 3])
+    d = np.concatenate(depths) if depths else np.zeros(0)
+    d = d[d > 0]
+    return spread / float(np.median(d)) if len(d) else 0.0
+
+
+def viewpoint_spread_deg(centers: np.ndarray, target: np.ndarray) -> float:
+    """Largest angle between two camera centres as seen from ``target`` (the object), degrees."""
+    v = centers - target
+    v = v / np.linalg.norm(v, axis=1, keepdims=True).clip(min=1e-12)
+    return float(np.degrees(np.arccos(np.clip((v @ v.T).min(), -1.0, 1.0)))) if len(v) > 1 else 0.0
+
+
+def model_gates(model: SparseModel, num_images: int, cfg: GateConfig, focal_fixed: bool = False) -> list[Gate]:
+    """Gates on the reconstruction itself (everything but the pairs and the object).
+
+    Args:
+        model: the largest model.
+        num_images: distinct images given to COLMAP.
+        focal_fixed: the focal length was given by the user (its gate then passes).
+    """
+    n = len(model.names)
+    cam = model.camera
+    focal_ratio = cam.focal / max(cam.width, cam.height)
+    disp, monotonic = radial_displacement(cam)
+    track = float(np.mean(model.track_length)) if len(model.track_length) else 0.0
+    err = model.mean_reprojection_error()
+    gates = [
+        _at_least("registered_images", n, cfg.min_registered,
+                  f"only {n} image(s) registered; need {cfg.min_registered}"),
+        _at_least("registered_fraction", n / max(num_images, 1), cfg.min_registered_fraction,
+                  f"only {n} of {num_images} images registered"),
+        _at_most("mean_reprojection_error_px", err, cfg.max_reprojection_error_px,
+                 f"mean reprojection error {err:.2f} px is too large"),
+        _at_least("mean_track_length", track, cfg.min_track_length,
+                  f"3D points are seen by only {track:.2f} views on average"),
+    ]
+    focal_ok = focal_fixed or cfg.min_focal_ratio <= focal_ratio <= cfg.max_focal_ratio
+    gates.append(Gate(
+        "focal_ratio", focal_ratio, f"in [{cfg.min_focal_ratio:g}, {cfg.max_focal_ratio:g}]", bool(focal_ok),
+        "" if focal_ok else f"implausible focal length {cam.focal:.0f} px ({focal_ratio:.2f} x the image size)",
+    ))
+    dist_ok = disp <= cfg.max_distortion and monotonic
+    gates.append(Gate(
+        "distortion", disp, f"<= {cfg.max_distortion:g}, monotonic", bool(dist_ok),
+        "" if dist_ok else (f"implausible lens distortion: it moves the image corner by {100 * disp:.0f}% of its radius"
+                            + ("" if monotonic else " and folds the image over")),
+    ))
+    base = baseline_ratio(model)
+    gates.append(_at_least("baseline_ratio", base, cfg.min_baseline_ratio,
+                           f"the camera barely moved: camera centres span {base:.3f} x the scene depth"))
+    rot = rotation_spread_deg(model.cam_from_world)
+    gates.append(_at_least("rotation_spread_deg", rot, cfg.min_rotation_spread_deg,
+                           f"the camera barely turned: at most {rot:.1f} deg between two views"))
+    return gates
+
+
+def covisible_points(model: SparseModel, a: str, b: str) -> int:
+    """Number of 3D points observed in both images ``a`` and ``b``."""
+    return int(np.intersect1d(model.obs_point[a], model.obs_point[b]).size)
+
+
+def failed(gates: list[Gate]) -> list[Gate]:
+    return [g for g in gates if not g.passed]

@@ -1,0 +1,340 @@
+"""The whole ``sfm-labels build``: stages chained, gates applied, labels written or refused.
+
+:func:`build` returns the written dataset's path and its report, or raises
+
+* :class:`~sfm_labels.images.InputError` (exit status 2): the input cannot be used,
+* :class:`Refused` (exit status 3): a gate refused the sequence; carries the report,
+* :class:`~sfm_labels.reconstruct.ReconstructionError` (exit status 4): COLMAP crashed
+  or timed out.
+
+The user's input is only read; ``out`` appears only when labels were written.
+"""
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+import tempfile
+import time
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from kpn_core.config import DEFAULT_CAMERA_DISTANCE, ModelConfig
+
+from . import export, gates as G, images as I, normalize as N, reconstruct as R, views as V
+from .camera import CAMERA_MODELS, radial_displacement
+
+logger = logging.getLogger(__name__)
+
+STAGES = ("read", "features", "matching", "mapping", "gates", "views")
+SEQUENTIAL_MIN_FRAMES = 40  # shorter videos are matched exhaustively (closes loops for free)
+
+
+class Refused(Exception):
+    """The gates refused the sequence; ``report`` says why (exit status 3)."""
+
+    def __init__(self, reasons: list[str], report: dict):
+        super().__init__("; ".join(reasons))
+        self.reasons = reasons
+        self.report = report
+
+
+@dataclass
+class BuildConfig:
+    """Everything ``sfm-labels build`` takes; the CLI's defaults are these.
+
+    Attributes:
+        images: input image folder; with ``video``, where the extracted frames are kept.
+        out: output dataset directory.
+        video: input video file (frames extracted every ``every`` frames).
+        masks: folder of object masks named like the images (nonzero = object).
+        mapper: ``incremental`` (COLMAP) or ``global`` (GLOMAP).
+        size: side of the stored square views in pixels.
+        camera_model: COLMAP camera model shared by all images.
+        focal: known focal length in pixels of the input images (held fixed), or None.
+        max_image_size: longer side of the images SfM works on (<= 0: full size).
+        pairs: ``all``, ``sequential`` or N (views at most N apart).
+        threads: CPU threads for COLMAP (None: all cores).
+        category, object_id: dataset labels (object_id defaults to the input's name).
+        timeout: seconds allowed per COLMAP stage.
+        work: keep COLMAP's workspace here (default: a temporary folder, deleted).
+        force: replace an existing ``out`` (only once the new dataset is complete).
+        margin: crop padding around the object, fraction of its size per side.
+    """
+
+    out: Path
+    images: Path | None = None
+    video: Path | None = None
+    every: int = 10
+    masks: Path | None = None
+    mapper: str = "incremental"
+    size: int = ModelConfig().image_size
+    camera_model: str = "SIMPLE_RADIAL"
+    focal: float | None = None
+    max_image_size: int = 1600
+    pairs: str = "all"
+    threads: int | None = None
+    category: str = "object"
+    object_id: str | None = None
+    timeout: float = R.DEFAULT_TIMEOUT_S
+    work: Path | None = None
+    force: bool = False
+    margin: float = V.DEFAULT_MARGIN
+    seed: int = 0
+    gates: G.GateConfig = field(default_factory=G.GateConfig)
+
+    def validate(self) -> None:
+        """Raise InputError / FileExistsError naming the bad argument."""
+        if self.images is None and self.video is None:
+            raise I.InputError("give --images DIR or --video FILE")
+        if self.video is None and not Path(self.images).is_dir():
+            raise I.InputError(f"--images {self.images}: not a directory")
+        if self.masks is not None and not Path(self.masks).is_dir():
+            raise I.InputError(f"--masks {self.masks}: not a directory")
+        if self.mapper not in ("incremental", "global"):
+            raise I.InputError(f"--mapper must be incremental or global, got {self.mapper!r}")
+        if self.camera_model not in CAMERA_MODELS:
+            raise I.InputError(f"--camera-model {self.camera_model!r} is not one of {', '.join(CAMERA_MODELS)}")
+        if self.size < 8:
+            raise I.InputError(f"--size must be at least 8, got {self.size}")
+        if self.focal is not None and not self.focal > 0:
+            raise I.InputError(f"--focal must be positive, got {self.focal}")
+        if 0 < self.max_image_size < 64:
+            raise I.InputError(f"--max-image-size must be at least 64 (or 0 for full size), got {self.max_image_size}")
+        if self.every < 1:
+            raise I.InputError(f"--every must be at least 1, got {self.every}")
+        if self.threads is not None and self.threads < 1:
+            raise I.InputError(f"--threads must be at least 1, got {self.threads}")
+        try:
+            export.parse_pairs(str(self.pairs))
+        except ValueError as e:
+            raise I.InputError(str(e)) from None
+        if Path(self.out).exists() and not self.force:
+            raise FileExistsError(f"{self.out} already exists (pass --force to replace it)")
+        if self.video is not None and self.images is not None and Path(self.images).is_dir() and any(Path(self.images).iterdir()):
+            raise I.InputError(f"--images {self.images}: with --video it receives the frames, so it must be empty or new")
+
+
+class _Timer:
+    """Seconds per stage, and a progress bar over the stages."""
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = {}
+        self.started = time.perf_counter()  # start of the current stage
+        self.bar = tqdm(total=len(STAGES), desc="sfm-labels", unit="stage", disable=None, leave=False)
+
+    @contextmanager
+    def stage(self, name: str):
+        self.bar.set_description(f"sfm-labels: {name}")
+        logger.info("%s ...", name)
+        self.started = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.seconds[name] = round(time.perf_counter() - self.started, 3)
+            self.bar.update(1)
+
+    def close(self) -> None:
+        self.bar.close()
+
+
+def _refuse_if_failed(gates: list[G.Gate], report: dict) -> None:
+    report["gates"] = report.get("gates", []) + [g.to_dict() for g in gates]
+    bad = G.failed(gates)
+    if bad:
+        raise Refused([g.reason for g in bad], report)
+
+
+def build(cfg: BuildConfig) -> tuple[Path, dict]:
+    """Run the pipeline; returns (dataset path, report). See the module docstring for errors."""
+    cfg.validate()
+    t_start = time.perf_counter()
+    threads = cfg.threads or os.cpu_count() or 1
+    pairs_mode = export.parse_pairs(str(cfg.pairs))
+    work = Path(cfg.work) if cfg.work else Path(tempfile.mkdtemp(prefix="sfm-labels-"))
+    work.mkdir(parents=True, exist_ok=True)
+    timer = _Timer()
+    report: dict = {"status": "running", "options": _options(cfg, threads), "gates": []}
+    try:
+        return _build(cfg, work, threads, pairs_mode, timer, report, t_start)
+    except Refused as e:
+        report.update(status="refused", reasons=e.reasons)
+        raise
+    finally:
+        report.setdefault("timings_s", dict(timer.seconds))
+        report["timings_s"]["total"] = round(time.perf_counter() - t_start, 3)
+        timer.close()
+        if cfg.work is None:
+            shutil.rmtree(work, ignore_errors=True)
+
+
+def _options(cfg: BuildConfig, threads: int) -> dict:
+    d = asdict(cfg)
+    d["threads"] = threads
+    return {k: (str(v) if isinstance(v, Path) else v) for k, v in d.items()}
+
+
+def _build(cfg, work, threads, pairs_mode, timer, report, t_start):
+    staged_dir = work / "images"
+    with timer.stage("read"):
+        if cfg.video is not None:
+            staged = I.stage_video(cfg.video, staged_dir, cfg.every, cfg.max_image_size,
+                                   keep_dir=Path(cfg.images) if cfg.images else None, masks_dir=cfg.masks)
+        else:
+            staged = I.stage_images(cfg.images, staged_dir, cfg.max_image_size, cfg.masks)
+    n_in = len(staged.images)
+    report["input"] = {
+        "images_in": n_in + len(staged.duplicates) + len(staged.skipped),
+        "images_used": n_in,
+        "skipped": staged.skipped,
+        "duplicates": staged.duplicates,
+        "video": staged.video,
+        "original_size": list(staged.original_size),
+        "sfm_image_size": list(staged.size),
+    }
+    _refuse_if_failed(G.input_gates(n_in, None, cfg.gates), report)
+
+    db = work / "database.db"
+    scale = staged.images[0].scale
+    with timer.stage("features"):
+        R.extract_features(db, staged_dir, staged.names, staged.size, cfg.camera_model,
+                           cfg.focal * scale if cfg.focal else None, max(staged.size), threads=threads,
+                           timeout=cfg.timeout)
+    method = "sequential" if (
+        (staged.video is not None and n_in > SEQUENTIAL_MIN_FRAMES) or n_in > R.EXHAUSTIVE_MAX_IMAGES
+    ) else "exhaustive"
+    with timer.stage("matching"):
+        R.match_features(db, method, threads, cfg.timeout)
+        motions = R.pair_motions(db, cfg.gates.static_px)
+    frac, n_pairs = G.static_pair_fraction(motions, cfg.gates)
+    report["matching"] = {"method": method, "matched_pairs": n_pairs, "static_pair_fraction": round(frac, 4)}
+    _refuse_if_failed(G.input_gates(n_in, motions, cfg.gates)[1:], report)
+
+    with timer.stage("mapping"):
+        best = R.map_images(db, staged_dir, work / "sparse", cfg.mapper, cfg.focal is not None, threads, cfg.seed,
+                            cfg.timeout)
+    if best is None:
+        raise Refused(["COLMAP could not build any model: no image pair with enough matches and parallax "
+                       "(did the camera move around the object?)"], report)
+    model = R.load_model(best, staged.names)
+
+    with timer.stage("gates"):
+        gates = G.model_gates(model, n_in, cfg.gates, focal_fixed=cfg.focal is not None)
+        report["reconstruction"] = _model_summary(model, n_in)
+        _refuse_if_failed(gates, report)
+        masks = None
+        if cfg.masks is not None:
+            masks = {im.name: cv2.imread(str(im.mask), cv2.IMREAD_GRAYSCALE) > 0 for im in staged.images}
+        try:
+            model, sim, obj = N.normalize(model, masks, DEFAULT_CAMERA_DISTANCE)
+        except ValueError as e:
+            raise Refused([str(e)], report) from None
+        spread = G.viewpoint_spread_deg(model.centers, np.zeros(3))
+        vgate = G._at_least("viewpoint_spread_deg", spread, cfg.gates.min_viewpoint_spread_deg,
+                            f"the views cover only {spread:.1f} deg around the object")
+        report["normalization"] = {
+            "centre_from": "masks" if masks is not None else "points",
+            "object_points": int(obj.sum()),
+            "scale": sim.scale,
+            "centre_sfm": sim.centre.tolist(),
+            "R_new_from_sfm": sim.R.tolist(),
+            "camera_distance_median": float(np.median(np.linalg.norm(model.centers, axis=1))),
+        }
+        _refuse_if_failed([vgate], report)
+
+        accepted, rejected = [], []
+        for a, b in export.select_pairs(model.names, pairs_mode):
+            n_co = G.covisible_points(model, a, b)
+            if n_co >= cfg.gates.min_covisible:
+                accepted.append((a, b))
+            else:
+                rejected.append({"a": _stem(a), "b": _stem(b), "covisible": n_co,
+                                 "reason": f"{n_co} covisible points < {cfg.gates.min_covisible}"})
+        report["pairs"] = {"mode": str(cfg.pairs), "candidates": len(accepted) + len(rejected),
+                           "accepted": len(accepted), "rejected": len(rejected), "rejected_pairs": rejected}
+        _refuse_if_failed([G._at_least("accepted_pairs", len(accepted), 1,
+                                       f"no pair of views shares {cfg.gates.min_covisible} 3D points")], report)
+
+    with timer.stage("views"):
+        out = _write(cfg, staged, model, obj, masks, accepted, report, timer, t_start)
+    return out, report
+
+
+def _stem(name: str) -> str:
+    return Path(name).stem
+
+
+def _model_summary(model: R.SparseModel, n_in: int) -> dict:
+    cam = model.camera
+    disp, monotonic = radial_displacement(cam)
+    return {
+        "models_built": model.num_models,
+        "registered": len(model.names),
+        "registered_fraction": len(model.names) / max(n_in, 1),
+        "unregistered": [],
+        "points3D": int(len(model.points)),
+        "mean_reprojection_error_px": model.mean_reprojection_error(),
+        "track_length": {"mean": float(np.mean(model.track_length)) if len(model.points) else 0.0,
+                         "median": float(np.median(model.track_length)) if len(model.points) else 0.0},
+        "camera": {**cam.to_dict(), "focal_px": cam.focal, "focal_ratio": cam.focal / max(cam.width, cam.height),
+                   "distortion_at_corner": disp, "distortion_monotonic": monotonic},
+    }
+
+
+def _write(cfg, staged, model, obj, masks, pairs, report, timer, t_start) -> Path:
+    by_name = {im.name: im for im in staged.images}
+    report["reconstruction"]["unregistered"] = [str(im.source) for im in staged.images if im.name not in set(model.names)]
+    object_id = cfg.object_id or Path(cfg.video or cfg.images).stem
+    K_pin = model.camera.K
+    dropped: list[str] = []
+
+    def views():
+        for k, name in enumerate(tqdm(model.names, desc="views", unit="view", disable=None, leave=False)):
+            im = by_name[name]
+            mask = masks[name] if masks is not None else None
+            box = V.mask_box(mask, model.camera, cfg.margin) if mask is not None else \
+                V.points_box(model.points[obj], model.cam_from_world[k], K_pin, cfg.margin)
+            if box is None:
+                dropped.append(name)
+                continue
+            rgb = cv2.cvtColor(cv2.imread(str(staged.image_dir / name), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+            out_rgb, out_mask, K = V.make_view(rgb, model.camera, box, cfg.size, mask)
+            extra = {"source_image": im.source, "crop": box.to_list()}
+            if staged.video is not None:
+                extra["source_video"] = staged.video
+            yield _stem(name), out_rgb, out_mask, K, model.cam_from_world[k], object_id, extra
+
+    meta = {
+        "image_size": [cfg.size, cfg.size],
+        "category": cfg.category,
+        "source": "sfm",
+        "landmark_names": [],
+        "canonical_frame": False,
+        "camera_distance": DEFAULT_CAMERA_DISTANCE,
+    }
+
+    def finish(root: Path) -> None:
+        report["views"] = {"written": len(model.names) - len(dropped), "dropped": [by_name[n].source for n in dropped]}
+        report["pairs"]["written"] = n_written[0]
+        report["status"] = "ok"
+        report["timings_s"] = dict(timer.seconds, views=round(time.perf_counter() - timer.started, 3))
+        report["timings_s"]["total"] = round(time.perf_counter() - t_start, 3)
+        export.write_json(root / "report.json", report)
+        R_w = model.cam_from_world[:, :3, :3]
+        export.plot_trajectory(root / "trajectory.png", model.centers, R_w[:, 2, :], model.points, obj,
+                               f"{object_id}: {len(model.names)}/{len(staged.images)} views, {len(pairs)} pairs")
+
+    n_written = [0]
+
+    def pair_ids():  # iterated after the views, so pairs of a dropped view are left out
+        for a, b in pairs:
+            if a not in dropped and b not in dropped:
+                n_written[0] += 1
+                yield _stem(a), _stem(b)
+
+    return export.export_dataset(cfg.out, meta, views(), pair_ids(), finish, overwrite=cfg.force)
