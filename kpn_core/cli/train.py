@@ -1,0 +1,219 @@
+"""``kpn train``: train KeypointNet on a kpn dataset.
+
+The configuration is resolved in layers, each overriding the one before:
+dataclass defaults (the paper's setup) -> ``--preset`` -> ``--config FILE.json`` ->
+individual flags. With ``--resume`` the run's own config.json replaces the first
+three layers. Every field of TrainConfig, ModelConfig and LossConfig has a flag
+(generated from the dataclasses, so none can be forgotten and their defaults are
+the library's); common ones have short aliases (``--batch``, ``--keypoints``,
+``--size``, ``--noise``, ``--workers``).
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+from pathlib import Path
+from typing import Any
+
+from ..config import LossConfig, ModelConfig, TrainConfig, from_dict, to_dict
+
+log = logging.getLogger(__name__)
+
+# (section, field) -> extra flag names. Sections: "" = TrainConfig, "model", "loss".
+ALIASES: dict[tuple[str, str], tuple[str, ...]] = {
+    ("", "batch_size"): ("--batch",),
+    ("", "num_workers"): ("--workers",),
+    ("model", "num_keypoints"): ("--keypoints",),
+    ("model", "image_size"): ("--size",),
+    ("loss", "pose_noise"): ("--noise", "--pose-noise"),
+    ("loss", "separation_delta"): ("--separation-delta",),
+}
+# Not flags: derived from onet_mode when the network is built (kpn_core.train.model_config_for).
+DERIVED = {("model", "use_onet")}
+CHOICES = {("", "onet_mode"): ("joint", "pretrained", "none"), ("", "precision"): ("auto", "fp32", "bf16")}
+HELP = {
+    ("", "steps"): "optimisation steps",
+    ("", "batch_size"): "pairs per step and process",
+    ("", "onet_mode"): "orientation network: joint (trained alongside), pretrained (frozen, from --onet-checkpoint) or none",
+    ("", "onet_checkpoint"): "model file whose O-Net is loaded and frozen (--onet-mode pretrained)",
+    ("", "flag_switch_fraction"): "joint O-Net: fraction of steps fed the true orientation flag",
+    ("", "supervised"): "baseline: L2 loss to the dataset's landmarks instead of the unsupervised losses",
+    ("", "precision"): "autocast precision; auto = bf16 where the hardware has it",
+    ("", "channels_last"): "NHWC memory layout for the convolutions",
+    ("", "val_pairs"): "held-out pairs evaluated per validation",
+    ("", "lr"): "Adam learning rate (constant)",
+    ("", "grad_clip"): "clip the global gradient norm to this",
+    ("", "seed"): "seed of the weights, data order and pose noise",
+    ("", "num_workers"): "data loading processes",
+    ("", "log_every"): "steps between log.csv rows",
+    ("", "checkpoint_every"): "steps between checkpoints",
+    ("", "val_every"): "steps between validations (with --val)",
+    ("model", "image_size"): "network input size in pixels (square)",
+    ("model", "num_keypoints"): "number of keypoints N",
+    ("model", "channels"): "backbone width",
+    ("model", "onet_channels"): "O-Net backbone width",
+    ("model", "depth_offset"): "constant added to the depth maps (camera distance, object units)",
+    ("model", "bn_momentum"): "batch-norm momentum (PyTorch convention)",
+    ("model", "bn_eps"): "batch-norm epsilon",
+    ("model", "leaky_slope"): "LeakyReLU slope",
+    ("loss", "pose"): "weight of the relative-pose loss",
+    ("loss", "consistency"): "weight of the multi-view consistency loss",
+    ("loss", "separation"): "weight of the separation loss",
+    ("loss", "silhouette"): "weight of the silhouette loss",
+    ("loss", "orientation"): "weight of the O-Net loss",
+    ("loss", "variance"): "weight of the variance loss",
+    ("loss", "landmarks"): "weight of the supervised landmark loss",
+    ("model", "dilations"): "comma-separated dilation per backbone layer",
+    ("loss", "pose_noise"): "std of the Gaussian noise on both keypoint sets before Procrustes (object units)",
+    ("loss", "separation_delta"): "separation threshold on the squared 3D distance (object units)",
+}
+
+
+def _fields() -> list[tuple[str, dataclasses.Field, Any]]:
+    """(section, field, default) for every configurable field."""
+    out = []
+    for section, cls in (("", TrainConfig), ("model", ModelConfig), ("loss", LossConfig)):
+        defaults = cls()
+        for f in dataclasses.fields(cls):
+            if section == "" and f.name in ("model", "loss"):
+                continue
+            if (section, f.name) in DERIVED:
+                continue
+            out.append((section, f, getattr(defaults, f.name)))
+    return out
+
+
+def flag_name(section: str, name: str) -> str:
+    """``--steps``, ``--image-size`` (model fields), ``--loss-pose`` (loss fields)."""
+    base = name.replace("_", "-")
+    return f"--loss-{base}" if section == "loss" else f"--{base}"
+
+
+def dest_name(section: str, name: str) -> str:
+    return f"{section}__{name}" if section else name
+
+
+def _dilations(text: str) -> tuple[int, ...]:
+    try:
+        values = tuple(int(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+    if not values or min(values) < 1:
+        raise argparse.ArgumentTypeError(f"dilations must be positive integers, got {text!r}")
+    return values
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    p = subparsers.add_parser(
+        "train",
+        help="train KeypointNet on a dataset",
+        description="Train KeypointNet on the pairs of a kpn dataset. Defaults are the paper's setup; "
+        "--preset small trains on a CPU. See docs/training.md.",
+    )
+    p.add_argument("--data", required=True, type=Path, help="training dataset directory")
+    p.add_argument("--out", required=True, type=Path, help="run directory (model, state, logs)")
+    p.add_argument("--val", type=Path, default=None, help="held-out dataset for the validation figure")
+    p.add_argument("--config", type=Path, default=None, help="JSON file with TrainConfig fields (as RUN/config.json)")
+    p.add_argument("--preset", choices=("paper", "small"), default=None, help="starting configuration (default: paper, the dataclass defaults)")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out exactly where it stopped")
+    p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
+    p.add_argument("--until-step", type=int, default=None, help="stop after this step with a checkpoint (resume later)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--show-config", action="store_true", help="print the resolved configuration as JSON and exit")
+
+    groups = {
+        "": p.add_argument_group("training (TrainConfig)"),
+        "model": p.add_argument_group("network (ModelConfig)"),
+        "loss": p.add_argument_group("losses (LossConfig)"),
+    }
+    for section, f, default in _fields():
+        key = (section, f.name)
+        names = (flag_name(section, f.name), *ALIASES.get(key, ()))
+        # Flags default to "not given" so that presets and config files are not
+        # overridden; the help shows the dataclass default instead.
+        kw: dict[str, Any] = dict(dest=dest_name(section, f.name), default=argparse.SUPPRESS)
+        shown = ",".join(map(str, default)) if isinstance(default, tuple) else default
+        help_text = f"{HELP.get(key, f.name.replace('_', ' '))} (default: {shown})"
+        if isinstance(default, bool):
+            groups[section].add_argument(*names, action=argparse.BooleanOptionalAction, help=help_text, **kw)
+            continue
+        if isinstance(default, tuple):
+            kw["type"] = _dilations
+        elif default is None:
+            kw["type"] = str
+        else:
+            kw["type"] = type(default)
+        if key in CHOICES:
+            kw["choices"] = CHOICES[key]
+        else:
+            kw["metavar"] = "N" if kw["type"] is int else "X" if kw["type"] is float else f.name.split("_")[-1].upper()
+        groups[section].add_argument(*names, help=help_text, **kw)
+    p.set_defaults(func=run)
+    return p
+
+
+def explicit_overrides(args: argparse.Namespace) -> dict[str, Any]:
+    """The config fields given on the command line, as a nested TrainConfig dict."""
+    out: dict[str, Any] = {}
+    for section, f, _ in _fields():
+        dest = dest_name(section, f.name)
+        if hasattr(args, dest):
+            value = getattr(args, dest)
+            target = out.setdefault(section, {}) if section else out
+            target[f.name] = list(value) if isinstance(value, tuple) else value
+    return out
+
+
+def _merge(base: dict, update: dict) -> dict:
+    merged = dict(base)
+    for k, v in update.items():
+        merged[k] = _merge(base.get(k, {}), v) if isinstance(v, dict) else v
+    return merged
+
+
+def resolve_config(args: argparse.Namespace) -> TrainConfig:
+    """Apply the layers: defaults or RUN/config.json, preset, --config, flags."""
+    from ..train import preset, read_run_config
+
+    if args.resume:
+        if args.preset:
+            raise ValueError("--preset cannot be combined with --resume (the run's config.json is used)")
+        base = to_dict(read_run_config(args.out))
+    else:
+        base = to_dict(preset(args.preset or "paper"))
+    if args.config is not None:
+        try:
+            file_cfg = json.loads(Path(args.config).read_text())
+        except FileNotFoundError:
+            raise FileNotFoundError(f"{args.config}: config file not found") from None
+        except json.JSONDecodeError as e:
+            raise ValueError(f"{args.config}:{e.lineno}: invalid JSON ({e.msg})") from None
+        if not isinstance(file_cfg, dict):
+            raise ValueError(f"{args.config}: expected a JSON object of TrainConfig fields")
+        base = _merge(base, file_cfg)
+    merged = _merge(base, explicit_overrides(args))
+    try:
+        return from_dict(TrainConfig, merged)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"configuration: {e}") from None
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..train import train, validate_config
+
+    cfg = resolve_config(args)
+    validate_config(cfg)
+    if args.show_config:
+        print(json.dumps(to_dict(cfg), indent=2))
+        return 0
+    result = train(
+        cfg, args.data, args.out, val_dir=args.val, resume=args.resume, device=args.device,
+        until_step=args.until_step, progress=not args.no_progress,
+    )
+    line = f"{result.model_path} (step {result.step})"
+    if result.val is not None:
+        line += f"; held-out median rotation error {result.val['median_deg']:.2f} deg over {result.val['pairs']} pairs"
+    print(line)
+    return 0
