@@ -1,0 +1,406 @@
+"""The keypoint node over real DDS, started the way ``ros2 run`` starts it.
+
+kpn is pip-installed (a wheel of this source tree) into a temporary prefix; the
+executable is found exactly as ros2run finds it (ament index lookup of the package
+prefix, then the executable files under PREFIX/lib/kpn_ros) and started as a
+subprocess. A test client in this process publishes images and checks the outputs.
+DDS stays on this machine: a per-run ROS_DOMAIN_ID, localhost discovery, UDPv4.
+"""
+from __future__ import annotations
+
+import array
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+import tomllib
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rclpy
+import torch
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PoseWithCovarianceStamped
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.qos import qos_profile_sensor_data
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
+from std_msgs.msg import Header
+from std_srvs.srv import Trigger
+from visualization_msgs.msg import Marker, MarkerArray
+
+from kpn_core.checkpoint import save_model
+from kpn_core.config import ModelConfig
+from kpn_core.model import KeypointNet
+from kpn_ros import conversions as cv
+
+ROOT = Path(__file__).resolve().parents[1]
+NUM_KEYPOINTS = 6
+DOMAIN_ID = 1 + os.getpid() % 100  # ports of domains above ~100 collide with FastDDS defaults
+DDS_ENV = {
+    "ROS_DOMAIN_ID": str(DOMAIN_ID),
+    "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
+    "FASTDDS_BUILTIN_TRANSPORTS": "UDPv4",
+}
+
+
+# ----------------------------------------------------------------------------- install and lookup
+
+
+def ros2run_executable(package: str, executable: str, ament_prefix_path: str) -> str:
+    """What ``ros2 run PACKAGE EXECUTABLE`` would run (ros2pkg / ros2run logic).
+
+    get_package_prefix through the ament index, then every executable file under
+    PREFIX/lib/PACKAGE (hidden folders skipped) whose name is EXECUTABLE.
+    """
+    from ament_index_python.packages import get_package_prefix
+
+    old = os.environ.get("AMENT_PREFIX_PATH")
+    os.environ["AMENT_PREFIX_PATH"] = ament_prefix_path
+    try:
+        prefix = get_package_prefix(package)
+    finally:
+        if old is None:
+            del os.environ["AMENT_PREFIX_PATH"]
+        else:
+            os.environ["AMENT_PREFIX_PATH"] = old
+    found = []
+    for dirpath, dirnames, filenames in os.walk(os.path.join(prefix, "lib", package)):
+        dirnames[:] = sorted(d for d in dirnames if not d.startswith("."))
+        for name in sorted(filenames):
+            path = os.path.join(dirpath, name)
+            if os.access(path, os.X_OK) and name == executable:
+                found.append(path)
+    assert len(found) == 1, f"ros2 run {package} {executable}: found {found} under {prefix}"
+    return found[0]
+
+
+@pytest.fixture(scope="module")
+def pip_prefix(tmp_path_factory) -> Path:
+    """kpn built as a wheel from this tree and pip-installed (no deps) into a fresh prefix."""
+    tmp = tmp_path_factory.mktemp("pip")
+    src = tmp / "src"
+    src.mkdir()
+    pyproject = tomllib.loads((ROOT / "pyproject.toml").read_text())
+    for f in ("pyproject.toml", pyproject["project"].get("readme", "README.md")):
+        shutil.copy2(ROOT / f, src / f)
+    ignore = shutil.ignore_patterns("__pycache__", "*.pyc", "build", "*.egg-info")
+    for pattern in pyproject["tool"]["setuptools"]["packages"]["find"]["include"]:
+        pkg = pattern.rstrip("*")
+        shutil.copytree(ROOT / pkg, src / pkg, ignore=ignore)
+    pip = [sys.executable, "-m", "pip", "--disable-pip-version-check", "-q"]
+    subprocess.run(pip + ["wheel", "--no-deps", "--no-build-isolation", "-w", str(tmp / "wheel"), str(src)],
+                   check=True, capture_output=True, cwd=tmp)
+    wheel = next((tmp / "wheel").glob("kpn-*.whl"))
+    prefix = tmp / "prefix"
+    # --ignore-installed: never touch the kpn installed in this interpreter's environment.
+    subprocess.run(pip + ["install", "--no-deps", "--ignore-installed", "--no-compile", "--prefix", str(prefix), str(wheel)],
+                   check=True, capture_output=True, cwd=tmp)
+    return prefix
+
+
+def prefix_env(prefix: Path) -> dict[str, str]:
+    """Environment of a process using the kpn installed in ``prefix``."""
+    site = prefix / "lib" / f"python{sys.version_info.major}.{sys.version_info.minor}" / "site-packages"
+    env = {**os.environ, **DDS_ENV, "AMENT_PREFIX_PATH": str(prefix), "PYTHONPATH": str(site), "PYTHONUNBUFFERED": "1"}
+    return env
+
+
+def test_pip_install_places_the_executable_where_ros2_run_looks(pip_prefix):
+    exe = ros2run_executable("kpn_ros", "keypoint_node", str(pip_prefix))
+    assert Path(exe) == pip_prefix / "lib" / "kpn_ros" / "keypoint_node"
+    package_xml = ET.parse(pip_prefix / "share" / "kpn_ros" / "package.xml").getroot()
+    assert package_xml.get("format") == "3" and package_xml.findtext("name") == "kpn_ros"
+    assert package_xml.find("export/build_type").text == "ament_python"
+    deps = {e.text for e in package_xml.iter("exec_depend")}
+    assert {"rclpy", "sensor_msgs", "geometry_msgs", "visualization_msgs", "diagnostic_msgs", "std_srvs", "std_msgs"} <= deps
+
+
+@pytest.mark.parametrize("case", ["missing", "corrupt"])
+def test_wrong_model_ends_the_node_with_one_error_line(pip_prefix, tmp_path, case):
+    exe = ros2run_executable("kpn_ros", "keypoint_node", str(pip_prefix))
+    model = tmp_path / "model.safetensors"
+    if case == "corrupt":
+        model.write_bytes(b"this is not a safetensors file")
+    proc = subprocess.run([exe, "--ros-args", "-p", f"model:={model}"], env=prefix_env(pip_prefix),
+                          capture_output=True, text=True, timeout=60)
+    lines = (proc.stdout + proc.stderr).strip().splitlines()
+    assert proc.returncode == 2
+    assert len(lines) == 1 and "[ERROR]" in lines[0] and str(model) in lines[0], lines
+
+
+# ----------------------------------------------------------------------------- the node and a client
+
+
+@pytest.fixture(scope="module")
+def model_path(tmp_path_factory) -> Path:
+    """A randomly initialised small model (outputs are untrained but real)."""
+    torch.manual_seed(0)
+    return save_model(tmp_path_factory.mktemp("model") / "small", KeypointNet(ModelConfig.small(num_keypoints=NUM_KEYPOINTS)))
+
+
+class Client:
+    """A test node in its own context, spinning in a thread; records every message per topic."""
+
+    def __init__(self) -> None:
+        self.context = Context()
+        rclpy.init(context=self.context, domain_id=DOMAIN_ID)
+        self.node = rclpy.create_node("kpn_test_client", context=self.context)
+        self.received: dict[str, list] = {}
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self._thread = threading.Thread(target=self.executor.spin, daemon=True)
+        self._thread.start()
+
+    def listen(self, msg_type, topic: str, qos=10) -> list:
+        self.received[topic] = []
+        self.node.create_subscription(msg_type, topic, self.received[topic].append, qos)
+        return self.received[topic]
+
+    def wait_for(self, predicate, timeout: float, what: str) -> None:
+        deadline = time.monotonic() + timeout
+        while not predicate():
+            if time.monotonic() > deadline:
+                raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+            time.sleep(0.02)
+
+    def close(self) -> None:
+        self.executor.shutdown()
+        self.node.destroy_node()
+        rclpy.shutdown(context=self.context)
+
+
+@pytest.fixture(scope="module")
+def dds_env():
+    saved = {k: os.environ.get(k) for k in DDS_ENV}
+    os.environ.update(DDS_ENV)
+    yield
+    for k, v in saved.items():
+        if v is None:
+            os.environ.pop(k, None)
+        else:
+            os.environ[k] = v
+
+
+@pytest.fixture(scope="module")
+def client(dds_env):
+    c = Client()
+    yield c
+    c.close()
+
+
+def start_node(pip_prefix: Path, ros_args: list[str]) -> subprocess.Popen:
+    exe = ros2run_executable("kpn_ros", "keypoint_node", str(pip_prefix))
+    return subprocess.Popen([exe, "--ros-args", *ros_args], env=prefix_env(pip_prefix),
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def stop_node(proc: subprocess.Popen) -> tuple[int, str]:
+    """SIGINT (Ctrl-C), as ros2 run / launch do; returns (exit code, output)."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+    try:
+        out, _ = proc.communicate(timeout=20)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, _ = proc.communicate()
+    return proc.returncode, out
+
+
+@pytest.fixture(scope="module")
+def nodes(pip_prefix, model_path, dds_env):
+    """Two nodes started at once: default names, and everything remapped."""
+    default = start_node(pip_prefix, ["-p", f"model:={model_path}", "-p", "use_compressed:=true",
+                                      "-p", "diagnostics_period:=0.5"])
+    remapped = start_node(pip_prefix, ["-r", "__node:=kpn_remapped", "-r", "image:=/cam/image_raw",
+                                       "-r", "keypoints:=/cam/kp", "-r", "relative_pose:=/cam/pose",
+                                       "-p", f"model:={model_path}", "-p", "reference:=first"])
+    procs = {"default": default, "remapped": remapped}
+    yield procs
+    for p in procs.values():
+        stop_node(p)
+
+
+def header(i: int, frame: str = "camera_optical_frame") -> Header:
+    h = Header(frame_id=frame)
+    h.stamp.sec, h.stamp.nanosec = 1000 + i, 1000 * i
+    return h
+
+
+def image(i: int, encoding: str = "rgb8", size=(96, 128), padding: int = 0) -> Image:
+    rgb = np.random.default_rng(i).integers(0, 256, size=(*size, 3), dtype=np.uint8)
+    return cv.make_test_image(rgb, encoding, header(i), padding=padding)
+
+
+def connect(client: Client, proc: subprocess.Popen, publisher, outputs: list[str], timeout: float = 45.0) -> None:
+    """Wait until the node is up and each output topic carries a message for a frame we sent.
+
+    Discovery is not symmetric in time: seeing the node's publisher does not mean the
+    node has matched our subscription yet, so warm-up frames are sent until every
+    output has arrived once.
+    """
+    def alive():
+        if proc.poll() is not None:
+            raise AssertionError(f"node exited with {proc.returncode}: {proc.stdout.read()}")
+        return True
+
+    def discovered():
+        return alive() and publisher.get_subscription_count() > 0 and all(client.node.count_publishers(t) > 0 for t in outputs)
+
+    client.wait_for(discovered, timeout, f"the node's topics {outputs}")
+    received = [client.received[t] for t in outputs]
+    start = [len(r) for r in received]
+    deadline = time.monotonic() + 15
+    k = 0
+    while not all(len(r) > n for r, n in zip(received, start)):
+        assert alive() and time.monotonic() < deadline, f"no warm-up output on {outputs}"
+        publisher.publish(image(9000 + k))
+        k += 1
+        time.sleep(0.25)
+
+
+def by_stamp(msgs) -> dict:
+    return {cv.header_key(m.header): m for m in msgs}
+
+
+def check_keypoints(msg: PointCloud2, width: int, height: int) -> np.ndarray:
+    rec = cv.pointcloud2_to_structured(msg)
+    assert len(rec) == NUM_KEYPOINTS and msg.is_dense
+    assert list(rec["id"]) == list(range(NUM_KEYPOINTS))
+    xyz = np.stack([rec["x"], rec["y"], rec["z"]], axis=1)
+    assert np.isfinite(xyz).all() and (rec["z"] > 0).all()
+    assert ((rec["u"] >= -0.5) & (rec["u"] <= width - 0.5) & (rec["v"] >= -0.5) & (rec["v"] <= height - 0.5)).all()
+    return rec
+
+
+def test_keypoints_pose_markers_and_debug_image_for_each_frame(client, nodes):
+    pub = client.node.create_publisher(Image, "/image", 10)
+    kps = client.listen(PointCloud2, "/keypoints")
+    poses = client.listen(PoseWithCovarianceStamped, "/relative_pose")
+    markers = client.listen(MarkerArray, "/markers")
+    debug = client.listen(Image, "/debug_image")
+    connect(client, nodes["default"], pub, ["/keypoints", "/relative_pose", "/markers", "/debug_image"])
+    # One frame per encoding the node reads, some with row padding; spaced so none is dropped.
+    sent = [image(1, "bgr8", padding=4), image(2, "rgb8"), image(3, "mono16", padding=2), image(4, "bgra8")]
+    for msg in sent:
+        pub.publish(msg)
+        client.wait_for(lambda: cv.header_key(msg.header) in by_stamp(kps), 10, f"keypoints of frame {msg.header.stamp}")
+    client.wait_for(lambda: len(poses) >= len(sent) and len(markers) >= len(sent) and len(debug) >= len(sent), 10, "all outputs")
+    kp, pose, dbg = by_stamp(kps), by_stamp(poses), by_stamp(debug)
+    for msg in sent:
+        key = cv.header_key(msg.header)
+        check_keypoints(kp[key], msg.width, msg.height)
+        p = pose[key].pose
+        q = np.array([p.pose.orientation.x, p.pose.orientation.y, p.pose.orientation.z, p.pose.orientation.w])
+        cov = np.asarray(p.covariance).reshape(6, 6)
+        assert abs(np.linalg.norm(q) - 1) < 1e-9 and np.isfinite(cov).all() and np.allclose(cov, cov.T)
+        assert (dbg[key].width, dbg[key].height, dbg[key].encoding) == (msg.width, msg.height, "rgb8")
+    assert len(by_stamp(kps)) == len(kps)  # one output per frame
+    first = markers[0].markers
+    assert first[0].action == Marker.DELETEALL and sum(m.type == Marker.SPHERE for m in first) == NUM_KEYPOINTS
+
+
+def test_camera_info_gives_the_points_its_intrinsics(client, nodes):
+    pub = client.node.create_publisher(Image, "/image", 10)
+    info_pub = client.node.create_publisher(CameraInfo, "/camera_info", 10)
+    kps = client.listen(PointCloud2, "/keypoints")
+    connect(client, nodes["default"], pub, ["/keypoints"])
+    client.wait_for(lambda: info_pub.get_subscription_count() > 0, 10, "camera_info subscription")
+    K = np.array([[150.0, 0.0, 60.0], [0.0, 140.0, 50.0], [0.0, 0.0, 1.0]])
+    info = CameraInfo(header=header(0), width=128, height=96)
+    info.k = K.ravel()
+    info_pub.publish(info)
+    time.sleep(0.3)  # the node stores the newest CameraInfo; no output to wait on
+    msg = image(20)
+    pub.publish(msg)
+    client.wait_for(lambda: cv.header_key(msg.header) in by_stamp(kps), 10, "keypoints")
+    rec = check_keypoints(by_stamp(kps)[cv.header_key(msg.header)], 128, 96)
+    # Pinhole projection of the published 3D points with that K gives the published pixels.
+    np.testing.assert_allclose(K[0, 0] * rec["x"] / rec["z"] + K[0, 2], rec["u"], atol=1e-3)
+    np.testing.assert_allclose(K[1, 1] * rec["y"] / rec["z"] + K[1, 2], rec["v"], atol=1e-3)
+
+
+def test_malformed_messages_are_dropped_and_the_next_good_frame_processed(client, nodes):
+    pub = client.node.create_publisher(Image, "/image", 10)
+    cpub = client.node.create_publisher(CompressedImage, "/image/compressed", 10)
+    info_pub = client.node.create_publisher(CameraInfo, "/camera_info", 10)
+    kps = client.listen(PointCloud2, "/keypoints")
+    diags = client.listen(DiagnosticArray, "/diagnostics")
+    connect(client, nodes["default"], pub, ["/keypoints", "/diagnostics"])
+    client.wait_for(lambda: cpub.get_subscription_count() > 0, 10, "image/compressed subscription")
+    bad = []
+    for i, change in enumerate([dict(encoding="yuv422"), dict(encoding="16UC1"), dict(step=10), dict(height=0),
+                                dict(width=0), dict(data=image(0).data[:-7]), dict(data=image(0).data[:0])]):
+        msg = image(100 + i)
+        for k, v in change.items():
+            setattr(msg, k, v)
+        bad.append(msg)
+    for msg in bad:
+        pub.publish(msg)
+        time.sleep(0.03)
+    for data in (b"", b"\xff\xd8\xff garbage"):
+        c = CompressedImage(header=header(200), format="jpeg")
+        c.data = array.array("B", data)
+        cpub.publish(c)
+        time.sleep(0.03)
+    info_pub.publish(CameraInfo(header=header(300), width=128, height=96))  # K all zero: uncalibrated
+    time.sleep(0.2)
+    good = image(400)
+    pub.publish(good)
+    client.wait_for(lambda: cv.header_key(good.header) in by_stamp(kps), 10, "keypoints of the good frame")
+    check_keypoints(by_stamp(kps)[cv.header_key(good.header)], 128, 96)
+    assert not any(cv.header_key(m.header) in by_stamp(kps) for m in bad)
+    assert nodes["default"].poll() is None  # still alive
+    # Diagnostics count the rejections (the newest-frame slot may have replaced some
+    # bad frames before they were decoded: those count as dropped).
+    def counted():
+        if not diags:
+            return False
+        v = {k: int(x) for k, x in cv.diagnostic_values(diags[-1]).items() if k.startswith(("rejected_", "frames_"))}
+        return (v.get("rejected_camera_info", 0) >= 1 and v.get("rejected_image", 0) + v["frames_dropped"] >= len(bad)
+                and v.get("rejected_compressed", 0) >= 1)
+    try:
+        client.wait_for(counted, 5, "rejections in /diagnostics")
+    finally:
+        print(cv.diagnostic_values(diags[-1]) if diags else "no diagnostics")
+
+
+def test_reset_reference_service(client, nodes):
+    pub = client.node.create_publisher(Image, "/image", 10)
+    poses = client.listen(PoseWithCovarianceStamped, "/relative_pose")
+    connect(client, nodes["default"], pub, ["/relative_pose"])
+    srv = client.node.create_client(Trigger, "/keypoint_node/reset_reference")
+    assert srv.wait_for_service(timeout_sec=10)
+    future = srv.call_async(Trigger.Request())
+    client.wait_for(future.done, 10, "reset_reference response")
+    assert future.result().success
+    frames = [image(500), image(501)]
+    for msg in frames:
+        pub.publish(msg)
+        client.wait_for(lambda: cv.header_key(msg.header) in by_stamp(poses), 10, "relative_pose")
+    p0, p1 = (by_stamp(poses)[cv.header_key(m.header)].pose for m in frames)
+    # The frame after a reset is the reference: exactly the identity, zero covariance.
+    assert np.all(np.asarray(p0.covariance) == 0) and p0.pose.orientation.w == 1.0
+    assert np.any(np.asarray(p1.covariance) != 0)
+
+
+def test_remapped_names_and_clean_shutdown_on_sigint(client, nodes):
+    pub = client.node.create_publisher(Image, "/cam/image_raw", qos_profile_sensor_data)
+    kps = client.listen(PointCloud2, "/cam/kp")
+    poses = client.listen(PoseWithCovarianceStamped, "/cam/pose")
+    proc = nodes["remapped"]
+    connect(client, proc, pub, ["/cam/kp", "/cam/pose"])
+    assert "/kpn_remapped/reset_reference" in dict(client.node.get_service_names_and_types())
+    frames = [image(600), image(601)]
+    for msg in frames:
+        pub.publish(msg)
+        client.wait_for(lambda: cv.header_key(msg.header) in by_stamp(poses), 10, "relative_pose on /cam/pose")
+    assert {cv.header_key(m.header) for m in frames} <= set(by_stamp(kps))
+    code, out = stop_node(proc)
+    assert code == 0, out
+    assert "Traceback" not in out
