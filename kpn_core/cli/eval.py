@@ -2,13 +2,10 @@
 from __future__ import annotations
 
 import argparse
-import logging
 from pathlib import Path
 
 from ..checkpoint import load_model, resolve_model_path
 from ..eval import evaluate, write_report
-
-log = logging.getLogger(__name__)
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import logging
 import sys
 from pathlib import Path
 
@@ -17,8 +16,6 @@ from ..checkpoint import atomic_write, resolve_model_path
 from ..data import read_rgb
 from ..predict import Detector
 from ..viz import draw_points, save_png
-
-log = logging.getLogger(__name__)
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
