@@ -225,6 +225,12 @@ class Detector:
 
     Call it with one (H, W, 3) uint8 RGB image or a list of them; see the module
     docstring for the crop policy and the intrinsics.
+
+    Attributes:
+        size: S, the side of the network input.
+        num_keypoints: N.
+        K_model: (3, 3) intrinsics assumed for the S x S network input (the training camera).
+        info: the checkpoint's info dict (training config, step, ...).
     """
 
     def __init__(
