@@ -13,9 +13,13 @@ from pathlib import Path
 from typing import Any
 
 import kpn_core
+from kpn_core import fast
 
 #: The model kpn_core ships (package data); the default of ``model`` when it exists.
 SHIPPED_MODEL = Path(kpn_core.__file__).resolve().parent / "models" / "default.safetensors"
+#: Inference paths of kpn_core.fast; ``auto`` picks the fastest one for the device.
+PRECISIONS: tuple[str, ...] = tuple(getattr(fast, "PRECISIONS", ("fp32",)))
+DEFAULT_PRECISION = "auto" if "auto" in PRECISIONS else "fp32"
 
 REFERENCE_MODES = ("previous", "first")
 RELIABILITIES = ("best_effort", "reliable")
@@ -38,7 +42,8 @@ class Param:
 PARAMETERS: tuple[Param, ...] = (
     Param("model", str(SHIPPED_MODEL) if SHIPPED_MODEL.is_file() else "", "model file (.safetensors) or run directory; empty: the model shipped with kpn_core"),
     Param("device", "cpu", "torch device: cpu, cuda or cuda:N"),
-    Param("precision", "fp32", "inference precision, as kpn_core.fast.compile_for_inference accepts"),
+    Param("precision", DEFAULT_PRECISION, "inference path of kpn_core.fast: " + ", ".join(PRECISIONS),
+          choices=PRECISIONS),
     Param("num_threads", 0, "torch CPU threads; 0 keeps torch's default"),
     Param("crop", "center", "object region given to the network: center (largest centred square), "
           "full (whole frame, resized without keeping the aspect ratio) or x0,y0,w,h in input pixels"),
@@ -63,7 +68,7 @@ class NodeConfig:
 
     model: Path
     device: str = "cpu"
-    precision: str = "fp32"
+    precision: str = DEFAULT_PRECISION
     num_threads: int = 0
     crop: str = "center"
     reference: str = "previous"

@@ -1,0 +1,188 @@
+"""End-to-end latency of the keypoint node over DDS: one command, one table.
+
+    .venv/bin/python benchmarks/node_latency.py                    # shipped model, 30 Hz, 20 s
+    .venv/bin/python benchmarks/node_latency.py --model runs/cars/model --precision bf16
+    .venv/bin/python benchmarks/node_latency.py --untrained paper  # speed only: random weights
+
+Starts the node (``python -m kpn_ros.keypoint_node``) as a subprocess on a private
+ROS domain (localhost, UDPv4), publishes camera frames (``--size``, ``--encoding``)
+at ``--rate`` Hz with the header stamp set at publication, and receives
+``keypoints``. Latency is receive time minus header stamp (one machine, one clock):
+transport in, decoding, inference, packing and transport out. The first
+``--warmup`` seconds are not counted. Printed: frames in / out, output rate, drop
+rate, latency p50 / p95 / max, and p50 in each third of the run (a queue would show
+as growth), plus the node's own /diagnostics.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.context import Context
+from rclpy.executors import MultiThreadedExecutor
+from rclpy.qos import qos_profile_sensor_data
+from sensor_msgs.msg import Image, PointCloud2
+from std_msgs.msg import Header
+
+from kpn_ros import conversions as cv
+from kpn_ros.config import DEFAULT_PRECISION, PRECISIONS, SHIPPED_MODEL
+
+
+def test_frame(width: int, height: int) -> np.ndarray:
+    """A real photograph (scikit-image's astronaut) resized to the frame size."""
+    import cv2
+    from skimage import data
+
+    return cv2.resize(data.astronaut(), (width, height), interpolation=cv2.INTER_AREA)
+
+
+def untrained_model(kind: str, folder: Path) -> Path:
+    """A randomly initialised model of the paper's or the small shape (same speed as trained)."""
+    from kpn_core.checkpoint import save_model
+    from kpn_core.config import ModelConfig
+    from kpn_core.model import KeypointNet
+
+    cfg = ModelConfig.paper() if kind == "paper" else ModelConfig.small()
+    return save_model(folder / f"untrained-{kind}", KeypointNet(cfg))
+
+
+def percentile_ms(x: list[float], q: float) -> float:
+    return float(np.percentile(np.asarray(x) * 1e3, q)) if x else float("nan")
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--model", default=None, help=f"model file (default: the shipped {SHIPPED_MODEL.name})")
+    p.add_argument("--untrained", choices=("paper", "small"), help="benchmark a randomly initialised model of this shape")
+    p.add_argument("--precision", default=DEFAULT_PRECISION, choices=PRECISIONS)
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--num-threads", type=int, default=0, help="torch threads in the node (0: torch default)")
+    p.add_argument("--rate", type=float, default=30.0, help="publishing rate, Hz")
+    p.add_argument("--duration", type=float, default=20.0, help="measured seconds")
+    p.add_argument("--warmup", type=float, default=3.0, help="seconds published before measuring")
+    p.add_argument("--size", default="640x480", help="frame WxH")
+    p.add_argument("--encoding", default="bgr8", choices=list(cv.IMAGE_ENCODINGS))
+    p.add_argument("--domain-id", type=int, default=1 + os.getpid() % 100)
+    args = p.parse_args(argv)
+    width, height = (int(v) for v in args.size.lower().split("x"))
+
+    tmp = tempfile.TemporaryDirectory(prefix="kpn-bench-")
+    if args.untrained:
+        model = untrained_model(args.untrained, Path(tmp.name))
+    else:
+        model = Path(args.model) if args.model else SHIPPED_MODEL
+        if not model.exists():
+            print(f"error: {model}: no such model (pass --model PATH, or --untrained paper for speed alone)", file=sys.stderr)
+            return 2
+
+    env = {**os.environ, "ROS_DOMAIN_ID": str(args.domain_id), "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
+           "FASTDDS_BUILTIN_TRANSPORTS": "UDPv4"}
+    os.environ.update({k: env[k] for k in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "FASTDDS_BUILTIN_TRANSPORTS")})
+    node_cmd = [sys.executable, "-m", "kpn_ros.keypoint_node", "--ros-args", "-p", f"model:={model}",
+                "-p", f"precision:={args.precision}", "-p", f"device:={args.device}",
+                "-p", f"num_threads:={args.num_threads}", "-p", "publish_markers:=false", "--log-level", "warn"]
+    node = subprocess.Popen(node_cmd, env=env)
+
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=args.domain_id)
+    client = rclpy.create_node("kpn_latency_bench", context=ctx)
+    sent: dict[tuple, float] = {}
+    received: list[tuple[float, float]] = []  # (stamp, latency)
+    diagnostics: list[DiagnosticArray] = []
+    lock = threading.Lock()
+
+    def on_keypoints(msg: PointCloud2) -> None:
+        now = time.time()
+        stamp = msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
+        with lock:
+            received.append((stamp, now - stamp))
+
+    client.create_subscription(PointCloud2, "keypoints", on_keypoints, 10)
+    client.create_subscription(DiagnosticArray, "/diagnostics", diagnostics.append, 10)
+    pub = client.create_publisher(Image, "image", qos_profile_sensor_data)
+    frame = test_frame(width, height)
+    template = cv.make_test_image(frame, args.encoding, Header(frame_id="camera_optical_frame"))
+
+    def publish() -> None:
+        now = time.time()
+        template.header.stamp.sec, template.header.stamp.nanosec = int(now), int((now % 1) * 1e9)
+        pub.publish(template)
+        with lock:
+            sent[(template.header.stamp.sec, template.header.stamp.nanosec)] = now
+
+    executor = MultiThreadedExecutor(num_threads=2, context=ctx)
+    executor.add_node(client)
+    spin = threading.Thread(target=executor.spin, daemon=True)
+    spin.start()
+    try:
+        deadline = time.monotonic() + 60
+        while pub.get_subscription_count() == 0 or client.count_publishers("keypoints") == 0:
+            if node.poll() is not None:
+                print(f"error: the node exited with {node.returncode}", file=sys.stderr)
+                return 1
+            if time.monotonic() > deadline:
+                print("error: the node did not come up within 60 s", file=sys.stderr)
+                return 1
+            time.sleep(0.05)
+        period = 1.0 / args.rate
+        t_start = time.time()
+        t_measure, t_end = t_start + args.warmup, t_start + args.warmup + args.duration
+        k = 0
+        while True:  # a fixed schedule: a late publish does not shift later ones
+            target = t_start + k * period
+            if target >= t_end:
+                break
+            time.sleep(max(0.0, target - time.time()))
+            publish()
+            k += 1
+        time.sleep(1.0)  # let the last outputs arrive
+    finally:
+        executor.shutdown()
+        client.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+        node.send_signal(2)
+        try:
+            node.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            node.kill()
+        tmp.cleanup()
+
+    with lock:
+        n_in = sum(t_measure <= t < t_end for t in sent.values())
+        lat = [(s, l) for s, l in received if t_measure <= s < t_end]
+    lat_all = [l for _, l in lat]
+    thirds = [[l for s, l in lat if t_measure + i * args.duration / 3 <= s < t_measure + (i + 1) * args.duration / 3]
+              for i in range(3)]
+    n_out = len(lat_all)
+    print(f"keypoint node latency: model {model.name}, precision {args.precision}, device {args.device}, "
+          f"{width}x{height} {args.encoding} at {args.rate:g} Hz for {args.duration:g} s (after {args.warmup:g} s warm-up)")
+    rows = [
+        ("frames in", f"{n_in}"),
+        ("frames out", f"{n_out}"),
+        ("output rate", f"{n_out / args.duration:.1f} Hz"),
+        ("drop rate", f"{(1 - n_out / n_in) * 100 if n_in else float('nan'):.1f} %"),
+        ("latency p50", f"{percentile_ms(lat_all, 50):.1f} ms"),
+        ("latency p95", f"{percentile_ms(lat_all, 95):.1f} ms"),
+        ("latency max", f"{max(lat_all) * 1e3 if lat_all else float('nan'):.1f} ms"),
+        ("p50 by third", " / ".join(f"{percentile_ms(t, 50):.1f}" for t in thirds) + " ms"),
+    ]
+    if diagnostics:
+        d = cv.diagnostic_values(diagnostics[-1])
+        rows.append(("node: processing", f"{float(d['processing_mean_ms']):.1f} ms mean (arrival to publish)"))
+        rows.append(("node: dropped/rejected", f"{d['frames_dropped']} / {d['messages_rejected']}"))
+    for name, value in rows:
+        print(f"  {name:<24}{value}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
