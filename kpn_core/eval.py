@@ -32,6 +32,7 @@ import json
 import logging
 import math
 import os
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
@@ -398,10 +399,18 @@ def evaluate(
     size = int(model.cfg.image_size)
     fn = compile_for_inference(model, device, precision)
     log.info("evaluating %d pairs (%d views) of %s on %s", len(pairs), len(view_ids), dataset.root, device)
+    start = time.perf_counter()
     preds = predict_views(fn, dataset, view_ids, size, batch_size, progress, workers)
+    seconds = time.perf_counter() - start
     result = evaluate_predictions(dataset, preds, pairs, has_onet=model.onet is not None, size=size)
     result.metrics["model"] = {"config": to_dict(model.cfg), "info": info or {}}
-    result.metrics["inference"] = {"device": str(device), "precision": precision, "batch_size": batch_size}
+    result.metrics["inference"] = {
+        "device": str(device),
+        "precision": precision,
+        "batch_size": batch_size,
+        "seconds": seconds,  # image loading included
+        "views_per_s": len(view_ids) / seconds if seconds > 0 else None,
+    }
     return result
 
 

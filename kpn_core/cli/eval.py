@@ -62,7 +62,8 @@ def run(args) -> int:
     se = "n/a" if m["3d_se"] is None else f"{m['3d_se']:.4f}"
     print(
         f"{m['pairs']} pairs ({m['views']} views, {m['objects']} objects): rotation error mean {r['mean']:.2f} deg, "
-        f"median {r['median']:.2f} deg, acc@15 {100 * r['acc_15']:.1f}%; orientation {orient}; 3D-SE {se}"
+        f"median {r['median']:.2f} deg, acc@15 {100 * r['acc_15']:.1f}%; orientation {orient}; 3D-SE {se} "
+        f"({m['inference']['views_per_s'] or 0:.1f} views/s on {args.device})"
     )
     for p in paths.values():
         print(f"wrote {p}")
