@@ -49,7 +49,7 @@ log = logging.getLogger(__name__)
 ONET_MODES = ("joint", "pretrained", "none")
 PRECISIONS = ("auto", "fp32", "bf16")
 # Fields that may differ between a run and its resumption: they do not change the maths.
-RESUMABLE_CHANGES = frozenset({"steps", "num_workers", "log_every", "checkpoint_every", "val_every"})
+RESUMABLE_CHANGES = frozenset({"steps", "num_workers", "log_every", "checkpoint_every", "val_every", "val_pairs"})
 
 MODEL_FILE = "model.safetensors"
 STATE_FILE = "state.pt"

@@ -14,6 +14,7 @@ import argparse
 import dataclasses
 import json
 import logging
+import os
 from pathlib import Path
 from typing import Any
 
@@ -212,6 +213,8 @@ def run(args: argparse.Namespace) -> int:
         cfg, args.data, args.out, val_dir=args.val, resume=args.resume, device=args.device,
         until_step=args.until_step, progress=not args.no_progress,
     )
+    if int(os.environ.get("RANK", "0")) != 0:  # torchrun: one summary line, from rank 0
+        return 0
     line = f"{result.model_path} (step {result.step})"
     if result.val is not None:
         line += f"; held-out median rotation error {result.val['median_deg']:.2f} deg over {result.val['pairs']} pairs"

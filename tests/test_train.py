@@ -1,0 +1,255 @@
+"""Training loop: exact resume, DDP with two processes, CLI layering and errors, O-Net modes, and learning."""
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from kpn_core.checkpoint import load_model
+from kpn_core.cli import build_parser
+from kpn_core.cli import main as kpn_main
+from kpn_core.cli.train import ALIASES, DERIVED, flag_name, resolve_config
+from kpn_core.config import LossConfig, ModelConfig, TrainConfig, to_dict
+from kpn_core.dataset import DatasetWriter, view_record
+from kpn_core.geometry import intrinsics_from_fov, look_at
+from kpn_core.train import PairBatchSampler, preset, read_run_config, train, uses_true_flag
+
+TINY_MODEL = ModelConfig(image_size=16, channels=4, onet_channels=4, dilations=(1, 2), num_keypoints=4)
+
+
+def tiny_config(**kw) -> TrainConfig:
+    base = dict(model=TINY_MODEL, steps=24, batch_size=2, num_workers=0, log_every=4, checkpoint_every=6,
+                val_every=12, val_pairs=6, precision="fp32")
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def write_tiny_dataset(out: Path, landmarks: int = 4, objects: int = 3, views: int = 4, size: int = 16, seed: int = 0) -> Path:
+    """A real kpn dataset with noise images: enough for the mechanics, not for learning."""
+    rng = np.random.default_rng(seed)
+    K = intrinsics_from_fov(20.0, size, size).numpy()
+    meta = {"image_size": [size, size], "category": "test", "source": "render",
+            "landmark_names": [f"l{i}" for i in range(landmarks)]}
+    with DatasetWriter(out, meta) as w:
+        for o in range(objects):
+            lm = rng.uniform(-1, 1, (landmarks, 3)) if landmarks else None
+            ids = []
+            for v in range(views):
+                d = rng.normal(size=3)
+                d[2] = abs(d[2]) + 0.2
+                d /= np.linalg.norm(d)
+                T = look_at(torch.tensor(7.0 * d), torch.zeros(3, dtype=torch.float64),
+                            torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)).numpy()
+                vid = f"o{o}v{v}"
+                mask = np.zeros((size, size), np.uint8)
+                mask[size // 4: 3 * size // 4, size // 4: 3 * size // 4] = 255
+                w.write_image(f"images/{vid}.png", rng.integers(0, 255, (size, size, 3), dtype=np.uint8))
+                w.write_image(f"masks/{vid}.png", mask)
+                w.add_view(view_record(vid, f"images/{vid}.png", f"masks/{vid}.png", K, T, f"o{o}", lm))
+                ids.append(vid)
+            for i in range(views):
+                for j in range(views):
+                    if i != j:
+                        w.add_pair(ids[i], ids[j])
+    return out
+
+
+@pytest.fixture(scope="session")
+def tiny(tmp_path_factory) -> Path:
+    return write_tiny_dataset(tmp_path_factory.mktemp("data") / "tiny")
+
+
+def weights(run: Path) -> dict[str, torch.Tensor]:
+    return load_file(str(run / "model.safetensors"))
+
+
+# ----------------------------------------------------------------------------- resume
+
+
+def test_resume_continues_exactly(tiny, tmp_path):
+    """24 steps straight == 4 steps, stop, resume 20: identical weights, optimizer state and losses.
+
+    The stop falls before the orientation-flag switch (step 5 of 24) and the resumed
+    part crosses an epoch boundary (18 steps per epoch), with pose noise on.
+    """
+    cfg = tiny_config()
+    assert not uses_true_flag(round(0.225 * 24), cfg) and uses_true_flag(4, cfg)
+    straight = train(cfg, tiny, tmp_path / "straight", progress=False)
+    first = train(cfg, tiny, tmp_path / "killed", progress=False, until_step=4)
+    assert first.step == 4
+    resumed = train(cfg, tiny, tmp_path / "killed", resume=True, progress=False)
+    assert straight.step == resumed.step == 24
+    a, b = weights(tmp_path / "straight"), weights(tmp_path / "killed")
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    sa = torch.load(tmp_path / "straight" / "state.pt", weights_only=True)
+    sb = torch.load(tmp_path / "killed" / "state.pt", weights_only=True)
+    for group_a, group_b in zip(sa["optimizer"]["state"].values(), sb["optimizer"]["state"].values()):
+        for k in group_a:
+            assert torch.equal(group_a[k], group_b[k])
+    # and the weights did move
+    init = train(dataclasses.replace(cfg, steps=1), tiny, tmp_path / "one", progress=False)
+    assert any(not torch.equal(a[k], weights(init.model_path.parent)[k]) for k in a if "conv" in k or "weight" in k)
+
+
+def test_run_files_and_model_info(tiny, tmp_path):
+    cfg = tiny_config(steps=6)
+    result = train(cfg, tiny, tmp_path / "run", val_dir=tiny, progress=False)
+    run = tmp_path / "run"
+    assert json.loads((run / "config.json").read_text()) == to_dict(cfg)
+    model, info = load_model(run / "model")
+    assert info["train_config"] == to_dict(cfg) and info["step"] == 6
+    assert info["val"]["pairs"] == 6 and 0 <= info["val"]["median_deg"] <= 180
+    assert [v["step"] for v in result.val_history] == [0, 6]  # untrained figure first
+    state = torch.load(run / "state.pt", weights_only=True)  # no pickled code needed
+    assert state["step"] == 6 and state["world_size"] == 1
+    rows = (run / "log.csv").read_text().splitlines()
+    assert rows[0].startswith("step,epoch,elapsed_s,images_per_s,loss,pose,consistency")
+    assert [r.split(",")[0] for r in rows[1:]] == ["0", "4", "6"]
+    assert not list(run.glob(".*.tmp"))  # atomic writes leave no temporaries
+
+
+def test_resume_refuses_other_settings_and_fresh_runs_refuse_existing_ones(tiny, tmp_path):
+    cfg = tiny_config(steps=2)
+    train(cfg, tiny, tmp_path / "run", progress=False)
+    with pytest.raises(FileExistsError, match="already holds a training run"):
+        train(cfg, tiny, tmp_path / "run", progress=False)
+    with pytest.raises(ValueError, match="cannot resume with a different lr"):
+        train(dataclasses.replace(cfg, lr=0.5), tiny, tmp_path / "run", resume=True, progress=False)
+    with pytest.raises(FileNotFoundError, match="config.json"):
+        train(cfg, tiny, tmp_path / "nothing", resume=True, progress=False)
+    # more steps is a legitimate change
+    assert train(dataclasses.replace(cfg, steps=4), tiny, tmp_path / "run", resume=True, progress=False).step == 4
+
+
+def test_sampler_is_deterministic_sharded_and_resumable():
+    s0 = PairBatchSampler(23, 3, seed=5, rank=0, world_size=2)
+    s1 = PairBatchSampler(23, 3, seed=5, rank=1, world_size=2)
+    assert s0.per_epoch == 3  # 23 // (3 * 2)
+    e0, e1 = s0.epoch_batches(0), s1.epoch_batches(0)
+    flat0, flat1 = sum(e0, []), sum(e1, [])
+    assert not set(flat0) & set(flat1) and len(set(flat0)) == 9
+    assert e0 == PairBatchSampler(23, 3, seed=5, rank=0, world_size=2).epoch_batches(0)
+    assert s0.epoch_batches(1) != e0
+    it = iter(s0)
+    straight = [next(it) for _ in range(8)]
+    resumed = iter(PairBatchSampler(23, 3, seed=5, rank=0, world_size=2, start_step=4))
+    assert [next(resumed) for _ in range(4)] == straight[4:]
+    with pytest.raises(ValueError, match="fewer than one batch"):
+        PairBatchSampler(5, 3, seed=0, world_size=2)
+
+
+# ----------------------------------------------------------------------------- distributed
+
+
+def test_ddp_two_processes_on_cpu(tiny, tmp_path):
+    """torchrun with 2 gloo processes: one run, rank 0 writes, both shards train."""
+    run = tmp_path / "ddp"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", "-m", "kpn_core.cli",
+           "train", "--data", str(tiny), "--out", str(run), "--size", "16", "--channels", "4", "--onet-channels", "4",
+           "--dilations", "1,2", "--keypoints", "4", "--steps", "6", "--batch", "2", "--workers", "0",
+           "--log-every", "2", "--device", "cpu", "--no-progress", "--precision", "fp32"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=240, env=env)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert proc.stdout.count("model.safetensors (step 6)") == 1  # only rank 0 reports
+    _, info = load_model(run)
+    assert info["world_size"] == 2 and info["step"] == 6
+    rows = (run / "log.csv").read_text().splitlines()[1:]
+    assert [r.split(",")[0] for r in rows] == ["2", "4", "6"]
+    with pytest.raises(ValueError, match="same number"):
+        train(dataclasses.replace(read_run_config(run), steps=8), tiny, run, resume=True, progress=False)
+
+
+# ----------------------------------------------------------------------------- O-Net modes and supervised
+
+
+def test_pretrained_onet_is_loaded_and_frozen_and_none_has_no_onet(tiny, tmp_path):
+    donor = train(tiny_config(steps=3), tiny, tmp_path / "donor", progress=False)
+    cfg = tiny_config(steps=3, onet_mode="pretrained", onet_checkpoint=str(donor.model_path), seed=1)
+    train(cfg, tiny, tmp_path / "frozen", progress=False)
+    a, b = weights(tmp_path / "donor"), weights(tmp_path / "frozen")
+    onet = [k for k in a if k.startswith("onet.")]
+    assert onet and all(torch.equal(a[k], b[k]) for k in onet)  # weights and BN statistics untouched
+    assert any(not torch.equal(a[k], b[k]) for k in a if k.startswith("backbone."))
+    train(tiny_config(steps=2, onet_mode="none"), tiny, tmp_path / "none", progress=False)
+    assert not any(k.startswith("onet.") for k in weights(tmp_path / "none"))
+    header = (tmp_path / "none" / "log.csv").read_text().splitlines()[0]
+    assert "orientation" not in header
+
+
+def test_supervised_baseline_trains_towards_landmarks(tiny, tmp_path):
+    cfg = tiny_config(steps=30, supervised=True, onet_mode="none", log_every=10, lr=3e-3)
+    train(cfg, tiny, tmp_path / "sup", progress=False)
+    rows = [r.split(",") for r in (tmp_path / "sup" / "log.csv").read_text().splitlines()]
+    col = rows[0].index("landmarks")
+    first, last = float(rows[1][col]), float(rows[-1][col])
+    assert last < first
+
+
+# ----------------------------------------------------------------------------- CLI
+
+
+def parse(*argv: str):
+    return build_parser().parse_args(["train", "--data", "D", "--out", "R", *argv])
+
+
+def test_cli_defaults_equal_library_defaults():
+    assert resolve_config(parse()) == TrainConfig()
+    assert resolve_config(parse("--preset", "small")) == preset("small")
+    # every config field has a flag (or is derived from another one)
+    parser_flags = {s for a in build_parser()._subparsers._group_actions[0].choices["train"]._actions for s in a.option_strings}
+    for section, cls in (("", TrainConfig), ("model", ModelConfig), ("loss", LossConfig)):
+        for f in dataclasses.fields(cls):
+            if f.name in ("model", "loss") and section == "" or (section, f.name) in DERIVED:
+                continue
+            assert flag_name(section, f.name) in parser_flags, f.name
+    assert all(a in parser_flags for names in ALIASES.values() for a in names)
+
+
+def test_cli_layers_preset_config_file_and_flags(tmp_path):
+    cfg_file = tmp_path / "c.json"
+    cfg_file.write_text(json.dumps({"lr": 0.002, "model": {"channels": 8}, "loss": {"pose": 0.5}}))
+    cfg = resolve_config(parse("--preset", "small", "--config", str(cfg_file), "--channels", "12", "--keypoints", "6",
+                               "--noise", "0.2", "--onet-mode", "none", "--supervised", "--dilations", "1,2,4",
+                               "--no-channels-last", "--workers", "0", "--batch", "3"))
+    assert cfg.lr == 0.002 and cfg.loss.pose == 0.5  # from the file
+    assert cfg.model.channels == 12 and cfg.model.num_keypoints == 6 and cfg.loss.pose_noise == 0.2  # flags win
+    assert cfg.model.image_size == 64 and cfg.steps == preset("small").steps  # from the preset
+    assert cfg.onet_mode == "none" and cfg.supervised and cfg.model.dilations == (1, 2, 4)
+    assert not cfg.channels_last and cfg.num_workers == 0 and cfg.batch_size == 3
+    cfg_file.write_text(json.dumps({"lerning_rate": 1}))
+    with pytest.raises(ValueError, match="lerning_rate"):
+        resolve_config(parse("--config", str(cfg_file)))
+
+
+def test_cli_errors_name_the_culprit(tiny, tmp_path, capsys):
+    assert kpn_main(["train", "--data", str(tmp_path / "nope"), "--out", str(tmp_path / "r")]) == 2
+    assert "nope: not a dataset directory" in capsys.readouterr().err
+    bare = write_tiny_dataset(tmp_path / "bare", landmarks=0)
+    assert kpn_main(["train", "--data", str(bare), "--out", str(tmp_path / "r"), "--supervised"]) == 2
+    assert "has no landmarks" in capsys.readouterr().err
+    assert kpn_main(["train", "--data", str(tiny), "--out", str(tmp_path / "r"), "--supervised", "--keypoints", "5"]) == 2
+    assert "4 landmarks" in capsys.readouterr().err
+    assert kpn_main(["train", "--data", str(tiny), "--out", str(tmp_path / "r"), "--onet-mode", "pretrained"]) == 2
+    assert "onet_checkpoint" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()  # nothing written on a refused start
+
+
+def test_cli_trains_and_resumes(tiny, tmp_path, capsys):
+    args = ["train", "--data", str(tiny), "--out", str(tmp_path / "r"), "--size", "16", "--channels", "4",
+            "--onet-channels", "4", "--dilations", "1,2", "--keypoints", "4", "--batch", "2", "--steps", "4",
+            "--workers", "0", "--no-progress", "--device", "cpu"]
+    assert kpn_main(args + ["--until-step", "2"]) == 0
+    assert "(step 2)" in capsys.readouterr().out
+    assert kpn_main(["train", "--data", str(tiny), "--out", str(tmp_path / "r"), "--resume", "--no-progress"]) == 0
+    assert "(step 4)" in capsys.readouterr().out
