@@ -29,6 +29,7 @@ from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos_overriding_options import QoSOverridingOptions
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseWithCovarianceStamped
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
@@ -109,14 +110,18 @@ class KeypointNode(Node):
 
         qin = qos_profile(cfg.image_reliability, cfg.image_depth)
         qout = qos_profile(cfg.output_reliability, cfg.output_depth)
-        self.create_subscription(Image, "image", lambda m: self._enqueue("image", m), qin)
+        # The standard ROS 2 mechanism on top: -p qos_overrides./TOPIC.subscription.reliability:=...
+        overrides = QoSOverridingOptions.with_default_policies()
+        sub = dict(qos_profile=qin, qos_overriding_options=overrides)
+        self.create_subscription(Image, "image", lambda m: self._enqueue("image", m), **sub)
         if cfg.use_compressed:
-            self.create_subscription(CompressedImage, "image/compressed", lambda m: self._enqueue("compressed", m), qin)
-        self.create_subscription(CameraInfo, "camera_info", self._on_camera_info, qin)
-        self.pub_keypoints = self.create_publisher(PointCloud2, "keypoints", qout)
-        self.pub_pose = self.create_publisher(PoseWithCovarianceStamped, "relative_pose", qout)
-        self.pub_markers = self.create_publisher(MarkerArray, "markers", qout)
-        self.pub_debug = self.create_publisher(Image, "debug_image", qout)
+            self.create_subscription(CompressedImage, "image/compressed", lambda m: self._enqueue("compressed", m), **sub)
+        self.create_subscription(CameraInfo, "camera_info", self._on_camera_info, **sub)
+        pub = dict(qos_profile=qout, qos_overriding_options=overrides)
+        self.pub_keypoints = self.create_publisher(PointCloud2, "keypoints", **pub)
+        self.pub_pose = self.create_publisher(PoseWithCovarianceStamped, "relative_pose", **pub)
+        self.pub_markers = self.create_publisher(MarkerArray, "markers", **pub)
+        self.pub_debug = self.create_publisher(Image, "debug_image", **pub)
         self.pub_diagnostics = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.create_service(Trigger, "~/reset_reference", self._on_reset_reference)
         self.create_timer(cfg.diagnostics_period, self._publish_diagnostics)

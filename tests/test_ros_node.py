@@ -404,3 +404,59 @@ def test_remapped_names_and_clean_shutdown_on_sigint(client, nodes):
     code, out = stop_node(proc)
     assert code == 0, out
     assert "Traceback" not in out
+
+
+# ----------------------------------------------------------------------------- a trained model
+
+
+def orbit_camera(azimuth_deg: float, elevation_deg: float, distance: float) -> np.ndarray:
+    """cam_from_world of a camera on a sphere around the object, looking at its centre, up = +z."""
+    from kpn_core.geometry import look_at
+
+    az, el = np.radians(azimuth_deg), np.radians(elevation_deg)
+    eye = distance * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+    return look_at(torch.tensor(eye), torch.zeros(3, dtype=torch.float64), torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)).numpy()
+
+
+def test_relative_pose_of_a_known_motion_with_the_shipped_model(client, pip_prefix, dds_env):
+    """Two renders of a held-out procedural object, 40 degrees apart in azimuth: the node's
+    relative_pose (default model, no model parameter) must recover the motion."""
+    from kpn_core.checkpoint import read_header
+    from kpn_core.config import DEFAULT_CAMERA_DISTANCE, DEFAULT_FOV_DEG
+    from kpn_core.geometry import intrinsics_from_fov, relative_pose, rotation_distance
+    from kpn_core.render import procedural_instance, render_views
+    from kpn_ros.config import SHIPPED_MODEL
+
+    assert SHIPPED_MODEL.is_file(), f"kpn_core ships no trained model at {SHIPPED_MODEL}: this check needs one"
+    cfg, info = read_header(SHIPPED_MODEL)
+    category = info.get("category", "car")
+    size = cfg.image_size
+    K = intrinsics_from_fov(DEFAULT_FOV_DEG, size, size).numpy()
+    cams = np.stack([orbit_camera(az, 25.0, DEFAULT_CAMERA_DISTANCE) for az in (20.0, 60.0)])
+    rgb = render_views(procedural_instance(category, seed=987654, index=0), cams, K, size)[0]  # (2, S, S, 3)
+    T_true = relative_pose(torch.from_numpy(cams[0]), torch.from_numpy(cams[1])).numpy()  # points_b = T points_a
+
+    proc = start_node(pip_prefix, ["-r", "__node:=kpn_trained", "-r", "image:=/trained/image",
+                                   "-r", "camera_info:=/trained/camera_info", "-r", "relative_pose:=/trained/pose"])
+    try:
+        pub = client.node.create_publisher(Image, "/trained/image", 10)
+        info_pub = client.node.create_publisher(CameraInfo, "/trained/camera_info", 10)
+        poses = client.listen(PoseWithCovarianceStamped, "/trained/pose")
+        connect(client, proc, pub, ["/trained/pose"])
+        ci = CameraInfo(header=header(0), width=size, height=size)
+        ci.k = K.ravel()
+        info_pub.publish(ci)
+        time.sleep(0.3)
+        frames = [cv.make_test_image(rgb[i], "rgb8", header(700 + i)) for i in range(2)]
+        for msg in frames:
+            pub.publish(msg)
+            client.wait_for(lambda: cv.header_key(msg.header) in by_stamp(poses), 10, "relative_pose")
+        p = by_stamp(poses)[cv.header_key(frames[1].header)].pose.pose
+        from scipy.spatial.transform import Rotation
+
+        R = Rotation.from_quat([p.orientation.x, p.orientation.y, p.orientation.z, p.orientation.w]).as_matrix()
+        err = np.degrees(rotation_distance(torch.from_numpy(R), torch.from_numpy(T_true[:3, :3])).item())
+        motion = np.degrees(rotation_distance(torch.eye(3, dtype=torch.float64), torch.from_numpy(T_true[:3, :3])).item())
+        assert err < 15.0, f"relative_pose rotation is {err:.1f} deg off a {motion:.1f} deg motion"
+    finally:
+        stop_node(proc)
