@@ -15,8 +15,9 @@ with a camera that also suits real detector crops:
 * **Light**: one key light from above at a random azimuth and one from straight
   above, plus ambient, fixed per instance so both views of a pair share it.
 * **Backgrounds**: random crops of real photographs composited behind the object
-  (builtin: scikit-image's photos; or any folder; or none = black). The mask is the
-  object's silhouette (rendered depth > 0), never the background.
+  (builtin: scikit-image's photos; or any folder; or none = black), with the
+  anti-aliased coverage as alpha. The mask is the object's silhouette (pixels at
+  least half covered), never the background.
 
 Determinism: every instance draws its shape, cameras and background crops from its
 own ``SeedSequence([seed, index])``, so a dataset depends on the seed only (not on
@@ -38,7 +39,7 @@ import multiprocessing
 import zlib
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Iterator
+from typing import Iterator, NamedTuple
 
 import cv2
 import numpy as np
@@ -62,7 +63,6 @@ IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".webp", ".tif", ".tiff")
 PAPER_HALF_WIDTH = 30.0 * math.tan(math.radians(2.5))
 MAX_ELEVATION_DEG = 89.0  # look_at with up = +z degenerates when looking straight down
 BACKGROUNDS_PER_INSTANCE = 4  # photos an instance's views crop from
-BACKGROUND_MAX_SIDE = 640  # photos are downscaled once on load, so crops stay cheap
 PREVIEW_VIEWS = 32  # views on the preview sheet: both views of the first pair of each object
 
 
@@ -250,14 +250,42 @@ def pyrender_mesh(mesh):
     return pyrender.Mesh(primitives=[prim])
 
 
+class Rendering(NamedTuple):
+    """One rendered view (or a stack of them, with a leading V axis).
+
+    pyrender draws into a 4x multisampled buffer: colour and alpha are averaged over
+    the 4 samples of a pixel (anti-aliased edges), depth is copied from one sample.
+
+    Attributes:
+        rgb: (H, W, 3) uint8 object colour premultiplied by coverage (black where empty).
+        alpha: (H, W) uint8 coverage of the pixel by the object, 0-255.
+        depth: (H, W) float32 camera-frame z, 0 where empty; sampled at MSAA sample 0,
+            which sits at DEPTH_SAMPLE_OFFSET from the pixel centre.
+    """
+
+    rgb: np.ndarray
+    alpha: np.ndarray
+    depth: np.ndarray
+
+    @property
+    def mask(self) -> np.ndarray:
+        """(H, W) bool silhouette: pixels at least half covered (their centre, for straight edges)."""
+        return self.alpha >= 128
+
+
+# Where the depth value of a pixel is measured, in pixels (du, dv) from its centre:
+# sample 0 of the standard 4x MSAA pattern (measured on Mesa llvmpipe; tests check it).
+DEPTH_SAMPLE_OFFSET = (-0.125, 0.375)
+
+
 class Renderer:
     """An offscreen EGL renderer of one instance at a time (one per process).
 
     Usage::
 
         r = Renderer(size=128, K=K)
-        r.set_instance(instance, rng)        # lights drawn from rng
-        rgb, depth = r.render(cam_from_world)  # (H, W, 3) uint8, (H, W) float32 z (0 = empty)
+        r.set_instance(instance, rng)   # lights drawn from rng
+        view = r.render(cam_from_world)   # a Rendering
     """
 
     def __init__(self, size: int, K: np.ndarray, distance: float = kpn_config.DEFAULT_CAMERA_DISTANCE):
@@ -268,8 +296,8 @@ class Renderer:
         # pyrender's intrinsics put pixel *edges* at integers (OpenGL window
         # coordinates); ours put pixel centres there, hence the half-pixel shift.
         fx, fy, cx, cy = self.K[0, 0], self.K[1, 1], self.K[0, 2] + 0.5, self.K[1, 2] + 0.5
-        far = distance + 3.0
-        self.camera = pyrender.IntrinsicsCamera(fx, fy, cx, cy, znear=max(0.05, distance - 2.5), zfar=far)
+        self.camera = pyrender.IntrinsicsCamera(fx, fy, cx, cy, znear=max(0.05, distance - 2.5), zfar=distance + 3.0)
+        self._flags = pyrender.RenderFlags.RGBA
         self._renderer = pyrender.OffscreenRenderer(size, size)
         self._scene = None
         self._cam_node = None
@@ -287,33 +315,28 @@ class Renderer:
         self._cam_node = scene.add(self.camera, pose=np.eye(4))
         self._scene = scene
 
-    def render(self, cam_from_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Render the current instance.
-
-        Args:
-            cam_from_world: (4, 4) OpenCV extrinsics.
-        Returns:
-            rgb (H, W, 3) uint8 on black; depth (H, W) float32 camera-frame z, 0 where empty.
-        """
+    def render(self, cam_from_world: np.ndarray) -> Rendering:
+        """Render the current instance seen by the OpenCV camera ``cam_from_world`` (4, 4)."""
         if self._scene is None:
             raise RuntimeError("Renderer.render called before set_instance")
         self._scene.set_pose(self._cam_node, gl_camera_pose(cam_from_world))
-        rgb, depth = self._renderer.render(self._scene)
-        return rgb, depth
+        rgba, depth = self._renderer.render(self._scene, flags=self._flags)
+        return Rendering(rgba[..., :3], rgba[..., 3], depth)
 
     def close(self) -> None:
         self._renderer.delete()
 
 
-def render_views(instance: Instance, cams: np.ndarray, K: np.ndarray, size: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """Render an instance from several cameras (a convenience for tests and tools).
+def render_views(instance: Instance, cams: np.ndarray, K: np.ndarray, size: int, seed: int = 0) -> Rendering:
+    """Render an instance from several cameras (for tests and tools).
 
     Args:
         instance: what to render.
         cams: (V, 4, 4) cam_from_world.
         K: (3, 3) intrinsics of a ``size`` x ``size`` image.
+        seed: draws the lights.
     Returns:
-        rgb (V, H, W, 3) uint8 and depth (V, H, W) float32 (0 = background).
+        a :class:`Rendering` of stacked arrays with a leading V axis.
     """
     r = Renderer(size, K, float(np.median(np.linalg.norm(cams[:, :3, 3], axis=-1))))
     try:
@@ -321,7 +344,7 @@ def render_views(instance: Instance, cams: np.ndarray, K: np.ndarray, size: int,
         out = [r.render(T) for T in cams]
     finally:
         r.close()
-    return np.stack([o[0] for o in out]), np.stack([o[1] for o in out])
+    return Rendering(*(np.stack(x) for x in zip(*out)))
 
 
 # ----------------------------------------------------------------------------- backgrounds
@@ -354,13 +377,17 @@ def background_files(spec: str) -> list[Path]:
 
 
 @functools.lru_cache(maxsize=64)
-def load_background(path: Path) -> np.ndarray | None:
-    """(H, W, 3) uint8 RGB photo, downscaled to at most BACKGROUND_MAX_SIDE; None if unreadable."""
+def load_background(path: Path, size: int) -> np.ndarray | None:
+    """(H, W, 3) uint8 RGB photo with its short side scaled down to ``2 * size``; None if unreadable.
+
+    Scaling once on load keeps every later crop-and-resize cheap; crops then span
+    between 2/3 and 2 output sizes of the photo, a mild zoom range.
+    """
     img = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if img is None or min(img.shape[:2]) < 16:
         logger.warning("skipping unreadable background %s", path)
         return None
-    s = BACKGROUND_MAX_SIDE / max(img.shape[:2])
+    s = 2 * size / min(img.shape[:2])
     if s < 1:
         img = cv2.resize(img, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
@@ -374,15 +401,24 @@ def random_crop(rng: np.random.Generator, photo: np.ndarray, size: int) -> np.nd
     crop = photo[y0 : y0 + side, x0 : x0 + side]
     if rng.uniform() < 0.5:
         crop = crop[:, ::-1]
-    interp = cv2.INTER_AREA if side > size else cv2.INTER_LINEAR
+    interp = cv2.INTER_AREA if side > 2 * size else cv2.INTER_LINEAR
     return cv2.resize(np.ascontiguousarray(crop), (size, size), interpolation=interp)
 
 
-def composite(rgb: np.ndarray, mask: np.ndarray, background: np.ndarray | None) -> np.ndarray:
-    """Object pixels from ``rgb`` where ``mask``, the background elsewhere (black if None)."""
+def composite(rgb: np.ndarray, alpha: np.ndarray, background: np.ndarray | None) -> np.ndarray:
+    """Put the object over a background: ``rgb + (1 - alpha) * background``.
+
+    Args:
+        rgb: (H, W, 3) uint8 object colour premultiplied by coverage (as rendered).
+        alpha: (H, W) uint8 coverage.
+        background: (H, W, 3) uint8, or None for black.
+    Returns:
+        (H, W, 3) uint8; anti-aliased edges blend into the photo instead of a dark fringe.
+    """
     if background is None:
-        return np.where(mask[..., None], rgb, 0).astype(np.uint8)
-    return np.where(mask[..., None], rgb, background)
+        return rgb
+    out = rgb.astype(np.uint16) * 255 + (255 - alpha[..., None]).astype(np.uint16) * background
+    return ((out + 127) // 255).astype(np.uint8)
 
 
 # ----------------------------------------------------------------------------- landmarks
@@ -427,7 +463,6 @@ class _Job:
 
     index: int
     object_id: str
-    seed: np.random.SeedSequence  # the instance's own stream: shape, lights, backgrounds
     cams: np.ndarray  # (V, 4, 4)
     mesh_file: str | None = None
     backgrounds: list[Path] = field(default_factory=list)
@@ -444,9 +479,13 @@ class _Result:
 _WORKER: dict = {}
 
 
-def _init_worker(cfg: RenderConfig, root: str) -> None:
+def _init_worker(cfg: RenderConfig, K: np.ndarray, root: str) -> None:
     """Per-process state: the EGL renderer, K and the dataset's temporary root."""
-    K = intrinsics(cfg)
+    # Mesa's software rasterizer (llvmpipe, used when there is no GPU) otherwise starts
+    # one thread per core in every worker; rasterizing a small image in the calling
+    # thread is faster than synchronizing them, and workers already use the cores.
+    # Only read when the first EGL display opens; a user's own setting wins.
+    os.environ.setdefault("LP_NUM_THREADS", "0")
     _WORKER.update(cfg=cfg, K=K, root=Path(root), renderer=Renderer(cfg.size, K, cfg.distance))
 
 
@@ -455,44 +494,65 @@ def _close_worker() -> None:
         _WORKER.pop("renderer").close()
 
 
+def instance_seeds(seed: int, index: int) -> dict[str, np.random.SeedSequence]:
+    """The independent random streams of instance ``index`` of a dataset with ``seed``.
+
+    Keys: ``cameras``, ``shape``, ``lights``, ``backgrounds``. Deriving everything
+    from ``SeedSequence([seed, index])`` makes a dataset independent of how
+    instances are spread over workers, and lets anyone rebuild an instance.
+    """
+    cams, inst = np.random.SeedSequence([seed, index]).spawn(2)
+    shape, lights, backgrounds = inst.spawn(3)
+    return {"cameras": cams, "shape": shape, "lights": lights, "backgrounds": backgrounds}
+
+
+def procedural_instance(category: str, seed: int, index: int) -> Instance:
+    """Instance ``index`` of a procedural dataset rendered with ``seed`` (the same mesh and landmarks)."""
+    instance = make_instance(category, np.random.default_rng(instance_seeds(seed, index)["shape"]))
+    instance.mesh.metadata["kpn_procedural"] = True  # closed, outward-facing: one-sided rendering is safe
+    return instance
+
+
 def _render_job(job: _Job) -> _Result:
     """Build (or load) one instance, render and write its views; returns their records."""
     cfg: RenderConfig = _WORKER["cfg"]
     K, root, renderer = _WORKER["K"], _WORKER["root"], _WORKER["renderer"]
-    shape_seq, light_seq, bg_seq = job.seed.spawn(3)
+    seeds = instance_seeds(cfg.seed, job.index)
     if job.mesh_file is None:
-        instance = make_instance(cfg.category, np.random.default_rng(shape_seq))
-        instance.mesh.metadata["kpn_procedural"] = True
+        instance = procedural_instance(cfg.category, cfg.seed, job.index)
     else:
         try:
             instance = load_mesh_file(job.mesh_file)
         except ValueError as e:
             return _Result(job.index, job.object_id, [], str(e))
-    renderer.set_instance(instance, np.random.default_rng(light_seq))
-    bg_rng = np.random.default_rng(bg_seq)
+    renderer.set_instance(instance, np.random.default_rng(seeds["lights"]))
+    bg_rng = np.random.default_rng(seeds["backgrounds"])
     photos = []
     if job.backgrounds:
         picks = bg_rng.choice(len(job.backgrounds), size=min(BACKGROUNDS_PER_INSTANCE, len(job.backgrounds)), replace=False)
-        photos = [p for p in (load_background(job.backgrounds[i]) for i in picks) if p is not None]
-    png = [cv2.IMWRITE_PNG_COMPRESSION, cfg.png_compression]
+        photos = [p for p in (load_background(job.backgrounds[i], cfg.size) for i in picks) if p is not None]
+    # Huffman-only deflate is faster than the default strategy and smaller on photos;
+    # masks (two values) compress best with the default one.
+    png_rgb = [cv2.IMWRITE_PNG_COMPRESSION, cfg.png_compression, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY]
+    png_mask = [cv2.IMWRITE_PNG_COMPRESSION, cfg.png_compression]
     (root / "images" / job.object_id).mkdir(parents=True, exist_ok=True)
     (root / "masks" / job.object_id).mkdir(parents=True, exist_ok=True)
     records = []
     digits = max(3, len(str(len(job.cams) - 1)))
     for k, T in enumerate(job.cams):
-        rgb, depth = renderer.render(T)
-        mask = depth > 0
+        view = renderer.render(T)
+        mask = view.mask
         bg = random_crop(bg_rng, photos[int(bg_rng.integers(len(photos)))], cfg.size) if photos else None
-        image = composite(rgb, mask, bg)
+        image = composite(view.rgb, view.alpha, bg)
         name = f"v{k:0{digits}d}.png"
         img_rel, mask_rel = f"images/{job.object_id}/{name}", f"masks/{job.object_id}/{name}"
-        if not cv2.imwrite(str(root / img_rel), cv2.cvtColor(image, cv2.COLOR_RGB2BGR), png):
+        if not cv2.imwrite(str(root / img_rel), cv2.cvtColor(image, cv2.COLOR_RGB2BGR), png_rgb):
             raise OSError(f"could not write {root / img_rel}")
-        if not cv2.imwrite(str(root / mask_rel), mask.astype(np.uint8) * 255, png):
+        if not cv2.imwrite(str(root / mask_rel), mask.astype(np.uint8) * 255, png_mask):
             raise OSError(f"could not write {root / mask_rel}")
         extra = {}
         if instance.landmarks is not None:
-            extra["landmarks_visible"] = [bool(v) for v in landmark_visibility(instance.landmarks, T, K, depth)]
+            extra["landmarks_visible"] = [bool(v) for v in landmark_visibility(instance.landmarks, T, K, view.depth)]
         records.append(
             view_record(f"{job.object_id}-v{k:0{digits}d}", img_rel, mask_rel, K, T, job.object_id, instance.landmarks, **extra)
         )
@@ -532,10 +592,8 @@ def _mesh_sources(cfg: RenderConfig) -> tuple[Path | None, list[Path | None]]:
 
 def _jobs(cfg: RenderConfig, mesh_root: Path | None, sources: list[Path | None], backgrounds: list[Path]) -> Iterator[_Job]:
     for i, src in enumerate(sources):
-        seq = np.random.SeedSequence([cfg.seed, i])
-        cam_seq, inst_seq = seq.spawn(2)
-        cams = sample_cameras(np.random.default_rng(cam_seq), 2 * cfg.pairs_per_model, cfg)
-        yield _Job(i, object_id(cfg, i, src, mesh_root), inst_seq, cams, None if src is None else str(src), backgrounds)
+        cams = sample_cameras(np.random.default_rng(instance_seeds(cfg.seed, i)["cameras"]), 2 * cfg.pairs_per_model, cfg)
+        yield _Job(i, object_id(cfg, i, src, mesh_root), cams, None if src is None else str(src), backgrounds)
 
 
 def _run_jobs(cfg: RenderConfig, root: Path, jobs: Iterator[_Job]) -> Iterator[_Result]:
@@ -545,8 +603,9 @@ def _run_jobs(cfg: RenderConfig, root: Path, jobs: Iterator[_Job]) -> Iterator[_
     EGL context or torch threads) and each opens its own EGL context. A worker that
     dies makes the pool raise BrokenProcessPool instead of hanging.
     """
+    K = intrinsics(cfg)  # here, so workers never import torch (kpn_core.geometry)
     if cfg.workers == 1:
-        _init_worker(cfg, str(root))
+        _init_worker(cfg, K, str(root))
         try:
             yield from map(_render_job, jobs)
         finally:
@@ -554,7 +613,7 @@ def _run_jobs(cfg: RenderConfig, root: Path, jobs: Iterator[_Job]) -> Iterator[_
         return
     ctx = multiprocessing.get_context("forkserver")
     ctx.set_forkserver_preload(["kpn_core.render"])
-    with concurrent.futures.ProcessPoolExecutor(cfg.workers, mp_context=ctx, initializer=_init_worker, initargs=(cfg, str(root))) as pool:
+    with concurrent.futures.ProcessPoolExecutor(cfg.workers, mp_context=ctx, initializer=_init_worker, initargs=(cfg, K, str(root))) as pool:
         window: collections.deque = collections.deque()
         try:
             for job in jobs:

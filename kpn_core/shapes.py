@@ -301,12 +301,14 @@ def _plane(rng: np.random.Generator) -> tuple[list[_Part], np.ndarray]:
     zw = R * rng.uniform(-0.7, 0.6)  # low / mid / high wing
     dih = np.radians(rng.uniform(-2, 7))
     tw = R * 0.35
-    y_root = np.sqrt(max(R**2 - zw**2, 1e-6)) * 0.6  # start inside the fuselage
+    y_root = np.sqrt(max(R**2 - zw**2, 1e-6))  # where the wing's leading edge leaves the fuselage
     wing_lm, root_lm = [], []
     for side in (1, -1):
-        parts.append(_Part(_wing(xw, cr, ct, span, sweep, zw, dih, tw, side, 0.0), body_col, "panels"))
+        parts.append(_Part(_wing(xw, cr, ct, span, sweep, zw, dih, tw, side), body_col, "panels"))
         wing_lm.append([xw - sweep, side * span, zw + span * np.tan(dih)])
-        root_lm.append([xw - cr * 0.0, side * y_root, zw])
+        # The half-wing starts on the centre plane; its leading edge meets the fuselage
+        # surface at |y| = y_root, sweep * y_root / span aft of the root.
+        root_lm.append([xw - sweep * y_root / span, side * y_root, zw + y_root * np.tan(dih)])
     if rng.uniform() < 0.6:  # engines under the wings
         n_per_side = 1 if rng.uniform() < 0.7 else 2
         er, el = R * rng.uniform(0.35, 0.55), cr * rng.uniform(0.6, 0.9)
@@ -339,7 +341,7 @@ def _plane(rng: np.random.Generator) -> tuple[list[_Part], np.ndarray]:
         for sy in (1, -1)
     ]
     parts.append(_Part(_hull(fin_pts), trim, "stripes"))
-    nose = [xn, 0.0, -0.2 * R]
+    nose = [xs[0], 0.0, zs[0]]  # the tip of the lofted nose
     fin_top = [xf - fsweep, 0.0, zf0 + fh]
     landmarks = np.array([nose, fin_top] + wing_lm + root_lm + tail_lm, dtype=np.float64)
     return parts, landmarks
