@@ -81,3 +81,17 @@ def summarize(rot_deg: np.ndarray, trans_deg: np.ndarray) -> dict:
         "translation_auc5": pose_auc(trans_deg, 5.0),
         "missing_pairs": int(np.sum(rot_deg >= 180.0)),
     }
+
+
+def evaluate_dataset(root, truth_poses: dict[str, np.ndarray]) -> dict:
+    """:func:`summarize` of a written sfm dataset against true poses keyed by source image.
+
+    Args:
+        root: dataset directory (``kpn_core.dataset.load_dataset``).
+        truth_poses: input file name (a view's ``source_image``) -> (4, 4) cam_from_world.
+    """
+    from kpn_core.dataset import load_dataset
+
+    ds = load_dataset(root)
+    est = {str(v.extra["source_image"]): v.cam_from_world for v in ds.views.values()}
+    return summarize(*relative_pose_errors(est, truth_poses))

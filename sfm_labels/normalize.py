@@ -9,8 +9,8 @@ is mapped by ``X_new = s * R @ (X_old - centre)`` where
   when masks are given; otherwise the points near where the cameras' optical axes
   converge, since a capture keeps the object in view),
 * ``s`` makes the median camera-to-centre distance equal the training distance,
-* ``R`` is a convenience rotation (z = the cameras' mean up direction, x towards the
-  first camera) so pictures are upright; the frame is not the canonical object frame.
+* ``R`` is a convenience rotation (z = the capture's up direction, x towards the first
+  camera) so pictures are upright; the frame is not the canonical object frame.
 """
 from __future__ import annotations
 
@@ -23,7 +23,7 @@ from kpn_core.config import DEFAULT_CAMERA_DISTANCE
 
 from .reconstruct import SparseModel
 
-TRIM_PERCENT = 5.0  # the bounding box ignores this percentage of points on each side, per axis
+TRIM_PERCENT = 2.0  # the bounding box ignores this percentage of points on each side, per axis
 
 
 @dataclass(frozen=True)
@@ -95,13 +95,16 @@ def mask_object_points(model: SparseModel, masks: dict[str, np.ndarray], min_ins
     return (seen > 0) & (inside >= min_inside * seen.clip(min=1))
 
 
-def scene_object_points(model: SparseModel, candidates: np.ndarray, max_radius_factor: float = 0.5) -> np.ndarray:
+def scene_object_points(model: SparseModel, candidates: np.ndarray, radius_factor: float = 0.8) -> np.ndarray:
     """(P,) bool: the candidate points that belong to the object the cameras look at.
 
-    Starts at the convergence point of the optical axes (or the candidates' median
-    when the axes are nearly parallel) and keeps the candidates within a radius: at
-    most ``max_radius_factor`` times the median camera distance, tightened to 2.5
-    median distances of the kept points, refined twice.
+    Without masks the object is taken to be what the capture kept in view: the points
+    within a sphere around the convergence point of the optical axes (or the
+    candidates' median when the axes are nearly parallel), of radius
+    ``radius_factor`` times the half-width of the field of view at the median camera
+    distance. The sphere is not re-centred on its points: their density follows
+    visibility (the side the cameras saw), which would drag it towards the cameras.
+    Background right next to the object (the floor under it) stays in.
     """
     X = model.points
     centers = model.centers
@@ -109,33 +112,41 @@ def scene_object_points(model: SparseModel, candidates: np.ndarray, max_radius_f
     c0, cond = ray_convergence(centers, axes)
     if cond < 1e-3 or not np.all(np.isfinite(c0)):
         c0 = np.median(X[candidates], axis=0)
-    keep = candidates.copy()
-    for _ in range(3):
-        d_cam = np.median(np.linalg.norm(centers - c0, axis=1))
-        r = np.linalg.norm(X - c0, axis=1)
-        radius = max_radius_factor * d_cam
-        near = candidates & (r <= radius)
-        if near.sum() < 10:
-            break
-        radius = min(radius, 2.5 * float(np.median(r[near])))
+    cam = model.camera
+    half_fov = max(cam.width, cam.height) / (2.0 * cam.focal)  # tan of the half field of view
+    d_cam = float(np.median(np.linalg.norm(centers - c0, axis=1)))
+    r = np.linalg.norm(X - c0, axis=1)
+    radius = radius_factor * half_fov * d_cam
+    keep = candidates & (r <= radius)
+    while keep.sum() < 10 and radius < d_cam:  # a sparse object: widen the sphere
+        radius *= 1.5
         keep = candidates & (r <= radius)
-        if keep.sum() < 10:
-            keep = near
-        c0 = trimmed_box_centre(X[keep])
     return keep
 
 
-def up_direction(cam_from_world: np.ndarray) -> np.ndarray:
-    """Mean 'up' of the cameras (OpenCV: -y axis) as a unit world vector."""
+def up_direction(centers: np.ndarray, cam_from_world: np.ndarray, planar: float = 0.1) -> np.ndarray:
+    """World 'up' of a capture as a unit vector.
+
+    The cameras' mean up axis (OpenCV: -y) is biased towards the object when they
+    look down at it, so when the camera centres lie close to a plane (an orbit: the
+    smallest spread is below ``planar`` times the middle one) that plane's normal is
+    used instead, with the sign of the mean up axis.
+    """
     up = -cam_from_world[:, 1, :3].mean(axis=0)
-    return up / max(np.linalg.norm(up), 1e-12)
+    up = up / max(np.linalg.norm(up), 1e-12)
+    if len(centers) >= 3:
+        sv, vecs = np.linalg.eigh(np.cov((centers - centers.mean(0)).T))
+        if sv[0] < planar * sv[1]:
+            n = vecs[:, 0]
+            up = n if n @ up >= 0 else -n
+    return up
 
 
 def similarity_for(model: SparseModel, centre: np.ndarray, distance: float = DEFAULT_CAMERA_DISTANCE) -> Similarity:
     """The normalizing similarity for a given object centre (see the module docstring)."""
     centers = model.centers
     scale = distance / float(np.median(np.linalg.norm(centers - centre, axis=1)))
-    z = up_direction(model.cam_from_world)
+    z = up_direction(centers, model.cam_from_world)
     x = centers[0] - centre
     x = x - (x @ z) * z
     if np.linalg.norm(x) < 1e-9:  # first camera straight above the object: any horizontal x

@@ -160,16 +160,21 @@ def build(cfg: BuildConfig) -> tuple[Path, dict]:
     work.mkdir(parents=True, exist_ok=True)
     timer = _Timer()
     report: dict = {"status": "running", "options": _options(cfg, threads), "gates": []}
+    keep_work = cfg.work is not None
     try:
         return _build(cfg, work, threads, pairs_mode, timer, report, t_start)
     except Refused as e:
         report.update(status="refused", reasons=e.reasons)
         raise
+    except R.ReconstructionError:
+        keep_work = True  # the logs (and the features computed so far) are what the user needs now
+        logger.warning("kept COLMAP's workspace for inspection: %s", work)
+        raise
     finally:
         report.setdefault("timings_s", dict(timer.seconds))
         report["timings_s"]["total"] = round(time.perf_counter() - t_start, 3)
         timer.close()
-        if cfg.work is None:
+        if not keep_work:
             shutil.rmtree(work, ignore_errors=True)
 
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -33,12 +34,15 @@ class ReconstructionError(RuntimeError):
     """COLMAP crashed, failed or timed out; the message names the stage and the log."""
 
 
-def _log_tail(log: Path, lines: int = 3) -> str:
+def _log_reason(log: Path) -> str:
+    """The most telling line of a stage's log: the last error (glog E/F line, exception), else the last line."""
     try:
-        tail = [ln.strip() for ln in log.read_text(errors="replace").splitlines() if ln.strip()][-lines:]
+        lines = [ln.strip() for ln in log.read_text(errors="replace").splitlines() if ln.strip()]
     except OSError:
         return ""
-    return " | ".join(tail)
+    errors = [ln for ln in lines if re.match(r"^[EF]\d{8} ", ln) or re.match(r"^\w*(Error|Exception)\b", ln)
+              or "Check failed" in ln]
+    return (errors or lines or [""])[-1][:300]
 
 
 def run_stage(stage: str, params: dict, work: Path, timeout: float = DEFAULT_TIMEOUT_S) -> Path:
@@ -64,7 +68,7 @@ def run_stage(stage: str, params: dict, work: Path, timeout: float = DEFAULT_TIM
             raise ReconstructionError(f"COLMAP {stage} did not finish within {timeout:g} s (log: {log})") from None
     if rc != 0:
         how = f"was killed by {signal.Signals(-rc).name}" if rc < 0 else f"failed with exit status {rc}"
-        raise ReconstructionError(f"COLMAP {stage} {how}: {_log_tail(log)} (log: {log})")
+        raise ReconstructionError(f"COLMAP {stage} {how}: {_log_reason(log)} (log: {log})")
     return log
 
 

@@ -7,17 +7,36 @@
   stays put and the object turns in front of a fixed photo background instead
   (the case the motion gate must refuse).
 
-Both return the ground truth as ``{image file name: cam_from_world (4, 4)}`` (OpenCV).
+Both return a :class:`GroundTruth`: per image file name its ``cam_from_world`` (4, 4,
+OpenCV), the true intrinsics, and 3D points of the scene in the same world frame.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 from pathlib import Path
 
+from dataclasses import dataclass
+
 import cv2
 import numpy as np
 import torch
+
+
+@dataclass
+class GroundTruth:
+    """Exact geometry of a synthetic sequence.
+
+    Attributes:
+        poses: image file name -> (4, 4) cam_from_world.
+        K: (3, 3) intrinsics (OpenCV convention) of the images.
+        points: (N, 3) points on the object (mesh vertices, or COLMAP's 3D points).
+    """
+
+    poses: dict[str, np.ndarray]
+    K: np.ndarray
+    points: np.ndarray
 
 
 def colmap_sequence(
@@ -28,12 +47,8 @@ def colmap_sequence(
     num_points: int = 150,
     distortion: float = 0.02,
     seed: int = 0,
-) -> tuple[dict[str, np.ndarray], np.ndarray]:
-    """Write pycolmap's synthetic images and return their poses.
-
-    Returns:
-        (ground truth poses, (3, 3) K in OpenCV convention).
-    """
+) -> GroundTruth:
+    """Write pycolmap's synthetic images (SIMPLE_RADIAL camera, ``distortion`` = k) and their truth."""
     import pycolmap
 
     from .camera import camera_from_colmap
@@ -56,7 +71,8 @@ def colmap_sequence(
         T[:3] = im.cam_from_world().matrix()
         gt[im.name] = T
     cam = next(iter(rec.cameras.values()))
-    return gt, camera_from_colmap(cam.model.name, cam.width, cam.height, cam.params).K
+    K = camera_from_colmap(cam.model.name, cam.width, cam.height, cam.params).K
+    return GroundTruth(gt, K, np.array([p.xyz for p in rec.points3D.values()]))
 
 
 def orbit_cameras(
@@ -72,6 +88,38 @@ def orbit_cameras(
     return look_at(e, torch.zeros_like(e), torch.tensor([0.0, 0.0, 1.0], dtype=e.dtype).expand_as(e)).numpy()
 
 
+def feature_texture(rng: np.random.Generator, size: int = 1024, blobs: int = 4000) -> np.ndarray:
+    """(size, size, 3) uint8 texture of sharp random discs and boxes over colour noise.
+
+    Distinct blobs and corners at several scales are what SIFT detects and matches
+    reliably across viewpoints (smooth noise alone gives few, unstable features).
+    """
+    noise = cv2.GaussianBlur(rng.standard_normal((size, size, 3)).astype(np.float32), (0, 0), 3.0)
+    img = np.clip(128 + 400 * noise, 0, 255).astype(np.uint8)
+    for _ in range(blobs):
+        c = tuple(int(x) for x in rng.integers(0, 256, 3))
+        x, y = (int(v) for v in rng.integers(0, size, 2))
+        r = int(rng.integers(2, 14))
+        if rng.uniform() < 0.5:
+            cv2.circle(img, (x, y), r, c, -1, cv2.LINE_AA)
+        else:
+            cv2.rectangle(img, (x - r, y - r), (x + r, y + int(rng.integers(1, 2 * r))), c, -1)
+    return img
+
+
+def _with_ground(mesh, texture, half: float = 2.0):
+    """The mesh plus a textured square floor under it (same texture image)."""
+    import trimesh
+
+    z = float(mesh.bounds[0, 2])
+    corners = np.array([[-half, -half, z], [half, -half, z], [half, half, z], [-half, half, z]])
+    floor = trimesh.Trimesh(corners, [[0, 1, 2], [0, 2, 3]], process=False)
+    uv = np.concatenate([mesh.visual.uv, [[0, 0], [1, 0], [1, 1], [0, 1]]])
+    both = trimesh.util.concatenate([trimesh.Trimesh(mesh.vertices, mesh.faces, process=False), floor])
+    both.visual = trimesh.visual.TextureVisuals(uv=uv, image=texture)
+    return both
+
+
 def orbit_sequence(
     out_dir: str | os.PathLike,
     num_frames: int = 12,
@@ -79,33 +127,49 @@ def orbit_sequence(
     arc_deg: float = 150.0,
     elevation_deg: float = 25.0,
     category: str = "car",
-    fov_deg: float = 30.0,
+    fov_deg: float = 45.0,
+    distance: float = 3.5,
     turntable: bool = False,
+    ground: bool = True,
     masks_dir: str | os.PathLike | None = None,
     seed: int = 0,
-) -> tuple[dict[str, np.ndarray], np.ndarray]:
-    """Render a textured procedural object seen from an orbiting camera.
+) -> GroundTruth:
+    """Render a procedural object (kpn_core.shapes), retextured with :func:`feature_texture`, from an orbit.
 
     Args:
         out_dir: where ``frame_000.png`` ... go.
+        fov_deg, distance: a phone-like field of view and an object filling much of it
+            (a narrow view of a small object leaves SfM's focal length ill-posed).
         turntable: keep the camera at the first pose and turn the object instead,
-            composited over one fixed photo (skimage's ``coffee``); the returned
-            poses are then camera-from-object.
+            composited over one fixed photo (skimage's ``coffee``, no ground); the
+            returned poses are then camera-from-object.
+        ground: put the object on a textured ground plane (like a table: features
+            over a wide depth range, as in a real capture, and not on the object only).
         masks_dir: also write the object silhouettes here (same names).
     Returns:
-        (ground truth cam_from_world per file name, (3, 3) K).
+        the poses, K and the object's mesh vertices.
     """
-    from kpn_core.config import DEFAULT_CAMERA_DISTANCE
     from kpn_core.geometry import intrinsics_from_fov
     from kpn_core.render import builtin_background_files, composite, load_background, render_views
     from kpn_core.shapes import make_instance
+    from PIL import Image
+    import trimesh
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     K = intrinsics_from_fov(fov_deg, size, size).numpy()
-    cams = orbit_cameras(num_frames, arc_deg, elevation_deg, DEFAULT_CAMERA_DISTANCE)
-    instance = make_instance(category, np.random.default_rng(seed))
-    rgb, depth = render_views(instance, cams, K, size, seed)
+    cams = orbit_cameras(num_frames, arc_deg, elevation_deg, distance)
+    rng = np.random.default_rng(seed)
+    instance = make_instance(category, rng)
+    vertices = np.asarray(instance.mesh.vertices, dtype=np.float64).copy()
+    # the procedural atlas is subtle; SfM on a handful of small frames needs strong texture
+    texture = Image.fromarray(feature_texture(rng))
+    instance.mesh.visual = trimesh.visual.TextureVisuals(uv=instance.mesh.visual.uv, image=texture)
+    alone = render_views(instance, cams, K, size, seed)  # the object alone: its silhouettes
+    depth, rgb = alone.depth, alone.rgb
+    if ground and not turntable:
+        scene = dataclasses.replace(instance, mesh=_with_ground(instance.mesh, texture))
+        rgb = render_views(scene, cams, K, size, seed).rgb
     background = None
     if turntable:
         photo = next(p for p in builtin_background_files() if p.name == "coffee.png")
@@ -114,10 +178,10 @@ def orbit_sequence(
     for k in range(num_frames):
         name = f"frame_{k:03d}.png"
         mask = depth[k] > 0
-        img = composite(rgb[k], mask, background)
+        img = composite(rgb[k], mask, background) if turntable else rgb[k]
         cv2.imwrite(str(out_dir / name), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
         if masks_dir is not None:
             Path(masks_dir).mkdir(parents=True, exist_ok=True)
             cv2.imwrite(str(Path(masks_dir) / name), mask.astype(np.uint8) * 255)
         gt[name] = cams[k]
-    return gt, K
+    return GroundTruth(gt, K, vertices)
