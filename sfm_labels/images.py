@@ -125,7 +125,7 @@ def _stage(
         h, w = img.shape[:2]
         s = staged_scale(h, w, max_image_size)
         small = _resize(img, (round(h * s), round(w * s)))
-        digest = hashlib.sha1(small.tobytes()).hexdigest()
+        digest = hashlib.sha1(repr(small.shape).encode() + small.tobytes()).hexdigest()
         if digest in seen:  # identical pixels add no geometry and would make degenerate pairs
             duplicates.append({"file": src, "same_as": seen[digest]})
             logger.warning("skipping %s: identical to %s", src, seen[digest])
