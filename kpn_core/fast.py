@@ -1,39 +1,498 @@
 """Inference paths: one function that turns a trained KeypointNet into a fast callable.
 
 ``compile_for_inference`` is what ``kpn predict``, the Python API (kpn_core.predict)
-and the ROS node use. The fast path is chosen per device; ``precision="fp32"`` is
-the eager reference every faster path is checked against.
+and the ROS node use. The path is chosen per device by ``precision``:
+
+==============  =====================================================================
+``fp32``        the eager model in eval mode: the reference every other path is
+                checked against (tests/test_fast.py).
+``fp32-fast``   the inference graph below in float32 (same arithmetic up to rounding).
+``bf16``        the inference graph with bfloat16 convolutions; spatial softmax and
+                expectations stay in float32.
+``onnx``        the float32 inference graph exported to ONNX and run by ONNX Runtime
+                (kpn_core.export).
+``auto``        ``bf16`` where the device computes bfloat16 natively (CPUs with AMX or
+                AVX512-BF16, CUDA GPUs with bf16), else ``fp32-fast``.
+==============  =====================================================================
+
+The inference graph (:class:`FastKeypointNet`) computes what the model computes, faster:
+
+* BatchNorm is folded into the preceding convolution (eval statistics), the logit and
+  depth heads are merged into one convolution, activations are channels_last.
+* On CPU each convolution and its LeakyReLU run as one oneDNN primitive (post-op), so
+  the activation is applied while the output is still in cache.
+* Runs of layers whose dilations are multiples of ``tile`` execute on the tile x tile
+  polyphase sub-images of the feature map (space-to-batch, as TensorFlow's atrous
+  convolution does): a dilation-d convolution of the image is a dilation-d/tile
+  convolution of each sub-image, zero padding included, whenever tile divides H and W.
+  oneDNN runs large dilations far below its dense speed (measured on this project's
+  2-core Xeon, 64 channels, 128 px, bf16: 0.7 ms at dilation 1, 2.3 ms at dilation 16);
+  on 16 x 16 sub-images the dilation-8 and -16 layers run at dense speed or better.
+* Low precision can flip the orientation flag when the O-Net's front and back points
+  nearly coincide in u, which would mirror every keypoint. Samples whose margin
+  |u_front - u_back| is below ``flag_margin_px`` get their flag recomputed in float32.
+* Where a keypoint map has several distant, nearly equal modes, any small logit
+  perturbation moves its expectation by pixels. Samples whose first-order bound
+  (:func:`keypoint_sensitivity_px`) exceeds ``guard_px`` are recomputed in float32,
+  so that the fast path stays within 0.5 px of the reference.
 """
 from __future__ import annotations
 
+import logging
+from pathlib import Path
 from typing import Callable
 
 import torch
-from torch import Tensor
+import torch.nn.functional as F
+from torch import Tensor, nn
 
-from .model import KeypointNet
+from .config import ModelConfig
+from .geometry import pixel_grid
+from .model import DilatedBackbone, KeypointNet, OrientationNet, expected_uv, spatial_softmax
+
+logger = logging.getLogger(__name__)
 
 InferenceFn = Callable[[Tensor], dict[str, Tensor]]
+PRECISIONS = ("auto", "fp32", "fp32-fast", "bf16", "onnx")
+DEFAULT_TILE = 8
+DEFAULT_FLAG_MARGIN_PX = 1.0
+DEFAULT_GUARD_PX = 0.25  # half the 0.5 px budget: the bound is first order
+# Relative logit error of the bf16 graph, measured on the 12-layer paper network
+# (rms 0.33 for logits of standard deviation 8: 4 %; rounded up).
+BF16_LOGIT_REL_ERR = 0.05
 
 
-def compile_for_inference(model: KeypointNet, device: str | torch.device = "cpu", precision: str = "fp32") -> InferenceFn:
-    """A callable mapping images to keypoints, with the model in eval mode.
+# ---------------------------------------------------------------------------------------
+# Hardware detection
+# ---------------------------------------------------------------------------------------
+def cpu_flags() -> set[str]:
+    """The CPU feature flags of this machine (from /proc/cpuinfo; empty where absent)."""
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return set()
+    for line in text.splitlines():
+        if line.startswith("flags"):
+            return set(line.split(":", 1)[1].split())
+    return set()
+
+
+def cpu_has_native_bf16() -> bool:
+    """True where bfloat16 convolutions run on dedicated hardware (AMX or AVX512-BF16).
+
+    Elsewhere oneDNN emulates bf16 and it is slower than float32.
+    """
+    flags = cpu_flags()
+    if flags:
+        return bool({"amx_bf16", "avx512_bf16"} & flags)
+    # No /proc/cpuinfo (macOS, Windows): ask oneDNN, which answers for AVX512-class CPUs.
+    return bool(torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported())
+
+
+def resolve_precision(precision: str, device: torch.device) -> str:
+    """Turn ``auto`` into a concrete precision for ``device``; validate the others."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}; got {precision!r}")
+    if precision != "auto":
+        return precision
+    if device.type == "cuda":
+        return "bf16" if torch.cuda.is_bf16_supported() else "fp32-fast"
+    if device.type == "cpu":
+        return "bf16" if cpu_has_native_bf16() else "fp32-fast"
+    return "fp32"
+
+
+# ---------------------------------------------------------------------------------------
+# Building blocks of the inference graph
+# ---------------------------------------------------------------------------------------
+def fold_batchnorm(conv: nn.Conv2d, bn: nn.BatchNorm2d) -> tuple[Tensor, Tensor]:
+    """Weights of the single convolution equal to ``bn(conv(x))`` with running statistics.
+
+    Returns:
+        weight (C_out, C_in, kh, kw) and bias (C_out,), float32.
+    """
+    scale = bn.weight.detach().float() / torch.sqrt(bn.running_var.float() + bn.eps)
+    weight = conv.weight.detach().float() * scale.view(-1, 1, 1, 1)
+    bias = bn.bias.detach().float() - bn.running_mean.float() * scale
+    if conv.bias is not None:
+        bias = bias + conv.bias.detach().float() * scale
+    return weight, bias
+
+
+def space_to_batch(x: Tensor, k: int) -> Tensor:
+    """Split feature maps into their k x k polyphase sub-images.
 
     Args:
-        model: a KeypointNet (its O-Net provides the flag).
+        x: (B, C, H, W) with H and W divisible by k.
+    Returns:
+        (B * k * k, C, H / k, W / k), channels_last in memory; sub-image ``b*k*k + i*k + j``
+        holds pixels ``x[b, :, i::k, j::k]``.
+    """
+    B, C, H, W = x.shape
+    y = x.permute(0, 2, 3, 1).reshape(B, H // k, k, W // k, k, C)  # (B, h, i, w, j, C)
+    y = y.permute(0, 2, 4, 1, 3, 5).reshape(B * k * k, H // k, W // k, C)  # (B*k*k, h, w, C)
+    return y.permute(0, 3, 1, 2)
+
+
+def batch_to_space(y: Tensor, k: int) -> Tensor:
+    """Inverse of :func:`space_to_batch`: (B * k * k, C, h, w) -> (B, C, h * k, w * k), channels_last."""
+    N, C, h, w = y.shape
+    x = y.permute(0, 2, 3, 1).reshape(N // (k * k), k, k, h, w, C)  # (B, i, j, h, w, C)
+    x = x.permute(0, 3, 1, 4, 2, 5).reshape(N // (k * k), h * k, w * k, C)  # (B, h, i, w, j, C)
+    return x.permute(0, 3, 1, 2)
+
+
+def _onednn_fusion_available() -> bool:
+    return torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_convolution_pointwise")
+
+
+class ConvLeaky(nn.Module):
+    """3x3 'same' convolution with bias (BatchNorm folded in), then LeakyReLU.
+
+    The dilation is given per call, because a layer running on polyphase sub-images
+    uses a smaller one (see :class:`FusedBackbone`).
+    """
+
+    def __init__(self, weight: Tensor, bias: Tensor, dilation: int, slope: float, fuse: bool):
+        super().__init__()
+        self.register_buffer("weight", weight.contiguous(memory_format=torch.channels_last))
+        self.register_buffer("bias", bias)
+        self.dilation = dilation
+        self.slope = slope
+        self.fuse = fuse
+
+    def forward(self, x: Tensor, dilation: int) -> Tensor:
+        if self.fuse and x.device.type == "cpu":
+            # oneDNN convolution with the LeakyReLU as a post-op (the kernel inductor uses).
+            return torch.ops.mkldnn._convolution_pointwise(
+                x, self.weight, self.bias, [dilation, dilation], [1, 1], [dilation, dilation], 1, "leaky_relu", [self.slope], ""
+            )
+        y = F.conv2d(x, self.weight, self.bias, padding=dilation, dilation=dilation)
+        return F.leaky_relu(y, self.slope, inplace=True)
+
+
+class FusedBackbone(nn.Module):
+    """A :class:`~kpn_core.model.DilatedBackbone` with BatchNorm folded, in ``dtype``.
+
+    Args:
+        backbone: the trained stack (conv, BatchNorm, LeakyReLU) x L, in eval mode.
+        dtype: weight and activation dtype.
+        tile: polyphase factor for layers whose dilation it divides (<= 1: never tile).
+        fuse: run conv + LeakyReLU as one oneDNN primitive on CPU.
+    """
+
+    def __init__(self, backbone: DilatedBackbone, dtype: torch.dtype, tile: int, fuse: bool):
+        super().__init__()
+        mods = list(backbone)
+        layers = []
+        for conv, bn, act in zip(mods[0::3], mods[1::3], mods[2::3]):
+            w, b = fold_batchnorm(conv, bn)
+            layers.append(ConvLeaky(w.to(dtype), b.to(dtype), conv.dilation[0], act.negative_slope, fuse))
+        self.layers = nn.ModuleList(layers)
+        self.tile = tile
+
+    def forward(self, x: Tensor) -> Tensor:
+        """(B, C_in, H, W) -> (B, C, H, W), channels_last."""
+        k = self.tile
+        can_tile = k > 1 and x.shape[-2] % k == 0 and x.shape[-1] % k == 0
+        tiled = False
+        for layer in self.layers:
+            want = can_tile and layer.dilation % k == 0
+            if want != tiled:
+                x = space_to_batch(x, k) if want else batch_to_space(x, k)
+                tiled = want
+            x = layer(x, layer.dilation // k if tiled else layer.dilation)
+        return batch_to_space(x, k) if tiled else x
+
+
+class FusedOrientationNet(nn.Module):
+    """The O-Net's inference graph: (B, 3, H, W) in ``dtype`` -> front/back uv (B, 2, 2) float32."""
+
+    def __init__(self, onet: OrientationNet, dtype: torch.dtype, tile: int, fuse: bool):
+        super().__init__()
+        self.backbone = FusedBackbone(onet.backbone, dtype, tile, fuse)
+        self.head = nn.Conv2d(onet.head.in_channels, 2, 3, padding=1).to(dtype)
+        self.head.load_state_dict(onet.head.state_dict())
+        self.head.to(memory_format=torch.channels_last)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return expected_uv(spatial_softmax(self.head(self.backbone(x))))
+
+
+class FusedKeypointMaps(nn.Module):
+    """The keypoint network's inference graph up to its maps.
+
+    (B, 4, H, W) image + flag plane in ``dtype`` -> (B, 2N, H, W) float32: channels
+    [0, N) are logits, [N, 2N) depths (without the depth offset).
+    """
+
+    def __init__(self, model: KeypointNet, dtype: torch.dtype, tile: int, fuse: bool):
+        super().__init__()
+        cfg = model.cfg
+        self.backbone = FusedBackbone(model.backbone, dtype, tile, fuse)
+        heads = nn.Conv2d(cfg.channels, 2 * cfg.num_keypoints, 3, padding=1)
+        with torch.no_grad():  # one convolution for both heads
+            heads.weight.copy_(torch.cat([model.logit_head.weight, model.depth_head.weight]))
+            heads.bias.copy_(torch.cat([model.logit_head.bias, model.depth_head.bias]))
+        self.heads = heads.to(dtype).to(memory_format=torch.channels_last)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.heads(self.backbone(x)).float()
+
+
+def keypoint_sensitivity_px(prob: Tensor, logits: Tensor, rel_err: float) -> Tensor:
+    """First-order bound on how far a logit perturbation can move each keypoint.
+
+    Perturbing the logits by delta moves the expectation by Cov_p(x, delta) to first
+    order, and by Cauchy-Schwarz |Cov_p(x, delta)| <= spread_p * std_p(delta), where
+    spread_p = sqrt(E_p |x - E_p x|^2). The perturbation's scale is taken as
+    ``rel_err`` times the standard deviation of the logit map over its pixels (low
+    precision errors grow with the activations' magnitude). Peaky unimodal maps give
+    tiny bounds; maps with several distant, nearly equal modes give large ones, and
+    there any perturbation (low precision, or one grey level of sensor noise) moves
+    the keypoint by pixels.
+
+    Args:
+        prob: (B, N, H, W) spatial softmax of ``logits``, float32.
+        logits: (B, N, H, W) float32.
+        rel_err: relative logit error of the low-precision path.
+    Returns:
+        (B, N) bounds in pixels.
+    """
+    H, W = prob.shape[-2:]
+    grid = pixel_grid(H, W, dtype=prob.dtype, device=prob.device)  # (H, W, 2)
+    mean = torch.einsum("bnhw,hwc->bnc", prob, grid)
+    second = torch.einsum("bnhw,hw->bn", prob, (grid * grid).sum(-1))
+    spread = (second - (mean * mean).sum(-1)).clamp_min(0).sqrt()
+    return spread * rel_err * logits.flatten(2).std(dim=-1)
+
+
+class FastKeypointNet(nn.Module):
+    """Inference-only KeypointNet: same outputs as ``KeypointNet.forward`` in eval mode.
+
+    With a low-precision ``dtype`` two guards keep the outputs those of float32 where
+    low precision could change them (both off when ``dtype`` is float32):
+
+    * the orientation flag is recomputed in float32 for samples whose O-Net margin
+      |u_front - u_back| is below ``flag_margin_px``;
+    * a sample is recomputed in float32 when any keypoint's
+      :func:`keypoint_sensitivity_px` exceeds ``guard_px``.
+
+    Args:
+        model: the trained network (read, not modified; its mode does not matter:
+            BatchNorm's running statistics are folded in).
+        dtype: convolution dtype (float32 or bfloat16).
+        tile: polyphase factor for the large dilations (see module docstring).
+        fuse: fuse conv + LeakyReLU with oneDNN on CPU (ignored elsewhere).
+        flag_margin_px: O-Net margin below which the flag is recomputed (0: never).
+        guard_px: sensitivity above which a sample is recomputed (0: never).
+        rel_err: relative logit error assumed for ``dtype`` by the guard.
+    """
+
+    def __init__(
+        self,
+        model: KeypointNet,
+        dtype: torch.dtype = torch.float32,
+        tile: int = DEFAULT_TILE,
+        fuse: bool = True,
+        flag_margin_px: float = DEFAULT_FLAG_MARGIN_PX,
+        guard_px: float = DEFAULT_GUARD_PX,
+        rel_err: float = BF16_LOGIT_REL_ERR,
+    ):
+        super().__init__()
+        fuse = fuse and _onednn_fusion_available()
+        low = dtype != torch.float32
+        self.dtype = dtype
+        self.num_keypoints = model.cfg.num_keypoints
+        self.depth_offset = model.cfg.depth_offset
+        self.maps = FusedKeypointMaps(model, dtype, tile, fuse)
+        self.maps_check = FusedKeypointMaps(model, torch.float32, tile, fuse) if low and guard_px > 0 else None
+        self.onet = FusedOrientationNet(model.onet, dtype, tile, fuse) if model.onet is not None else None
+        check = model.onet is not None and low and flag_margin_px > 0
+        self.onet_check = FusedOrientationNet(model.onet, torch.float32, tile, fuse) if check else None
+        self.flag_margin_px = flag_margin_px
+        self.guard_px = guard_px
+        self.rel_err = rel_err
+        self.last_rechecks = {"flag": 0, "keypoints": 0}  # per call, for benchmarks and logs
+
+    def orientation_flag(self, x: Tensor, images: Tensor) -> Tensor:
+        """(B,) float 0/1 flags from the O-Net.
+
+        Args:
+            x: (B, 3, H, W) images in ``self.dtype``, channels_last.
+            images: the same images in float32 (for the float32 recheck).
+        """
+        if self.onet is None:  # as KeypointNet.forward without an O-Net: constant flag channel
+            return torch.zeros(x.shape[0], device=x.device)
+        uv = self.onet(x)
+        margin = uv[:, 0, 0] - uv[:, 1, 0]
+        if self.onet_check is not None:
+            idx = (margin.abs() < self.flag_margin_px).nonzero().squeeze(1)
+            self.last_rechecks["flag"] = len(idx)  # a device sync, but the flag decides everything downstream
+            if len(idx):
+                uv32 = self.onet_check(images[idx].contiguous(memory_format=torch.channels_last))
+                margin = margin.index_put((idx,), uv32[:, 0, 0] - uv32[:, 1, 0])
+        return (margin > 0).float()
+
+    def forward(self, images: Tensor) -> dict[str, Tensor]:
+        """
+        Args:
+            images: (B, 3, H, W) float32 RGB in [0, 1].
+        Returns:
+            ``uv`` (B, N, 2) pixels, ``z`` (B, N) camera depth and ``flag`` (B,), float32.
+        """
+        B, _, H, W = images.shape
+        N = self.num_keypoints
+        x = images.to(self.dtype).contiguous(memory_format=torch.channels_last)
+        flag = self.orientation_flag(x, images)
+        plane = flag.view(B, 1, 1, 1).expand(B, 1, H, W)
+        x = torch.cat([images, plane], dim=1).contiguous(memory_format=torch.channels_last)
+        maps = self.maps(x.to(self.dtype))  # (B, 2N, H, W) float32
+        prob = spatial_softmax(maps[:, :N])
+        if self.maps_check is not None:
+            bound = keypoint_sensitivity_px(prob, maps[:, :N], self.rel_err).amax(dim=1)  # (B,)
+            idx = (bound > self.guard_px).nonzero().squeeze(1)
+            self.last_rechecks["keypoints"] = len(idx)
+            if len(idx):
+                maps = maps.index_put((idx,), self.maps_check(x[idx]))
+                prob = prob.index_put((idx,), spatial_softmax(maps[idx, :N]))
+        z = (prob * (maps[:, N:] + self.depth_offset)).sum(dim=(-2, -1))
+        return {"uv": expected_uv(prob), "z": z, "flag": flag}
+
+
+# ---------------------------------------------------------------------------------------
+# The public entry point
+# ---------------------------------------------------------------------------------------
+def _check_images(images: Tensor) -> None:
+    if images.ndim != 4 or images.shape[1] != 3:
+        raise ValueError(f"images must be a (B, 3, H, W) tensor; got shape {tuple(images.shape)}")
+
+
+def compile_for_inference(
+    model: KeypointNet,
+    device: str | torch.device = "cpu",
+    precision: str = "fp32",
+    *,
+    tile: int = DEFAULT_TILE,
+    fuse: bool = True,
+    flag_margin_px: float = DEFAULT_FLAG_MARGIN_PX,
+    guard_px: float = DEFAULT_GUARD_PX,
+    num_threads: int | None = None,
+    warmup: tuple[int, int, int] | None = None,
+) -> InferenceFn:
+    """A callable mapping images to keypoints.
+
+    Args:
+        model: a KeypointNet (its O-Net provides the flag). Not modified, except that
+            ``precision="fp32"`` moves it to ``device`` and puts it in eval mode.
         device: where to run.
-        precision: ``fp32`` (eager reference).
+        precision: one of :data:`PRECISIONS` (see the module docstring). ``fp32`` is the
+            eager reference; ``auto`` is the fastest path this device supports.
+        tile, fuse, flag_margin_px, guard_px: :class:`FastKeypointNet` options (fast paths only).
+        num_threads: if given, ``torch.set_num_threads`` (process-wide) for CPU paths;
+            ONNX Runtime gets the same count.
+        warmup: optional (B, H, W): run one dummy batch now, so that the first real frame
+            does not pay for oneDNN primitive creation or ONNX Runtime's first run.
     Returns:
         fn(images (B, 3, H, W) float in [0, 1]) -> dict with ``uv`` (B, N, 2) pixels,
-        ``z`` (B, N) and ``flag`` (B,), float32 on the CPU-or-device of the input.
+        ``z`` (B, N) and ``flag`` (B,), float32 on ``device``.
     """
-    if precision != "fp32":
-        raise ValueError(f"precision must be 'fp32', got {precision!r}")
-    model = model.to(device).eval()
+    device = torch.device(device)
+    precision = resolve_precision(precision, device)
+    if num_threads is not None:
+        torch.set_num_threads(num_threads)
+    if device.type == "cuda":
+        torch.backends.cudnn.benchmark = True  # fixed input sizes: let cuDNN pick its kernels once
+    logger.debug("inference on %s with precision %s", device, precision)
+
+    if precision == "fp32":
+        model = model.to(device).eval()
+        net: Callable[[Tensor], dict[str, Tensor]] = model
+    elif precision == "onnx":
+        if device.type != "cpu":
+            raise ValueError(f"precision 'onnx' runs on the CPU (ONNX Runtime); got device {device}")
+        from .export import onnx_inference_session  # onnxruntime is an optional dependency
+
+        net = onnx_inference_session(model, num_threads=num_threads or torch.get_num_threads())
+    else:
+        dtype = torch.bfloat16 if precision == "bf16" else torch.float32
+        # Built from the weights and BatchNorm running statistics: the model's mode is irrelevant.
+        net = FastKeypointNet(model, dtype, tile=tile, fuse=fuse, flag_margin_px=flag_margin_px, guard_px=guard_px).to(device).eval()
 
     @torch.inference_mode()
     def run(images: Tensor) -> dict[str, Tensor]:
-        out = model(images.to(device))
+        _check_images(images)
+        out = net(images.to(device, torch.float32, non_blocking=True))
         return {"uv": out["uv"].float(), "z": out["z"].float(), "flag": out["flag"].float()}
 
+    if warmup is not None:
+        b, h, w = warmup
+        run(torch.zeros(b, 3, h, w, device=device))
     return run
+
+
+
+# ---------------------------------------------------------------------------------------
+# A stand-in for a trained network (benchmarks, tests)
+# ---------------------------------------------------------------------------------------
+def stand_in_model(cfg: ModelConfig, images: Tensor, seed: int = 0, sharpness: float = 40.0) -> KeypointNet:
+    """A deterministic stand-in for a trained KeypointNet, to time and check inference paths.
+
+    A freshly initialised network has BatchNorm statistics (0, 1) that do not fit its
+    activations and nearly flat logit maps whose expectations sit at the image centre,
+    which would hide any low-precision error. Here the BatchNorm statistics are
+    calibrated on ``images`` (as training sets them) and each logit head (keypoints and
+    O-Net) becomes a matched filter: map i scores every pixel's 3x3 feature patch
+    against the patch at a random pixel p_i of ``images[0]``, scaled so that p_i scores
+    ``sharpness`` above the mean. On ``images[0]`` the maps are peaky at p_i, like a
+    trained model's; on other images they respond wherever the features look alike,
+    often at several places (the hard case for low precision).
+
+    Args:
+        cfg: network shape.
+        images: (B, 3, H, W) RGB in [0, 1], a few real-looking images.
+        seed: weight and p_i seed (the global RNG state is left untouched).
+        sharpness: logit of p_i above the mean patch.
+    Returns:
+        the model in eval mode, on the CPU.
+    """
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        model = KeypointNet(cfg)
+        B, _, H, W = images.shape
+        picks = torch.stack([torch.randint(H // 8, H - H // 8, (cfg.num_keypoints + 2,)), torch.randint(W // 8, W - W // 8, (cfg.num_keypoints + 2,))], 1)
+    bns = [m for m in model.modules() if isinstance(m, nn.BatchNorm2d)]
+    with torch.no_grad():
+        for bn in bns:  # cumulative average over the calibration batch
+            bn.reset_running_stats()
+            bn.momentum = None
+        model.train()(images)
+        for bn in bns:
+            bn.momentum = cfg.bn_momentum
+        model.eval()
+        first = images[:1]
+        if model.onet is not None:
+            _matched_filter(model.onet.head, model.onet.backbone(first), picks[-2:], sharpness)
+            flag = model.onet(first)["flag"]
+        else:
+            flag = torch.zeros(1)
+        feat = model.backbone(torch.cat([first, flag.view(1, 1, 1, 1).expand(1, 1, H, W)], dim=1))
+        _matched_filter(model.logit_head, feat, picks[: cfg.num_keypoints], sharpness)
+    return model
+
+
+def _matched_filter(head: nn.Conv2d, feat: Tensor, picks: Tensor, sharpness: float) -> None:
+    """Set a 3x3 head so that output map i is ``sharpness`` * <patch - mean, patch_i - mean> / |patch_i - mean|^2.
+
+    Args:
+        head: conv with C_in = C, C_out = len(picks), 3x3, padding 1.
+        feat: (1, C, H, W) features.
+        picks: (N, 2) (row, column) pixels.
+    """
+    C, W = feat.shape[1], feat.shape[-1]
+    cols = F.unfold(feat, 3, padding=1)[0]  # (9C, HW), ordered like the conv weight (C, 3, 3)
+    mean = cols.mean(dim=1)
+    a = cols[:, picks[:, 0] * W + picks[:, 1]].T - mean  # (N, 9C)
+    w = sharpness * a / (a * a).sum(dim=1, keepdim=True)
+    head.weight.copy_(w.reshape(-1, C, 3, 3))
+    head.bias.copy_(-(w @ mean))

@@ -1,0 +1,193 @@
+"""The fast inference paths against the eager float32 reference.
+
+The model is :func:`kpn_core.fast.stand_in_model`: random weights with BatchNorm
+statistics calibrated on real photographs (scikit-image's samples) and matched-filter
+heads, so that keypoint maps are peaky on the first image (like a trained model's)
+and multi-modal on the others (the case where low precision moves keypoints).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import skimage.data
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from kpn_core.checkpoint import save_model
+from kpn_core.cli import main as kpn_main
+from kpn_core.config import ModelConfig
+from kpn_core.export import OnnxKeypointNet
+from kpn_core.fast import (
+    FastKeypointNet,
+    batch_to_space,
+    compile_for_inference,
+    fold_batchnorm,
+    keypoint_sensitivity_px,
+    resolve_precision,
+    space_to_batch,
+    stand_in_model,
+)
+from kpn_core.model import spatial_softmax
+
+PHOTOS = ("astronaut.png", "chelsea.png", "coffee.png", "rocket.jpg", "motorcycle_left.png", "color.png")
+
+
+def photos(size: int, names=PHOTOS) -> torch.Tensor:
+    """(B, 3, size, size) RGB in [0, 1]: centred square crops of scikit-image's sample photographs."""
+    root = Path(skimage.data.__file__).parent
+    out = []
+    for name in names:
+        bgr = cv2.imread(str(root / name), cv2.IMREAD_COLOR)
+        h, w = bgr.shape[:2]
+        s = min(h, w)
+        crop = bgr[(h - s) // 2 : (h - s) // 2 + s, (w - s) // 2 : (w - s) // 2 + s, ::-1]
+        out.append(cv2.resize(np.ascontiguousarray(crop), (size, size), interpolation=cv2.INTER_AREA))
+    return torch.from_numpy(np.stack(out)).permute(0, 3, 1, 2).float() / 255
+
+
+@pytest.fixture(scope="module")
+def paper128():
+    """(model, images, eager reference outputs) for the paper network at 128 px."""
+    images = photos(128)
+    model = stand_in_model(ModelConfig.paper(), images[:4])
+    ref = compile_for_inference(model, "cpu", "fp32")(images)
+    return model, images, ref
+
+
+def max_uv_diff(a: dict, b: dict) -> torch.Tensor:
+    """(B,) max keypoint difference per image, pixels."""
+    return (a["uv"] - b["uv"]).abs().amax(dim=(1, 2))
+
+
+def test_fold_batchnorm_equals_conv_then_bn():
+    torch.manual_seed(0)
+    conv = nn.Conv2d(5, 7, 3, padding=2, dilation=2, bias=True).double()
+    bn = nn.BatchNorm2d(7, eps=1e-3).double().eval()
+    with torch.no_grad():
+        bn.running_mean.normal_()
+        bn.running_var.uniform_(0.2, 3.0)
+        bn.weight.normal_()
+        bn.bias.normal_()
+    x = torch.randn(2, 5, 11, 13, dtype=torch.float64)
+    w, b = fold_batchnorm(conv, bn)
+    got = F.conv2d(x, w.double(), b.double(), padding=2, dilation=2)
+    torch.testing.assert_close(got, bn(conv(x)), rtol=1e-6, atol=1e-6)  # float32 weights
+
+
+@pytest.mark.parametrize("d,k", [(8, 8), (16, 8), (4, 4), (8, 2)])
+def test_dilated_conv_on_polyphase_subimages_is_exact(d, k):
+    torch.manual_seed(0)
+    x = torch.randn(2, 6, 32, 48)
+    w = torch.randn(5, 6, 3, 3)
+    direct = F.conv2d(x, w, padding=d, dilation=d)
+    sub = space_to_batch(x, k)
+    assert sub.shape == (2 * k * k, 6, 32 // k, 48 // k)
+    torch.testing.assert_close(sub[k * k + 1 * k + 0], x[1, :, 1::k, 0::k])  # sub-image (b=1, i=1, j=0)
+    tiled = batch_to_space(F.conv2d(sub, w, padding=d // k, dilation=d // k), k)
+    torch.testing.assert_close(tiled, direct, rtol=1e-5, atol=1e-4)
+    torch.testing.assert_close(batch_to_space(space_to_batch(x, k), k), x, rtol=0, atol=0)
+
+
+def test_fp32_fast_matches_eager(paper128):
+    model, images, ref = paper128
+    assert (ref["uv"] - 63.5).norm(dim=-1).amax(dim=1).min() > 10  # not all keypoints at the image centre
+    out = compile_for_inference(model, "cpu", "fp32-fast")(images)
+    assert max_uv_diff(out, ref).max() < 1e-2
+    torch.testing.assert_close(out["z"], ref["z"], rtol=0, atol=1e-3)
+    torch.testing.assert_close(out["flag"], ref["flag"], rtol=0, atol=0)
+
+
+def test_fast_path_without_tiling_or_fusion_and_odd_size():
+    """100 px is not a multiple of the tile: the direct dilated path runs; small config."""
+    images = photos(100, PHOTOS[:2])
+    model = stand_in_model(ModelConfig.small(), images)
+    ref = compile_for_inference(model, "cpu", "fp32")(images)
+    for kw in ({}, {"tile": 0, "fuse": False}):
+        out = compile_for_inference(model, "cpu", "fp32-fast", **kw)(images)
+        assert max_uv_diff(out, ref).max() < 1e-2, kw
+        torch.testing.assert_close(out["flag"], ref["flag"], rtol=0, atol=0)
+
+
+def test_bf16_within_half_pixel_of_eager(paper128):
+    model, images, ref = paper128
+    net = FastKeypointNet(model, torch.bfloat16)
+    with torch.inference_mode():
+        out = net(images)
+    assert max_uv_diff(out, ref).max() <= 0.5
+    torch.testing.assert_close(out["flag"], ref["flag"], rtol=0, atol=0)
+    torch.testing.assert_close(out["z"], ref["z"], rtol=0.02, atol=0)  # bf16 depth maps: about 1 %
+    # The guard must not hide bf16: on the peaky first image bf16 itself is used and close.
+    bare = FastKeypointNet(model, torch.bfloat16, guard_px=0.0)
+    with torch.inference_mode():
+        first = bare(images[:1])
+        net(images[:1])
+    assert net.last_rechecks["keypoints"] == 0
+    assert max_uv_diff(first, ref)[0] <= 0.05
+
+
+def test_sensitivity_bound_flags_the_images_bf16_moves(paper128):
+    """Where bare bf16 moves a keypoint by more than the guard threshold, the bound is larger."""
+    model, images, ref = paper128
+    bare = FastKeypointNet(model, torch.bfloat16, guard_px=0.0)
+    with torch.inference_mode():
+        out = bare(images)
+        B, _, H, W = images.shape
+        x = torch.cat([images, out["flag"].view(B, 1, 1, 1).expand(B, 1, H, W)], dim=1)
+        maps = bare.maps(x.bfloat16().contiguous(memory_format=torch.channels_last))
+    N = model.cfg.num_keypoints
+    bound = keypoint_sensitivity_px(spatial_softmax(maps[:, :N]), maps[:, :N], bare.rel_err)  # (B, N)
+    err = (out["uv"] - ref["uv"]).abs().amax(dim=-1)  # (B, N)
+    assert err.max() > 0.1  # bare bf16 does move some keypoints here (else this test shows nothing)
+    assert (err <= bound + 0.01).all()  # first order: holds up to rounding on delta-like maps
+
+
+def test_sensitivity_of_a_delta_map_is_zero_and_of_two_modes_is_half_their_distance():
+    logits = torch.full((1, 2, 16, 16), -1e4)
+    logits[0, 0, 5, 7] = 0.0  # one mode
+    logits[0, 1, 2, 2] = logits[0, 1, 2, 12] = 0.0  # two equal modes 10 px apart
+    prob = spatial_softmax(logits)
+    bound = keypoint_sensitivity_px(prob, logits, rel_err=1.0) / logits.flatten(2).std(dim=-1)
+    torch.testing.assert_close(bound, torch.tensor([[0.0, 5.0]]), rtol=0, atol=1e-4)
+
+
+def test_flag_recheck_recomputes_ambiguous_samples_in_fp32(paper128):
+    model, images, ref = paper128
+    net = FastKeypointNet(model, torch.bfloat16, flag_margin_px=1e6)  # every sample is "ambiguous"
+    with torch.inference_mode():
+        out = net(images)
+    assert net.last_rechecks["flag"] == len(images)
+    torch.testing.assert_close(out["flag"], ref["flag"], rtol=0, atol=0)
+
+
+def test_fp32_is_the_eager_model_and_precisions_are_validated(paper128):
+    model, images, _ = paper128
+    with torch.inference_mode():
+        eager = model(images[:2])
+    out = compile_for_inference(model, "cpu", "fp32")(images[:2])
+    assert torch.equal(out["uv"], eager["uv"]) and torch.equal(out["flag"], eager["flag"])
+    assert resolve_precision("auto", torch.device("cpu")) in ("bf16", "fp32-fast")
+    assert resolve_precision("bf16", torch.device("cpu")) == "bf16"
+    with pytest.raises(ValueError, match="'fp64'"):
+        compile_for_inference(model, "cpu", "fp64")
+    with pytest.raises(ValueError, match=r"\(3, 128, 128\)"):
+        compile_for_inference(model, "cpu", "fp32-fast")(images[0])
+
+
+def test_onnx_export_runs_in_onnxruntime_and_matches_eager(tmp_path):
+    images = photos(64, PHOTOS[:3])
+    model = stand_in_model(ModelConfig.small(), images)
+    path = save_model(tmp_path / "model", model)
+    out = tmp_path / "kpn.onnx"
+    assert kpn_main(["export", str(path), "--onnx", str(out)]) == 0
+    assert kpn_main(["export", str(path), "--onnx", str(out)]) == 2  # exists, no --force
+    ref = compile_for_inference(model, "cpu", "fp32")(images)
+    got = OnnxKeypointNet(out)(images)
+    assert max_uv_diff(got, ref).max() < 1e-2
+    torch.testing.assert_close(got["flag"], ref["flag"], rtol=0, atol=0)
+    # Dynamic axes: another batch size and image size run without re-export.
+    odd = photos(48, PHOTOS[:1])
+    torch.testing.assert_close(OnnxKeypointNet(out)(odd)["uv"], compile_for_inference(model, "cpu", "fp32")(odd)["uv"], rtol=0, atol=1e-2)
