@@ -26,6 +26,7 @@ import rclpy
 import torch
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseWithCovarianceStamped
+from rcl_interfaces.srv import GetParameters
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import qos_profile_sensor_data
@@ -215,11 +216,15 @@ def stop_node(proc: subprocess.Popen) -> tuple[int, str]:
 @pytest.fixture(scope="module")
 def nodes(pip_prefix, model_path, dds_env):
     """Two nodes started at once: default names, and everything remapped."""
+    # Reliable input here, so that every frame of a test arrives (best effort may lose a
+    # fragmented image under load); the remapped node keeps the best-effort default.
     default = start_node(pip_prefix, ["-p", f"model:={model_path}", "-p", "use_compressed:=true",
-                                      "-p", "diagnostics_period:=0.5"])
+                                      "-p", "diagnostics_period:=0.5", "-p", "image_qos.reliability:=reliable"])
+    params = model_path.parent / "params.yaml"  # a parameter file, as launch files pass them
+    params.write_text(f"/**:\n  ros__parameters:\n    model: {model_path}\n    reference: first\n    image_qos:\n      depth: 2\n")
     remapped = start_node(pip_prefix, ["-r", "__node:=kpn_remapped", "-r", "image:=/cam/image_raw",
                                        "-r", "keypoints:=/cam/kp", "-r", "relative_pose:=/cam/pose",
-                                       "-p", f"model:={model_path}", "-p", "reference:=first"])
+                                       "--params-file", str(params)])
     procs = {"default": default, "remapped": remapped}
     yield procs
     for p in procs.values():
@@ -262,6 +267,19 @@ def connect(client: Client, proc: subprocess.Popen, publisher, outputs: list[str
         publisher.publish(image(9000 + k))
         k += 1
         time.sleep(0.25)
+
+
+def send_best_effort(client: Client, pub, msg, outputs: list, tries: int = 4) -> None:
+    """Publish ``msg`` until an output carries its stamp (a best-effort link may lose it)."""
+    key = cv.header_key(msg.header)
+    for _ in range(tries):
+        pub.publish(msg)
+        try:
+            client.wait_for(lambda: key in by_stamp(outputs), 3, "")
+            return
+        except AssertionError:
+            continue
+    raise AssertionError(f"no output for frame {key} after {tries} tries")
 
 
 def by_stamp(msgs) -> dict:
@@ -389,17 +407,22 @@ def test_reset_reference_service(client, nodes):
     assert np.any(np.asarray(p1.covariance) != 0)
 
 
-def test_remapped_names_and_clean_shutdown_on_sigint(client, nodes):
+def test_remapped_names_parameter_file_and_clean_shutdown_on_sigint(client, nodes):
     pub = client.node.create_publisher(Image, "/cam/image_raw", qos_profile_sensor_data)
     kps = client.listen(PointCloud2, "/cam/kp")
     poses = client.listen(PoseWithCovarianceStamped, "/cam/pose")
     proc = nodes["remapped"]
     connect(client, proc, pub, ["/cam/kp", "/cam/pose"])
     assert "/kpn_remapped/reset_reference" in dict(client.node.get_service_names_and_types())
+    get = client.node.create_client(GetParameters, "/kpn_remapped/get_parameters")
+    assert get.wait_for_service(timeout_sec=10)
+    future = get.call_async(GetParameters.Request(names=["reference", "image_qos.depth", "model"]))
+    client.wait_for(future.done, 10, "get_parameters")
+    values = future.result().values
+    assert (values[0].string_value, values[1].integer_value) == ("first", 2)  # from the parameter file
     frames = [image(600), image(601)]
     for msg in frames:
-        pub.publish(msg)
-        client.wait_for(lambda: cv.header_key(msg.header) in by_stamp(poses), 10, "relative_pose on /cam/pose")
+        send_best_effort(client, pub, msg, poses)
     assert {cv.header_key(m.header) for m in frames} <= set(by_stamp(kps))
     code, out = stop_node(proc)
     assert code == 0, out
@@ -449,8 +472,7 @@ def test_relative_pose_of_a_known_motion_with_the_shipped_model(client, pip_pref
         time.sleep(0.3)
         frames = [cv.make_test_image(rgb[i], "rgb8", header(700 + i)) for i in range(2)]
         for msg in frames:
-            pub.publish(msg)
-            client.wait_for(lambda: cv.header_key(msg.header) in by_stamp(poses), 10, "relative_pose")
+            send_best_effort(client, pub, msg, poses)
         p = by_stamp(poses)[cv.header_key(frames[1].header)].pose.pose
         from scipy.spatial.transform import Rotation
 
