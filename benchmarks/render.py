@@ -34,15 +34,16 @@ def timed_render(category: str, models: int, pairs: int, size: int, workers: int
 
 
 def measure(category: str, models: int, pairs: int, size: int, workers: int) -> dict:
+    timed_render(category, workers, 2, size, workers)  # warm-up: imports, fork server, caches
     m1, m2 = models * workers, 2 * models * workers
     t1 = timed_render(category, m1, pairs, size, workers)
     t2 = timed_render(category, m2, pairs, size, workers)
     n1, n2 = 2 * pairs * m1, 2 * pairs * m2
-    steady = (n2 - n1) / max(t2 - t1, 1e-9)
+    steady = (n2 - n1) / (t2 - t1) if t2 > t1 else None  # None: too noisy to tell (a busy machine)
     return {
         "workers": workers, "images": n2, "seconds": round(t2, 3),
-        "images_per_s": round(n2 / t2, 1), "steady_images_per_s": round(steady, 1),
-        "per_core": round(n2 / t2 / workers, 1), "steady_per_core": round(steady / workers, 1),
+        "images_per_s": round(n2 / t2, 1), "steady_images_per_s": steady and round(steady, 1),
+        "per_core": round(n2 / t2 / workers, 1), "steady_per_core": steady and round(steady / workers, 1),
     }
 
 

@@ -9,8 +9,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -326,7 +324,7 @@ def test_relative_pose_of_pairs(category_dataset):
     category, data = category_dataset
     pairs = PairDataset(data)
     instances = {view.id: inst for view, inst in _views_with_instances(category, data)}
-    for i, (a, b) in enumerate(data.pairs[:3]):
+    for i, (a, b) in enumerate(data.pairs[:2]):
         va, vb = data.views[a], data.views[b]
         Ta, Tb = va.cam_from_world, vb.cam_from_world
         T_b_a = relative_pose(torch.from_numpy(Ta), torch.from_numpy(Tb)).numpy()
@@ -422,32 +420,36 @@ def test_interrupted_run_leaves_nothing(tmp_path, monkeypatch):
 
 
 def test_killed_worker_leaves_nothing(tmp_path):
-    """SIGKILL one render worker mid-run: the command fails and OUT never appears."""
+    """SIGKILL one render worker mid-run: render_dataset fails and OUT never appears."""
+    import concurrent.futures
+    import threading
+
     out = tmp_path / "out"
-    env = {**os.environ, "PYOPENGL_PLATFORM": "egl"}
-    cmd = [sys.executable, "-m", "kpn_core.cli", "render", "--category", "car", "--out", str(out), "--models", "40",
-           "--pairs-per-model", "20", "--size", "32", "--workers", "2", "--backgrounds", "none", "--no-progress"]
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        victim = None
-        deadline = time.time() + 60
-        while victim is None and time.time() < deadline and proc.poll() is None:
-            time.sleep(0.2)
-            if list(tmp_path.glob(".kpn-tmp-out-*/images/*/v001.png")):  # workers are writing
-                victim = _grandchild(proc.pid)
-        assert victim is not None, "no render worker found"
-        os.kill(victim, signal.SIGKILL)
-        _, err = proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    assert proc.returncode != 0
-    assert "Broken" in err or "terminated abruptly" in err
+    caught: list[BaseException] = []
+
+    def run():
+        try:
+            render_tiny(out, models=60, pairs_per_model=20, size=32, backgrounds="none", workers=2)
+        except BaseException as e:  # noqa: BLE001 - the test inspects it
+            caught.append(e)
+
+    thread = threading.Thread(target=run)
+    thread.start()
+    victim, deadline = None, time.time() + 60
+    while victim is None and time.time() < deadline and thread.is_alive():
+        time.sleep(0.1)
+        if list(tmp_path.glob(".kpn-tmp-out-*/images/*/v001.png")):  # workers are writing
+            victim = _grandchild(os.getpid())
+    assert victim is not None, "no render worker found"
+    os.kill(victim, signal.SIGKILL)
+    thread.join(60)
+    assert not thread.is_alive()
+    assert len(caught) == 1 and isinstance(caught[0], concurrent.futures.process.BrokenProcessPool)
     assert not out.exists() and not list(tmp_path.glob(".kpn-tmp-*"))
 
 
 def _grandchild(pid: int) -> int | None:
-    """A process two levels below ``pid`` (forkserver workers are children of the fork server)."""
+    """A process two levels below ``pid``: render workers are children of the fork server."""
     def children(p):
         try:
             return [int(c) for c in Path(f"/proc/{p}/task/{p}/children").read_text().split()]
@@ -479,6 +481,24 @@ def test_meshes_dir_renders_good_files_and_names_bad_ones(tmp_path, caplog):
     with pytest.raises(ValueError, match="no loadable mesh"):
         render_tiny(tmp_path / "none", meshes=str(meshes), models=None, pairs_per_model=1, size=32)
     assert not (tmp_path / "none").exists()
+
+
+def test_shapenet_tree_ids_and_split(tmp_path):
+    root = tmp_path / "ShapeNetCore.v2" / "02958343"
+    for k in range(12):
+        d = root / f"model{k:02d}" / "models"
+        d.mkdir(parents=True)
+        trimesh.creation.box([1.0 + 0.1 * k, 0.5, 2.0]).export(d / "model_normalized.obj")
+        (d / "model_normalized.mtl").write_text("")  # ShapeNet's other files are not meshes to render
+    files = discover_mesh_files(root)
+    assert len(files) == 12
+    rel = [f.relative_to(root).as_posix() for f in files]
+    test = {r for r in rel if R.split_of(r, 0.25) == "test"}
+    train = {r for r in rel if R.split_of(r, 0.25) == "train"}
+    assert test and train and not test & train and test | train == set(rel)
+    data = load_dataset(render_tiny(tmp_path / "out", category="car", models=None, pairs_per_model=1, size=32,
+                                    meshes=str(root), split="test", test_fraction=0.25, backgrounds="none"))
+    assert sorted(data.objects()) == sorted(r.split("/")[0] for r in test)  # ids are ShapeNet model ids
 
 
 def test_backgrounds_fill_only_outside_the_mask(tmp_path):

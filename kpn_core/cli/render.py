@@ -35,7 +35,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--category", required=True, choices=CATEGORIES, help="object category")
     p.add_argument("--out", required=True, help="dataset directory to create")
     p.add_argument("--models", type=int, default=d.models,
-                   help="number of object instances (default: 100 procedural, or every file of --meshes)")
+                   help="number of object instances (default: 100 procedural; with --meshes: every file, or the first MODELS)")
     p.add_argument("--pairs-per-model", type=int, default=d.pairs_per_model, help="view pairs per instance (default: %(default)s)")
     p.add_argument("--size", type=int, default=d.size, help="image side in pixels (default: %(default)s)")
     p.add_argument("--seed", type=int, default=d.seed, help="random seed; another seed gives other instances (default: %(default)s)")
