@@ -322,3 +322,15 @@ def test_cli_predict_K_file(model_file, tmp_path, capsys):
     bad = tmp_path / "K.json"
     bad.write_text("[[1, 2], [3, 4]]")
     assert main(["predict", "--ckpt", str(model_file), str(img), "--K", str(bad)]) == 2
+
+
+@pytest.mark.parametrize("precision", ["auto", "fp32-fast"])
+def test_fast_paths_agree_with_the_reference(precision):
+    """The Detector runs kpn_core.fast's other paths; keypoints stay within its 0.5 px guard."""
+    model = small_model()
+    imgs = [random_image(48, 64, seed=s) for s in range(3)]
+    ref = Detector(model)(imgs)
+    fast = Detector(model, precision=precision)(imgs)
+    for r, f in zip(ref, fast):
+        np.testing.assert_allclose(f.uv, r.uv, atol=0.5 * 48 / SIZE)
+        assert f.flag == r.flag

@@ -6,6 +6,7 @@ from pathlib import Path
 
 from ..checkpoint import load_model, resolve_model_path
 from ..eval import evaluate, write_report
+from ..fast import PRECISIONS
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -20,7 +21,12 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--data", required=True, help="test dataset directory (kpn dataset format)")
     p.add_argument("--out", required=True, metavar="REPORT", help="report directory")
     p.add_argument("--device", default="cpu", help="torch device (default: cpu)")
-    p.add_argument("--precision", default="fp32", help="inference precision passed to kpn_core.fast (default: fp32)")
+    p.add_argument(
+        "--precision",
+        default="fp32",
+        choices=PRECISIONS,
+        help="inference path (kpn_core.fast): fp32 is the exact reference, auto the fastest for the device (default: fp32)",
+    )
     p.add_argument("--batch", type=int, default=32, help="views per network call (default: 32)")
     p.add_argument("--workers", type=int, default=2, help="image-loading processes (default: 2)")
     p.add_argument("--grid", type=int, default=32, metavar="N", help="views in keypoints_grid.png (0: none; default: 32)")

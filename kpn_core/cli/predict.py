@@ -14,6 +14,7 @@ import numpy as np
 
 from ..checkpoint import atomic_write, resolve_model_path
 from ..data import read_rgb
+from ..fast import PRECISIONS
 from ..predict import Detector
 from ..viz import draw_points, save_png
 
@@ -30,7 +31,12 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--json", metavar="OUT", help="write all predictions to this JSON file ('-' for stdout)")
     p.add_argument("--overlay", metavar="DIR", help="write each image with its keypoints drawn to DIR/<name>_keypoints.png")
     p.add_argument("--device", default="cpu", help="torch device (default: cpu)")
-    p.add_argument("--precision", default="fp32", help="inference precision passed to kpn_core.fast (default: fp32)")
+    p.add_argument(
+        "--precision",
+        default="fp32",
+        choices=PRECISIONS,
+        help="inference path (kpn_core.fast): fp32 is the exact reference, auto the fastest for the device (default: fp32)",
+    )
     p.add_argument("--batch", type=int, default=16, help="images per network call (default: 16)")
     p.add_argument("--crop", type=int, nargs=4, metavar=("X0", "Y0", "W", "H"), help="crop box in input pixels, for every image (default: centred square)")
     cam = p.add_argument_group("intrinsics of the input images (default: the model's training camera, scaled to the crop)")
