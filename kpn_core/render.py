@@ -37,7 +37,7 @@ import logging
 import math
 import multiprocessing
 import zlib
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Iterator, NamedTuple
 
@@ -465,7 +465,6 @@ class _Job:
     object_id: str
     cams: np.ndarray  # (V, 4, 4)
     mesh_file: str | None = None
-    backgrounds: list[Path] = field(default_factory=list)
 
 
 @dataclass
@@ -479,14 +478,14 @@ class _Result:
 _WORKER: dict = {}
 
 
-def _init_worker(cfg: RenderConfig, K: np.ndarray, root: str) -> None:
-    """Per-process state: the EGL renderer, K and the dataset's temporary root."""
+def _init_worker(cfg: RenderConfig, K: np.ndarray, root: str, backgrounds: list[Path]) -> None:
+    """Per-process state: the EGL renderer, K, the dataset's temporary root, the background files."""
     # Mesa's software rasterizer (llvmpipe, used when there is no GPU) otherwise starts
     # one thread per core in every worker; rasterizing a small image in the calling
     # thread is faster than synchronizing them, and workers already use the cores.
     # Only read when the first EGL display opens; a user's own setting wins.
     os.environ.setdefault("LP_NUM_THREADS", "0")
-    _WORKER.update(cfg=cfg, K=K, root=Path(root), renderer=Renderer(cfg.size, K, cfg.distance))
+    _WORKER.update(cfg=cfg, K=K, root=Path(root), backgrounds=backgrounds, renderer=Renderer(cfg.size, K, cfg.distance))
 
 
 def _close_worker() -> None:
@@ -527,10 +526,10 @@ def _render_job(job: _Job) -> _Result:
             return _Result(job.index, job.object_id, [], str(e))
     renderer.set_instance(instance, np.random.default_rng(seeds["lights"]))
     bg_rng = np.random.default_rng(seeds["backgrounds"])
-    photos = []
-    if job.backgrounds:
-        picks = bg_rng.choice(len(job.backgrounds), size=min(BACKGROUNDS_PER_INSTANCE, len(job.backgrounds)), replace=False)
-        photos = [p for p in (load_background(job.backgrounds[i], cfg.size) for i in picks) if p is not None]
+    files, photos = _WORKER["backgrounds"], []
+    if files:
+        picks = bg_rng.choice(len(files), size=min(BACKGROUNDS_PER_INSTANCE, len(files)), replace=False)
+        photos = [p for p in (load_background(files[i], cfg.size) for i in picks) if p is not None]
     # Huffman-only deflate is faster than the default strategy and smaller on photos;
     # masks (two values) compress best with the default one.
     png_rgb = [cv2.IMWRITE_PNG_COMPRESSION, cfg.png_compression, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY]
@@ -590,13 +589,13 @@ def _mesh_sources(cfg: RenderConfig) -> tuple[Path | None, list[Path | None]]:
     return root, files[: cfg.models] if cfg.models else files
 
 
-def _jobs(cfg: RenderConfig, mesh_root: Path | None, sources: list[Path | None], backgrounds: list[Path]) -> Iterator[_Job]:
+def _jobs(cfg: RenderConfig, mesh_root: Path | None, sources: list[Path | None]) -> Iterator[_Job]:
     for i, src in enumerate(sources):
         cams = sample_cameras(np.random.default_rng(instance_seeds(cfg.seed, i)["cameras"]), 2 * cfg.pairs_per_model, cfg)
-        yield _Job(i, object_id(cfg, i, src, mesh_root), cams, None if src is None else str(src), backgrounds)
+        yield _Job(i, object_id(cfg, i, src, mesh_root), cams, None if src is None else str(src))
 
 
-def _run_jobs(cfg: RenderConfig, root: Path, jobs: Iterator[_Job]) -> Iterator[_Result]:
+def _run_jobs(cfg: RenderConfig, root: Path, backgrounds: list[Path], jobs: Iterator[_Job]) -> Iterator[_Result]:
     """Results in job order, from this process (workers == 1) or a process pool.
 
     Workers come from a forkserver: they start from a clean process (no inherited
@@ -605,7 +604,7 @@ def _run_jobs(cfg: RenderConfig, root: Path, jobs: Iterator[_Job]) -> Iterator[_
     """
     K = intrinsics(cfg)  # here, so workers never import torch (kpn_core.geometry)
     if cfg.workers == 1:
-        _init_worker(cfg, K, str(root))
+        _init_worker(cfg, K, str(root), backgrounds)
         try:
             yield from map(_render_job, jobs)
         finally:
@@ -613,7 +612,7 @@ def _run_jobs(cfg: RenderConfig, root: Path, jobs: Iterator[_Job]) -> Iterator[_
         return
     ctx = multiprocessing.get_context("forkserver")
     ctx.set_forkserver_preload(["kpn_core.render"])
-    with concurrent.futures.ProcessPoolExecutor(cfg.workers, mp_context=ctx, initializer=_init_worker, initargs=(cfg, K, str(root))) as pool:
+    with concurrent.futures.ProcessPoolExecutor(cfg.workers, mp_context=ctx, initializer=_init_worker, initargs=(cfg, K, str(root), backgrounds)) as pool:
         window: collections.deque = collections.deque()
         try:
             for job in jobs:
@@ -721,7 +720,7 @@ def render_dataset(out: str | os.PathLike, config: RenderConfig | None = None, *
         picked: list[dict] = []
         bar = tqdm(total=len(sources) * 2 * cfg.pairs_per_model, unit="img", disable=not progress, desc=f"render {cfg.category}")
         with bar:
-            for res in _run_jobs(cfg, writer.root, _jobs(cfg, mesh_root, sources, backgrounds)):
+            for res in _run_jobs(cfg, writer.root, backgrounds, _jobs(cfg, mesh_root, sources)):
                 if res.error:
                     failed.append(res.error)
                     logger.warning("skipping mesh: %s", res.error)
