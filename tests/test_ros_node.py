@@ -26,7 +26,8 @@ import rclpy
 import torch
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseWithCovarianceStamped
-from rcl_interfaces.srv import GetParameters
+from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+from rcl_interfaces.srv import DescribeParameters, GetParameters, SetParameters
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import qos_profile_sensor_data
@@ -405,6 +406,30 @@ def test_reset_reference_service(client, nodes):
     # The frame after a reset is the reference: exactly the identity, zero covariance.
     assert np.all(np.asarray(p0.covariance) == 0) and p0.pose.orientation.w == 1.0
     assert np.any(np.asarray(p1.covariance) != 0)
+
+
+def call(client: Client, srv_type, name: str, request):
+    srv = client.node.create_client(srv_type, name)
+    assert srv.wait_for_service(timeout_sec=10), name
+    future = srv.call_async(request)
+    client.wait_for(future.done, 10, f"{name} response")
+    return future.result()
+
+
+def test_parameters_have_descriptors_and_are_validated_at_runtime(client, nodes):
+    described = call(client, DescribeParameters, "/keypoint_node/describe_parameters",
+                     DescribeParameters.Request(names=["model", "reference", "image_qos.depth"])).descriptors
+    assert [d.read_only for d in described] == [True, False, True]
+    assert "previous" in described[1].additional_constraints and described[0].description
+
+    def set_string(name, value):
+        p = Parameter(name=name, value=ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=value))
+        return call(client, SetParameters, "/keypoint_node/set_parameters", SetParameters.Request(parameters=[p])).results[0]
+
+    bad = set_string("reference", "sideways")
+    assert not bad.successful and "previous or first" in bad.reason
+    assert not set_string("model", "/elsewhere.safetensors").successful  # read-only
+    assert set_string("reference", "previous").successful
 
 
 def test_remapped_names_parameter_file_and_clean_shutdown_on_sigint(client, nodes):
