@@ -383,6 +383,12 @@ def _tile(rng: np.random.Generator, color: np.ndarray, pattern: str, bright: boo
         m = np.ones_like(xx)
     amp = {"flat": 0.05, "speckle": 0.35}.get(pattern, 0.2)
     m = m * (1.0 + 0.5 * amp * coarse + amp * fine)
+    if pattern != "flat":  # light and dark spots: blobs at several scales for a DoG/SIFT detector
+        spots = np.zeros((n, n), np.float32)
+        for _ in range(int(rng.integers(12, 30))):
+            centre = tuple(int(c) for c in rng.integers(0, n, 2))
+            cv2.circle(spots, centre, int(rng.uniform(0.01, 0.06) * n) + 1, float(rng.choice([-1.0, 1.0])), -1, cv2.LINE_AA)
+        m = m * (1.0 + 0.3 * cv2.GaussianBlur(spots, (0, 0), 0.6))
     if bright:
         m = 0.9 + 0.1 * (m - m.mean())
     rgb = np.clip(m[..., None] * color[None, None, :], 0, 1)
