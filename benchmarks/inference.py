@@ -1,0 +1,214 @@
+"""Inference latency: the eager float32 reference against the fast path, in one run.
+
+Prints one JSON object per configuration (JSON Lines) with ``eager_fp32_ms``,
+``fast_ms``, ``speedup``, ``max_keypoint_diff_px`` and the machine. Both paths are timed
+on the same inputs, interleaved call by call (so that load from other processes hits
+both alike), warm-up excluded; times are medians.
+
+    .venv/bin/python benchmarks/inference.py                  # paper net, 128 px, batch 1 and 8
+    .venv/bin/python benchmarks/inference.py --sweep --onnx   # + 96 px, small net; + ONNX Runtime
+    .venv/bin/python benchmarks/inference.py --model RUN/model.safetensors --device cuda
+
+Without ``--model`` the network is :func:`kpn_core.fast.stand_in_model` (random weights,
+BatchNorm calibrated on photographs, peaky matched-filter heads): timing does not
+depend on the weights, and keypoint differences are measured on photographs where
+its maps are both peaky and multi-modal. Timed frames are the peaky photograph
+(the guard's float32 recheck does not run); ``guard_recheck_fraction`` says how often
+it ran on the difference photographs.
+
+FLOPs are counted from the convolutions' shapes (multiply-adds x 2). The bf16 peak
+assumes AMX: one TDPBF16PS (16 x 16 x 32 multiply-adds) per 16 cycles per core, i.e.
+1024 FLOP/cycle/core, at the nominal clock from /proc/cpuinfo, times the threads used.
+"""
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from torch import nn
+
+from kpn_core.checkpoint import load_model
+from kpn_core.config import ModelConfig
+from kpn_core.fast import FastKeypointNet, compile_for_inference, cpu_flags, resolve_precision, stand_in_model
+from kpn_core.model import KeypointNet
+
+PHOTOS = ("astronaut.png", "chelsea.png", "coffee.png", "rocket.jpg", "motorcycle_left.png", "color.png", "retina.jpg", "hubble_deep_field.jpg")
+AMX_BF16_FLOP_PER_CYCLE = 1024
+AVX512_FP32_FLOP_PER_CYCLE = 64  # two 16-lane FMA units
+
+
+def photos(size: int) -> torch.Tensor:
+    """(8, 3, size, size) RGB in [0, 1]: centred crops of scikit-image's sample photographs."""
+    import skimage.data
+
+    root = Path(skimage.data.__file__).parent
+    out = []
+    for name in PHOTOS:
+        bgr = cv2.imread(str(root / name), cv2.IMREAD_COLOR)
+        h, w = bgr.shape[:2]
+        s = min(h, w)
+        crop = np.ascontiguousarray(bgr[(h - s) // 2 : (h - s) // 2 + s, (w - s) // 2 : (w - s) // 2 + s, ::-1])
+        out.append(cv2.resize(crop, (size, size), interpolation=cv2.INTER_AREA))
+    return torch.from_numpy(np.stack(out)).permute(0, 3, 1, 2).float() / 255
+
+
+def conv_flops(model: KeypointNet, size: int) -> float:
+    """FLOPs (2 x multiply-adds) of all convolutions for one size x size image."""
+    macs = 0
+
+    def hook(mod: nn.Conv2d, _inp, out):
+        nonlocal macs
+        macs += out.numel() // out.shape[0] * mod.in_channels // mod.groups * mod.kernel_size[0] * mod.kernel_size[1]
+
+    handles = [m.register_forward_hook(hook) for m in model.modules() if isinstance(m, nn.Conv2d)]
+    with torch.inference_mode():
+        model.cpu().eval()(torch.zeros(1, 3, size, size))
+    for h in handles:
+        h.remove()
+    return 2.0 * macs
+
+
+def cpu_info() -> dict:
+    name, mhz = platform.processor(), None
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                name = line.split(":", 1)[1].strip()
+            elif line.startswith("cpu MHz") and mhz is None:
+                mhz = float(line.split(":", 1)[1])
+    except OSError:
+        pass
+    flags = cpu_flags()
+    return {
+        "cpu": name,
+        "cpu_mhz": mhz,
+        "logical_cpus": os.cpu_count(),
+        "threads": torch.get_num_threads(),
+        "amx_bf16": "amx_bf16" in flags,
+        "avx512_bf16": "avx512_bf16" in flags,
+    }
+
+
+def time_interleaved(fns: dict, x: torch.Tensor, repeats: int, warmup: int, sync) -> dict[str, list[float]]:
+    """Milliseconds per call of each fn, calls interleaved; warm-up calls dropped."""
+    times: dict[str, list[float]] = {k: [] for k in fns}
+    for i in range(warmup + repeats):
+        for name, fn in fns.items():
+            sync()
+            t0 = time.perf_counter()
+            fn(x)
+            sync()
+            if i >= warmup:
+                times[name].append((time.perf_counter() - t0) * 1e3)
+    return times
+
+
+def bench(args, cfg_name: str, size: int, batch: int, model: KeypointNet | None, device: torch.device) -> dict:
+    cfg = ModelConfig.paper(image_size=size) if cfg_name == "paper" else ModelConfig.small(image_size=size)
+    images = photos(size)
+    if model is None:
+        model = stand_in_model(cfg, images[:4])
+    precision = resolve_precision(args.precision, device)
+    t0 = time.perf_counter()
+    eager = compile_for_inference(model, device, "fp32")
+    fast = compile_for_inference(model, device, precision)
+    fast(images[:batch].to(device))  # first call: oneDNN primitive creation / cuDNN autotuning
+    build_s = time.perf_counter() - t0
+    fns = {"eager": eager, "fast": fast}
+    if args.onnx and device.type == "cpu":
+        fns["onnx"] = compile_for_inference(model, device, "onnx")
+    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
+    x = images[:1].repeat(batch, 1, 1, 1).to(device)
+    repeats = max(5, args.repeats // batch)
+    times = time_interleaved(fns, x, repeats, args.warmup, sync)
+    med = {k: statistics.median(v) for k, v in times.items()}
+
+    ref = eager(images.to(device))
+    net = FastKeypointNet(model, torch.bfloat16 if precision == "bf16" else torch.float32).to(device)
+    with torch.inference_mode():
+        out = net(images.to(device))
+    diff = (out["uv"] - ref["uv"]).abs().amax(dim=(1, 2))
+    flops = conv_flops(model, size) * batch
+    fast_s = med["fast"] / 1e3
+    result = {
+        "config": cfg_name,
+        "image_size": size,
+        "batch": batch,
+        "device": str(device),
+        "precision": precision,
+        "eager_fp32_ms": round(med["eager"], 2),
+        "fast_ms": round(med["fast"], 2),
+        "speedup": round(med["eager"] / med["fast"], 2),
+        "fast_ms_per_image": round(med["fast"] / batch, 2),
+        "fast_fps": round(1e3 * batch / med["fast"], 1),
+        "max_keypoint_diff_px": round(float(diff.max()), 4),
+        "median_keypoint_diff_px": round(float(diff.median()), 4),
+        "max_depth_rel_diff": round(float(((out["z"] - ref["z"]).abs() / ref["z"].abs()).max()), 4),
+        "flags_equal": bool(torch.equal(out["flag"], ref["flag"])),
+        "guard_recheck_fraction": round(net.last_rechecks["keypoints"] / len(images), 3),
+        "flag_recheck_fraction": round(net.last_rechecks["flag"] / len(images), 3),
+        "diff_images": len(images),
+        "build_s": round(build_s, 2),
+        "gflop_per_image": round(flops / batch / 1e9, 2),
+        "achieved_gflops": round(flops / fast_s / 1e9, 1),
+        "repeats": repeats,
+        "model": args.model or "stand_in_model (random weights, calibrated BatchNorm, matched-filter heads)",
+    }
+    if "onnx" in med:
+        result["onnx_fp32_ms"] = round(med["onnx"], 2)
+    if device.type == "cpu":
+        info = cpu_info()
+        result.update(info)
+        if info["cpu_mhz"]:
+            per_cycle = AMX_BF16_FLOP_PER_CYCLE if precision == "bf16" else AVX512_FP32_FLOP_PER_CYCLE
+            peak = per_cycle * info["cpu_mhz"] * 1e6 * info["threads"]
+            result["peak_gflops_assumed"] = round(peak / 1e9, 1)
+            result["fraction_of_peak"] = round(flops / fast_s / peak, 3)
+            result["ms_at_peak"] = round(flops / peak * 1e3, 2)
+    else:
+        result["gpu"] = torch.cuda.get_device_name(device)
+    result["torch"] = torch.__version__
+    result["date"] = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%dT%H:%MZ")
+    result["load_average_1min"] = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
+    return result
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--model", help="a trained model file (default: a stand-in with the --config shape)")
+    p.add_argument("--config", default="paper", choices=("paper", "small"), help="network shape without --model")
+    p.add_argument("--size", type=int, default=128, help="image side (default: 128)")
+    p.add_argument("--batch", type=int, nargs="+", default=[1, 8], help="batch sizes (default: 1 8)")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--precision", default="auto", choices=("auto", "bf16", "fp32-fast"), help="fast path precision (default: auto)")
+    p.add_argument("--threads", type=int, help="torch.set_num_threads (default: torch's choice)")
+    p.add_argument("--repeats", type=int, default=30, help="timed calls at batch 1 (fewer for larger batches)")
+    p.add_argument("--warmup", type=int, default=3)
+    p.add_argument("--onnx", action="store_true", help="also time the ONNX Runtime path (CPU)")
+    p.add_argument("--sweep", action="store_true", help="also the paper net at 96 px and the small net at 128 and 64 px (batch 1)")
+    args = p.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    device = torch.device(args.device)
+    model = load_model(args.model)[0] if args.model else None
+    cfg_name = "trained" if model is not None else args.config
+    runs = [(cfg_name, args.size, b) for b in args.batch]
+    if args.sweep and model is None:
+        runs += [("paper", 96, 1), ("small", 128, 1), ("small", 64, 1)]
+    for cfg, size, batch in runs:
+        print(json.dumps(bench(args, cfg, size, batch, model, device)), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
