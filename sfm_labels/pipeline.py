@@ -205,7 +205,7 @@ def _build(cfg, work, threads, pairs_mode, timer, report, t_start):
     _refuse_if_failed(G.input_gates(n_in, None, cfg.gates), report)
 
     db = work / "database.db"
-    scale = staged.images[0].scale
+    scale = staged.size[1] / staged.original_size[1]  # --focal is in pixels of the (common) input size
     with timer.stage("features"):
         R.extract_features(db, staged_dir, staged.names, staged.size, cfg.camera_model,
                            cfg.focal * scale if cfg.focal else None, max(staged.size), threads=threads,
@@ -230,7 +230,7 @@ def _build(cfg, work, threads, pairs_mode, timer, report, t_start):
 
     with timer.stage("gates"):
         gates = G.model_gates(model, n_in, cfg.gates, focal_fixed=cfg.focal is not None)
-        report["reconstruction"] = _model_summary(model, n_in)
+        report["reconstruction"] = _model_summary(model, staged)
         _refuse_if_failed(gates, report)
         masks = None
         if cfg.masks is not None:
@@ -274,14 +274,16 @@ def _stem(name: str) -> str:
     return Path(name).stem
 
 
-def _model_summary(model: R.SparseModel, n_in: int) -> dict:
+def _model_summary(model: R.SparseModel, staged: I.StagedInput) -> dict:
     cam = model.camera
+    n_in = len(staged.images)
+    registered = set(model.names)
     disp, monotonic = radial_displacement(cam)
     return {
         "models_built": model.num_models,
         "registered": len(model.names),
         "registered_fraction": len(model.names) / max(n_in, 1),
-        "unregistered": [],
+        "unregistered": [im.source for im in staged.images if im.name not in registered],
         "points3D": int(len(model.points)),
         "mean_reprojection_error_px": model.mean_reprojection_error(),
         "track_length": {"mean": float(np.mean(model.track_length)) if len(model.points) else 0.0,
@@ -293,7 +295,6 @@ def _model_summary(model: R.SparseModel, n_in: int) -> dict:
 
 def _write(cfg, staged, model, obj, masks, pairs, report, timer, t_start) -> Path:
     by_name = {im.name: im for im in staged.images}
-    report["reconstruction"]["unregistered"] = [str(im.source) for im in staged.images if im.name not in set(model.names)]
     object_id = cfg.object_id or Path(cfg.video or cfg.images).stem
     K_pin = model.camera.K
     dropped: list[str] = []

@@ -294,13 +294,20 @@ def test_stage_images_needs_a_mask_per_image(tmp_path):
         images.stage_images(src, tmp_path / "staged", masks_dir=masks)
 
 
-def test_stage_video_every_nth_frame(orbit_seq, tmp_path):
+@pytest.fixture(scope="session")
+def orbit_video(orbit_seq, tmp_path_factory):
+    """The orbit's frames as an MJPG video (frame k = frame_{k:03d}.png)."""
     root, _ = orbit_seq
-    video = tmp_path / "clip.avi"
+    video = tmp_path_factory.mktemp("video") / "clip.avi"
     w = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10, (320, 320))
     for k in range(12):
         w.write(cv2.imread(str(root / "images" / f"frame_{k:03d}.png")))
     w.release()
+    return video
+
+
+def test_stage_video_every_nth_frame(orbit_video, tmp_path):
+    video = orbit_video
     staged = images.stage_video(video, tmp_path / "staged", every=5, keep_dir=tmp_path / "frames")
     assert [im.source for im in staged.images] == [0, 5, 10]
     assert staged.names == ["frame_000000.png", "frame_000005.png", "frame_000010.png"]
@@ -412,6 +419,22 @@ def test_accuracy_pycolmap_synthetic(colmap_built):
 def test_accuracy_rendered_orbit_with_masks(orbit_built):
     out, truth = orbit_built
     _check_accuracy(out, truth)
+
+
+def test_video_input_with_the_global_mapper(orbit_video, orbit_seq, tmp_path, capsys):
+    _, truth = orbit_seq
+    out = tmp_path / "ds"
+    rc, line = run_cli(["build", "--video", orbit_video, "--every", "1", "--out", out, "--mapper", "global",
+                        "--threads", "2", "--size", "64", "--pairs", "3"], capsys)
+    assert rc == 0, line
+    ds = load_dataset(out)
+    assert all(v.extra["source_video"] == "clip.avi" for v in ds.views.values())
+    assert all(abs(int(ds.views[a].extra["source_image"]) - int(ds.views[b].extra["source_image"])) <= 3
+               for a, b in ds.pairs)
+    # video frame k is the orbit's frame_{k:03d}.png
+    est = {f"frame_{v.extra['source_image']:03d}.png": v.cam_from_world for v in ds.views.values()}
+    figures = evaluate.summarize(*evaluate.relative_pose_errors(est, truth.poses))
+    assert figures["rotation_median_deg"] <= MAX_MEDIAN_ROT_DEG and figures["rotation_auc5"] >= MIN_AUC5, figures
 
 
 # ----------------------------------------------------------------------------- the output as training data
