@@ -196,10 +196,17 @@ def client(dds_env):
     c.close()
 
 
-def start_node(pip_prefix: Path, ros_args: list[str]) -> subprocess.Popen:
+def start_node(pip_prefix: Path, ros_args: list[str], log: Path) -> subprocess.Popen:
+    """The node as ros2 run starts it; its output goes to ``log`` (a pipe nobody reads could fill)."""
     exe = ros2run_executable("kpn_ros", "keypoint_node", str(pip_prefix))
-    return subprocess.Popen([exe, "--ros-args", *ros_args], env=prefix_env(pip_prefix),
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    with open(log, "w") as f:
+        proc = subprocess.Popen([exe, "--ros-args", *ros_args], env=prefix_env(pip_prefix), stdout=f, stderr=subprocess.STDOUT)
+    proc.log_path = log
+    return proc
+
+
+def node_output(proc: subprocess.Popen) -> str:
+    return proc.log_path.read_text()
 
 
 def stop_node(proc: subprocess.Popen) -> tuple[int, str]:
@@ -207,25 +214,27 @@ def stop_node(proc: subprocess.Popen) -> tuple[int, str]:
     if proc.poll() is None:
         proc.send_signal(signal.SIGINT)
     try:
-        out, _ = proc.communicate(timeout=20)
+        proc.wait(timeout=20)
     except subprocess.TimeoutExpired:
         proc.kill()
-        out, _ = proc.communicate()
-    return proc.returncode, out
+        proc.wait()
+    return proc.returncode, node_output(proc)
 
 
 @pytest.fixture(scope="module")
-def nodes(pip_prefix, model_path, dds_env):
+def nodes(pip_prefix, model_path, dds_env, tmp_path_factory):
     """Two nodes started at once: default names, and everything remapped."""
+    logs = tmp_path_factory.mktemp("logs")
     # Reliable input here, so that every frame of a test arrives (best effort may lose a
     # fragmented image under load); the remapped node keeps the best-effort default.
     default = start_node(pip_prefix, ["-p", f"model:={model_path}", "-p", "use_compressed:=true",
-                                      "-p", "diagnostics_period:=0.5", "-p", "image_qos.reliability:=reliable"])
+                                      "-p", "diagnostics_period:=0.5", "-p", "image_qos.reliability:=reliable"],
+                         logs / "default.log")
     params = model_path.parent / "params.yaml"  # a parameter file, as launch files pass them
     params.write_text(f"/**:\n  ros__parameters:\n    model: {model_path}\n    reference: first\n    image_qos:\n      depth: 2\n")
     remapped = start_node(pip_prefix, ["-r", "__node:=kpn_remapped", "-r", "image:=/cam/image_raw",
                                        "-r", "keypoints:=/cam/kp", "-r", "relative_pose:=/cam/pose",
-                                       "--params-file", str(params)])
+                                       "--params-file", str(params)], logs / "remapped.log")
     procs = {"default": default, "remapped": remapped}
     yield procs
     for p in procs.values():
@@ -252,7 +261,7 @@ def connect(client: Client, proc: subprocess.Popen, publisher, outputs: list[str
     """
     def alive():
         if proc.poll() is not None:
-            raise AssertionError(f"node exited with {proc.returncode}: {proc.stdout.read()}")
+            raise AssertionError(f"node exited with {proc.returncode}: {node_output(proc)}")
         return True
 
     def discovered():
@@ -309,7 +318,9 @@ def test_keypoints_pose_markers_and_debug_image_for_each_frame(client, nodes):
     for msg in sent:
         pub.publish(msg)
         client.wait_for(lambda: cv.header_key(msg.header) in by_stamp(kps), 10, f"keypoints of frame {msg.header.stamp}")
-    client.wait_for(lambda: len(poses) >= len(sent) and len(markers) >= len(sent) and len(debug) >= len(sent), 10, "all outputs")
+    keys = {cv.header_key(m.header) for m in sent}
+    client.wait_for(lambda: keys <= set(by_stamp(poses)) and keys <= set(by_stamp(debug))
+                    and keys <= {cv.header_key(a.markers[0].header) for a in markers}, 10, "every output of every frame")
     kp, pose, dbg = by_stamp(kps), by_stamp(poses), by_stamp(debug)
     for msg in sent:
         key = cv.header_key(msg.header)
@@ -466,7 +477,7 @@ def orbit_camera(azimuth_deg: float, elevation_deg: float, distance: float) -> n
     return look_at(torch.tensor(eye), torch.zeros(3, dtype=torch.float64), torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)).numpy()
 
 
-def test_relative_pose_of_a_known_motion_with_the_shipped_model(client, pip_prefix, dds_env):
+def test_relative_pose_of_a_known_motion_with_the_shipped_model(client, pip_prefix, dds_env, tmp_path):
     """Two renders of a held-out procedural object, 40 degrees apart in azimuth: the node's
     relative_pose (default model, no model parameter) must recover the motion."""
     from kpn_core.checkpoint import read_header
@@ -485,7 +496,7 @@ def test_relative_pose_of_a_known_motion_with_the_shipped_model(client, pip_pref
     T_true = relative_pose(torch.from_numpy(cams[0]), torch.from_numpy(cams[1])).numpy()  # points_b = T points_a
 
     proc = start_node(pip_prefix, ["-r", "__node:=kpn_trained", "-r", "image:=/trained/image",
-                                   "-r", "camera_info:=/trained/camera_info", "-r", "relative_pose:=/trained/pose"])
+                                   "-r", "camera_info:=/trained/camera_info", "-r", "relative_pose:=/trained/pose"], tmp_path / "trained.log")
     try:
         pub = client.node.create_publisher(Image, "/trained/image", 10)
         info_pub = client.node.create_publisher(CameraInfo, "/trained/camera_info", 10)
