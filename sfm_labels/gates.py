@@ -2,9 +2,10 @@
 
 Wrong labels poison fine-tuning, so every gate is a plain, reported number with a
 threshold (:class:`GateConfig`), and a sequence passes only when all of them pass.
-Two gates run before mapping (:func:`input_gates`: enough distinct images, and the
-camera moved, judged from raw feature matches), the rest on the model
-(:func:`model_gates`). Pairs are judged one by one (:func:`covisible_points`).
+Two gates run before mapping (:func:`images_gate`, :func:`motion_gate`: enough
+distinct images, and the camera moved, judged from raw feature matches), the rest on
+the model (:func:`model_gates`, :func:`viewpoint_gate`). Pairs are judged one by one
+(:func:`covisible_points`, :func:`pairs_gate`).
 """
 from __future__ import annotations
 
@@ -78,12 +79,12 @@ class Gate:
         return {"name": self.name, "value": v, "threshold": self.threshold, "passed": self.passed, "reason": self.reason}
 
 
-def _at_least(name: str, value: float, lo: float, reason: str) -> Gate:
+def at_least(name: str, value: float, lo: float, reason: str) -> Gate:
     ok = bool(np.isfinite(value) and value >= lo)
     return Gate(name, float(value), f">= {lo:g}", ok, "" if ok else reason)
 
 
-def _at_most(name: str, value: float, hi: float, reason: str) -> Gate:
+def at_most(name: str, value: float, hi: float, reason: str) -> Gate:
     ok = bool(np.isfinite(value) and value <= hi)
     return Gate(name, float(value), f"<= {hi:g}", ok, "" if ok else reason)
 
@@ -96,24 +97,24 @@ def static_pair_fraction(motions: list[PairMotion], cfg: GateConfig) -> tuple[fl
     return float(np.mean(static)), len(motions)
 
 
-def input_gates(num_images: int, motions: list[PairMotion] | None, cfg: GateConfig) -> list[Gate]:
-    """Gates that need no model: enough distinct images, and a camera that moved.
+def images_gate(num_images: int, cfg: GateConfig) -> Gate:
+    """Enough distinct images to reconstruct anything (checked before any SfM)."""
+    return at_least("distinct_images", num_images, cfg.min_images,
+                    f"only {num_images} distinct image(s); need at least {cfg.min_images} views from a moving camera")
+
+
+def motion_gate(motions: list[PairMotion], cfg: GateConfig) -> Gate:
+    """The camera moved, judged from raw matches before mapping.
 
     A camera that did not move (or an object moved in front of a static camera and
     a textured background) leaves most raw matches at the same pixel in both views.
     """
-    gates = [
-        _at_least("distinct_images", num_images, cfg.min_images,
-                  f"only {num_images} distinct image(s); need at least {cfg.min_images} views from a moving camera")
-    ]
-    if motions is not None:
-        frac, n = static_pair_fraction(motions, cfg)
-        gates.append(_at_most(
-            "static_pair_fraction", frac, cfg.max_static_pair_fraction,
-            f"the camera did not move: in {round(frac * n)} of {n} matched image pairs most features stayed "
-            f"within {cfg.static_px:g} px (static camera, or only the object moved in front of it)",
-        ))
-    return gates
+    frac, n = static_pair_fraction(motions, cfg)
+    return at_most(
+        "static_pair_fraction", frac, cfg.max_static_pair_fraction,
+        f"the camera did not move: in {round(frac * n)} of {n} matched image pairs most features stayed "
+        f"within {cfg.static_px:g} px (static camera, or only the object moved in front of it)",
+    )
 
 
 def rotation_spread_deg(cam_from_world: np.ndarray) -> float:
@@ -169,13 +170,13 @@ def model_gates(model: SparseModel, num_images: int, cfg: GateConfig, focal_fixe
     track = float(np.mean(model.track_length)) if len(model.track_length) else 0.0
     err = model.mean_reprojection_error()
     gates = [
-        _at_least("registered_images", n, cfg.min_registered,
+        at_least("registered_images", n, cfg.min_registered,
                   f"only {n} image(s) registered; need {cfg.min_registered}"),
-        _at_least("registered_fraction", n / max(num_images, 1), cfg.min_registered_fraction,
+        at_least("registered_fraction", n / max(num_images, 1), cfg.min_registered_fraction,
                   f"only {n} of {num_images} images registered"),
-        _at_most("mean_reprojection_error_px", err, cfg.max_reprojection_error_px,
+        at_most("mean_reprojection_error_px", err, cfg.max_reprojection_error_px,
                  f"mean reprojection error {err:.2f} px is too large"),
-        _at_least("mean_track_length", track, cfg.min_track_length,
+        at_least("mean_track_length", track, cfg.min_track_length,
                   f"3D points are seen by only {track:.2f} views on average"),
     ]
     focal_ok = focal_fixed or cfg.min_focal_ratio <= focal_ratio <= cfg.max_focal_ratio
@@ -190,12 +191,24 @@ def model_gates(model: SparseModel, num_images: int, cfg: GateConfig, focal_fixe
                             + ("" if monotonic else " and folds the image over")),
     ))
     base = baseline_ratio(model)
-    gates.append(_at_least("baseline_ratio", base, cfg.min_baseline_ratio,
+    gates.append(at_least("baseline_ratio", base, cfg.min_baseline_ratio,
                            f"the camera barely moved: camera centres span {base:.3f} x the scene depth"))
     rot = rotation_spread_deg(model.cam_from_world)
-    gates.append(_at_least("rotation_spread_deg", rot, cfg.min_rotation_spread_deg,
+    gates.append(at_least("rotation_spread_deg", rot, cfg.min_rotation_spread_deg,
                            f"the camera barely turned: at most {rot:.1f} deg between two views"))
     return gates
+
+
+def viewpoint_gate(centers: np.ndarray, target: np.ndarray, cfg: GateConfig) -> Gate:
+    """Enough different viewpoints of the object (needs the object centre, so after normalization)."""
+    spread = viewpoint_spread_deg(centers, target)
+    return at_least("viewpoint_spread_deg", spread, cfg.min_viewpoint_spread_deg,
+                    f"the views cover only {spread:.1f} deg around the object")
+
+
+def pairs_gate(num_accepted: int, cfg: GateConfig) -> Gate:
+    """At least one pair survived the covisibility check."""
+    return at_least("accepted_pairs", num_accepted, 1, f"no pair of views shares {cfg.min_covisible} 3D points")
 
 
 def covisible_points(model: SparseModel, a: str, b: str) -> int:

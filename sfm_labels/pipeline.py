@@ -202,7 +202,7 @@ def _build(cfg, work, threads, pairs_mode, timer, report, t_start):
         "original_size": list(staged.original_size),
         "sfm_image_size": list(staged.size),
     }
-    _refuse_if_failed(G.input_gates(n_in, None, cfg.gates), report)
+    _refuse_if_failed([G.images_gate(n_in, cfg.gates)], report)
 
     db = work / "database.db"
     scale = staged.size[1] / staged.original_size[1]  # --focal is in pixels of the (common) input size
@@ -218,7 +218,7 @@ def _build(cfg, work, threads, pairs_mode, timer, report, t_start):
         motions = R.pair_motions(db, cfg.gates.static_px)
     frac, n_pairs = G.static_pair_fraction(motions, cfg.gates)
     report["matching"] = {"method": method, "matched_pairs": n_pairs, "static_pair_fraction": round(frac, 4)}
-    _refuse_if_failed(G.input_gates(n_in, motions, cfg.gates)[1:], report)
+    _refuse_if_failed([G.motion_gate(motions, cfg.gates)], report)
 
     with timer.stage("mapping"):
         best = R.map_images(db, staged_dir, work / "sparse", cfg.mapper, cfg.focal is not None, threads, cfg.seed,
@@ -239,9 +239,7 @@ def _build(cfg, work, threads, pairs_mode, timer, report, t_start):
             model, sim, obj = N.normalize(model, masks, DEFAULT_CAMERA_DISTANCE)
         except ValueError as e:
             raise Refused([str(e)], report) from None
-        spread = G.viewpoint_spread_deg(model.centers, np.zeros(3))
-        vgate = G._at_least("viewpoint_spread_deg", spread, cfg.gates.min_viewpoint_spread_deg,
-                            f"the views cover only {spread:.1f} deg around the object")
+        vgate = G.viewpoint_gate(model.centers, np.zeros(3), cfg.gates)  # the object is the origin now
         report["normalization"] = {
             "centre_from": "masks" if masks is not None else "points",
             "object_points": int(obj.sum()),
@@ -262,8 +260,7 @@ def _build(cfg, work, threads, pairs_mode, timer, report, t_start):
                                  "reason": f"{n_co} covisible points < {cfg.gates.min_covisible}"})
         report["pairs"] = {"mode": str(cfg.pairs), "candidates": len(accepted) + len(rejected),
                            "accepted": len(accepted), "rejected": len(rejected), "rejected_pairs": rejected}
-        _refuse_if_failed([G._at_least("accepted_pairs", len(accepted), 1,
-                                       f"no pair of views shares {cfg.gates.min_covisible} 3D points")], report)
+        _refuse_if_failed([G.pairs_gate(len(accepted), cfg.gates)], report)
 
     with timer.stage("views"):
         out = _write(cfg, staged, model, obj, masks, accepted, report, timer, t_start)

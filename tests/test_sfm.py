@@ -7,7 +7,6 @@ of SfM each on two cores).
 """
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
