@@ -417,8 +417,9 @@ def composite(rgb: np.ndarray, alpha: np.ndarray, background: np.ndarray | None)
     """
     if background is None:
         return rgb
-    out = rgb.astype(np.uint16) * 255 + (255 - alpha[..., None]).astype(np.uint16) * background
-    return ((out + 127) // 255).astype(np.uint8)
+    a3 = cv2.merge([alpha, alpha, alpha])
+    # cv2 arithmetic saturates and rounds in C: bg - bg * a / 255 + rgb, no float images
+    return cv2.add(rgb, cv2.subtract(background, cv2.multiply(background, a3, scale=1.0 / 255.0)))
 
 
 # ----------------------------------------------------------------------------- landmarks
@@ -443,15 +444,17 @@ def landmark_visibility(landmarks: np.ndarray, cam_from_world: np.ndarray, K: np
     z = p[:, 2]
     uv = (p @ K.T)[:, :2] / np.maximum(z, 1e-9)[:, None]
     h, w = depth.shape
-    vis = np.zeros(len(p), bool)
-    for i, ((u, v), zi) in enumerate(zip(uv, z)):
-        c, r = int(round(u)), int(round(v))
-        if zi <= 0 or not (0 <= c < w and 0 <= r < h):
-            continue
-        win = depth[max(0, r - 1) : r + 2, max(0, c - 1) : c + 2]
-        win = win[win > 0]
-        vis[i] = win.size > 0 and bool(np.any(np.abs(win - zi) < tol) or zi < win.min())
-    return vis
+    c, r = np.round(uv).astype(np.int64).T  # (L,) pixel of each landmark
+    inside = (z > 0) & (c >= 0) & (c < w) & (r >= 0) & (r < h)
+    padded = np.pad(depth, 1)  # zeros = background around the border
+    offsets = np.array([(dr, dc) for dr in (0, 1, 2) for dc in (0, 1, 2)])
+    rows = np.clip(r, 0, h - 1)[:, None] + offsets[:, 0]
+    cols = np.clip(c, 0, w - 1)[:, None] + offsets[:, 1]
+    win = padded[rows, cols]  # (L, 9) rendered depths around each landmark
+    on = win > 0
+    near = np.where(on, np.abs(win - z[:, None]) < tol, False).any(1)
+    in_front = np.where(on, z[:, None] < win, True).all(1)  # nearer than every surface around it
+    return inside & on.any(1) & (near | in_front)
 
 
 # ----------------------------------------------------------------------------- jobs
