@@ -224,8 +224,9 @@ def _build(cfg, work, threads, pairs_mode, timer, report, t_start):
         best = R.map_images(db, staged_dir, work / "sparse", cfg.mapper, cfg.focal is not None, threads, cfg.seed,
                             cfg.timeout)
     if best is None:
-        raise Refused(["COLMAP could not build any model: no image pair with enough matches and parallax "
-                       "(did the camera move around the object?)"], report)
+        _refuse_if_failed([G.Gate("model_built", 0.0, ">= 1", False,
+                                  "COLMAP could not build any model: no image pair with enough matches and "
+                                  "parallax (did the camera move around the object?)")], report)
     model = R.load_model(best, staged.names)
 
     with timer.stage("gates"):

@@ -245,6 +245,36 @@ def test_rotation_spread_matches_scipy():
     assert gates.rotation_spread_deg(T) == pytest.approx(25.0)
 
 
+def _toy_model(centers: np.ndarray, focal: float = 500.0, k: float = 0.0) -> reconstruct.SparseModel:
+    """Cameras at ``centers`` looking at the origin, 200 points near it, exact observations."""
+    from kpn_core.geometry import look_at
+
+    e = torch.from_numpy(centers)
+    T = look_at(e, torch.zeros_like(e), torch.tensor([0.0, 0.0, 1.0], dtype=e.dtype).expand_as(e)).numpy()
+    K = np.array([[focal, 0, 319.5], [0, focal, 239.5], [0, 0, 1]])
+    cam = C.Camera("SIMPLE_RADIAL", 640, 480, K, np.array([k, 0, 0, 0]))
+    X = np.random.default_rng(12).uniform(-1, 1, (200, 3))
+    names = [f"{i}.png" for i in range(len(T))]
+    obs_uv = {n: C.project(cam, X @ T[i, :3, :3].T + T[i, :3, 3]) for i, n in enumerate(names)}
+    obs_point = {n: np.arange(len(X)) for n in names}
+    return reconstruct.SparseModel(cam, names, T, X, np.full(len(X), len(T)), np.full(len(X), 0.4), obs_uv, obs_point)
+
+
+def test_model_gates_pass_an_orbit_and_name_what_is_wrong_otherwise():
+    az = np.radians(np.arange(6) * 20.0)
+    orbit = 7.0 * np.stack([np.cos(az), np.sin(az), np.full(6, 0.4)], 1)
+    cfg = gates.GateConfig()
+    assert not gates.failed(gates.model_gates(_toy_model(orbit), 6, cfg))
+    bad = {g.name: g for g in gates.failed(gates.model_gates(_toy_model(orbit, focal=100.0), 13, cfg))}
+    assert set(bad) == {"focal_ratio", "registered_fraction"}
+    assert "implausible focal length 100 px" in bad["focal_ratio"].reason
+    assert [g.name for g in gates.failed(gates.model_gates(_toy_model(orbit, k=-1.5), 6, cfg))] == ["distortion"]
+    shaking = orbit[:1] + np.random.default_rng(13).normal(scale=0.01, size=(6, 3))  # one spot, tiny motion
+    bad = {g.name for g in gates.failed(gates.model_gates(_toy_model(shaking), 6, cfg))}
+    assert bad == {"baseline_ratio", "rotation_spread_deg"}
+    assert gates.covisible_points(_toy_model(orbit), "0.png", "5.png") == 200
+
+
 def test_cli_defaults_equal_the_library_defaults():
     parser = cli.build_parser()
     args = parser.parse_args(["build", "--images", "x", "--out", "y"])
@@ -380,9 +410,14 @@ def test_refuses_static_camera(orbit_seq, tmp_path, capsys):
 def test_refuses_object_turning_in_front_of_a_static_camera(tmp_path, capsys):
     src = tmp_path / "turntable"
     synthetic.orbit_sequence(src, num_frames=6, size=256, arc_deg=60, turntable=True)
-    rc, line = run_cli(["build", "--images", src, "--out", tmp_path / "out", "--threads", "2"], capsys)
+    old = tmp_path / "out"
+    old.mkdir()
+    (old / "marker").write_text("previous dataset")
+    rc, line = run_cli(["build", "--images", src, "--out", old, "--threads", "2", "--force"], capsys)
     assert rc == 3 and "the camera did not move" in line
-    assert not (tmp_path / "out").exists()
+    # a refused run replaces nothing and leaves no half-written sibling behind
+    assert sorted(p.name for p in old.iterdir()) == ["marker"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out", "turntable"]
 
 
 def test_refuses_existing_out_and_bad_arguments(colmap_seq, tmp_path, capsys):
