@@ -481,8 +481,12 @@ class _Result:
 _WORKER: dict = {}
 
 
-def _init_worker(cfg: RenderConfig, K: np.ndarray, root: str, backgrounds: list[Path]) -> None:
+def _init_worker(cfg: RenderConfig, K: np.ndarray, root: str, backgrounds: list[Path], pool: bool = False) -> None:
     """Per-process state: the EGL renderer, K, the dataset's temporary root, the background files."""
+    if pool:  # Ctrl-C reaches the whole process group; only the parent should act on it
+        import signal
+
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
     # Mesa's software rasterizer (llvmpipe, used when there is no GPU) otherwise starts
     # one thread per core in every worker; rasterizing a small image in the calling
     # thread is faster than synchronizing them, and workers already use the cores.
@@ -615,7 +619,7 @@ def _run_jobs(cfg: RenderConfig, root: Path, backgrounds: list[Path], jobs: Iter
         return
     ctx = multiprocessing.get_context("forkserver")
     ctx.set_forkserver_preload(["kpn_core.render"])
-    with concurrent.futures.ProcessPoolExecutor(cfg.workers, mp_context=ctx, initializer=_init_worker, initargs=(cfg, K, str(root), backgrounds)) as pool:
+    with concurrent.futures.ProcessPoolExecutor(cfg.workers, mp_context=ctx, initializer=_init_worker, initargs=(cfg, K, str(root), backgrounds, True)) as pool:
         window: collections.deque = collections.deque()
         try:
             for job in jobs:
