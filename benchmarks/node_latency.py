@@ -7,7 +7,9 @@
 Starts the node (``python -m kpn_ros.keypoint_node``) as a subprocess on a private
 ROS domain (localhost, UDPv4), publishes camera frames (``--size``, ``--encoding``)
 at ``--rate`` Hz with the header stamp set at publication, and receives
-``keypoints``. Latency is receive time minus header stamp (one machine, one clock):
+``keypoints``, both over reliable QoS by default (``--reliability best_effort`` measures
+the node's default input QoS, where FastDDS with default socket buffers loses most
+fragmented 640x480 frames before they reach the node). Latency is receive time minus header stamp (one machine, one clock):
 transport in, decoding, inference, packing and transport out. The first
 ``--warmup`` seconds are not counted. Printed: frames in / out, output rate, drop
 rate, latency p50 / p95 / max, and p50 in each third of the run (a queue would show
@@ -29,7 +31,7 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.context import Context
 from rclpy.executors import MultiThreadedExecutor
-from rclpy.qos import qos_profile_sensor_data
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from sensor_msgs.msg import Image, PointCloud2
 from std_msgs.msg import Header
 
@@ -72,6 +74,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--size", default="640x480", help="frame WxH")
     p.add_argument("--encoding", default="bgr8", choices=list(cv.IMAGE_ENCODINGS))
     p.add_argument("--domain-id", type=int, default=1 + os.getpid() % 100)
+    p.add_argument("--reliability", default="reliable", choices=("best_effort", "reliable"),
+                   help="QoS of the image publisher and the node's input (image_qos.reliability); best effort "
+                        "loses fragmented 640x480 frames in FastDDS's UDP transport here, which is not the node's time")
+    p.add_argument("--transport", default="default", choices=("default", "UDPv4", "SHM", "LARGE_DATA"),
+                   help="FASTDDS_BUILTIN_TRANSPORTS (default: FastDDS's own, shared memory between local processes)")
     args = p.parse_args(argv)
     width, height = (int(v) for v in args.size.lower().split("x"))
 
@@ -84,12 +91,15 @@ def main(argv: list[str] | None = None) -> int:
             print(f"error: {model}: no such model (pass --model PATH, or --untrained paper for speed alone)", file=sys.stderr)
             return 2
 
-    env = {**os.environ, "ROS_DOMAIN_ID": str(args.domain_id), "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
-           "FASTDDS_BUILTIN_TRANSPORTS": "UDPv4"}
-    os.environ.update({k: env[k] for k in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "FASTDDS_BUILTIN_TRANSPORTS")})
+    dds = {"ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}
+    if args.transport != "default":
+        dds["FASTDDS_BUILTIN_TRANSPORTS"] = args.transport
+    env = {**os.environ, "ROS_DOMAIN_ID": str(args.domain_id), **dds}
+    os.environ.update(dds)
     node_cmd = [sys.executable, "-m", "kpn_ros.keypoint_node", "--ros-args", "-p", f"model:={model}",
                 "-p", f"precision:={args.precision}", "-p", f"device:={args.device}",
-                "-p", f"num_threads:={args.num_threads}", "-p", "publish_markers:=false", "--log-level", "warn"]
+                "-p", f"num_threads:={args.num_threads}", "-p", f"image_qos.reliability:={args.reliability}",
+                "-p", "publish_markers:=false", "--log-level", "warn"]
     node = subprocess.Popen(node_cmd, env=env)
 
     ctx = Context()
@@ -108,7 +118,9 @@ def main(argv: list[str] | None = None) -> int:
 
     client.create_subscription(PointCloud2, "keypoints", on_keypoints, 10)
     client.create_subscription(DiagnosticArray, "/diagnostics", diagnostics.append, 10)
-    pub = client.create_publisher(Image, "image", qos_profile_sensor_data)
+    qos = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE) \
+        if args.reliability == "reliable" else qos_profile_sensor_data
+    pub = client.create_publisher(Image, "image", qos)
     frame = test_frame(width, height)
     template = cv.make_test_image(frame, args.encoding, Header(frame_id="camera_optical_frame"))
 
@@ -164,7 +176,8 @@ def main(argv: list[str] | None = None) -> int:
               for i in range(3)]
     n_out = len(lat_all)
     print(f"keypoint node latency: model {model.name}, precision {args.precision}, device {args.device}, "
-          f"{width}x{height} {args.encoding} at {args.rate:g} Hz for {args.duration:g} s (after {args.warmup:g} s warm-up)")
+          f"{width}x{height} {args.encoding} at {args.rate:g} Hz for {args.duration:g} s (after {args.warmup:g} s warm-up), "
+          f"{args.reliability}, transport {args.transport}")
     rows = [
         ("frames in", f"{n_in}"),
         ("frames out", f"{n_out}"),
@@ -178,7 +191,8 @@ def main(argv: list[str] | None = None) -> int:
     if diagnostics:
         d = cv.diagnostic_values(diagnostics[-1])
         rows.append(("node: processing", f"{float(d['processing_mean_ms']):.1f} ms mean (arrival to publish)"))
-        rows.append(("node: dropped/rejected", f"{d['frames_dropped']} / {d['messages_rejected']}"))
+        rows.append(("node: received/dropped", f"{d['frames_received']} / {d['frames_dropped']} (whole run; the rest "
+                     "were replaced in DDS's depth-1 reader)"))
     for name, value in rows:
         print(f"  {name:<24}{value}")
     return 0
