@@ -55,10 +55,34 @@ class StagedInput:
     skipped: list[dict] = field(default_factory=list)  # {"file", "reason"}
     duplicates: list[dict] = field(default_factory=list)  # {"file", "same_as"}
     video: str | None = None
+    exif_focal: float | None = None  # median EXIF focal length in pixels of the original size
 
     @property
     def names(self) -> list[str]:
         return [im.name for im in self.images]
+
+
+FULL_FRAME_WIDTH_MM = 36.0  # the long side of a 35 mm film frame, the reference of EXIF's 35 mm focal length
+
+
+def exif_focal_px(path: str | Path, long_side_px: int) -> float | None:
+    """Focal length in pixels from EXIF ``FocalLengthIn35mmFilm``, or None when absent.
+
+    ``f_px = f_35mm / 36 mm * long side``. Staged PNGs lose EXIF, so the prior that
+    COLMAP would read from the original files is recovered here.
+    """
+    try:
+        from PIL import Image
+
+        with Image.open(path) as im:
+            f35 = im.getexif().get_ifd(0x8769).get(0xA405)  # Exif IFD, FocalLengthIn35mmFilm
+    except Exception:  # no EXIF, or a file PIL cannot parse: simply no prior
+        return None
+    try:
+        f35 = float(f35)
+    except (TypeError, ValueError):
+        return None
+    return f35 / FULL_FRAME_WIDTH_MM * long_side_px if f35 > 0 else None
 
 
 def list_image_files(folder: Path) -> list[Path]:
@@ -191,6 +215,8 @@ def stage_images(
         stems.add(path.stem)
         readable.append(path)
 
+    focals = []
+
     def decoded() -> Iterator[tuple[str, str, np.ndarray]]:
         for path in readable:
             img = cv2.imread(str(path), cv2.IMREAD_COLOR)
@@ -198,14 +224,19 @@ def stage_images(
                 logger.warning("skipping %s: cannot be decoded", path.name)
                 skipped.append({"file": path.name, "reason": "cannot be decoded"})
                 continue
+            focals.append(exif_focal_px(path, max(img.shape[:2])))
             yield path.name, path.stem, img
 
     try:
-        return _stage(decoded(), out_dir, max_image_size, Path(masks_dir) if masks_dir else None, skipped)
+        staged = _stage(decoded(), out_dir, max_image_size, Path(masks_dir) if masks_dir else None, skipped)
     except InputError as e:
         if str(e).startswith("no readable images"):
             raise InputError(f"{folder}: none of its {len(files)} file(s) is a readable image") from None
         raise
+    known = [f for f in focals if f is not None]
+    if known:
+        staged.exif_focal = float(np.median(known))
+    return staged
 
 
 def iter_video_frames(video: str | Path, every: int) -> Iterator[tuple[int, np.ndarray]]:

@@ -206,9 +206,12 @@ def _build(cfg, work, threads, pairs_mode, timer, report, t_start):
 
     db = work / "database.db"
     scale = staged.size[1] / staged.original_size[1]  # --focal is in pixels of the (common) input size
+    focal = cfg.focal or staged.exif_focal  # EXIF: only a starting point, refined by bundle adjustment
+    report["input"]["focal_prior"] = {"source": "--focal" if cfg.focal else "exif" if staged.exif_focal else None,
+                                      "px": focal * scale if focal else None}
     with timer.stage("features"):
         R.extract_features(db, staged_dir, staged.names, staged.size, cfg.camera_model,
-                           cfg.focal * scale if cfg.focal else None, max(staged.size), threads=threads,
+                           focal * scale if focal else None, max(staged.size), threads=threads,
                            timeout=cfg.timeout)
     method = "sequential" if (
         (staged.video is not None and n_in > SEQUENTIAL_MIN_FRAMES) or n_in > R.EXHAUSTIVE_MAX_IMAGES

@@ -45,6 +45,15 @@ def _log_reason(log: Path) -> str:
     return (errors or lines or [""])[-1][:300]
 
 
+def _kill(proc: subprocess.Popen) -> None:
+    """Kill a worker and anything it started (it leads its own process group)."""
+    try:
+        os.killpg(proc.pid, signal.SIGKILL)
+    except ProcessLookupError:
+        pass
+    proc.wait()
+
+
 def run_stage(stage: str, params: dict, work: Path, timeout: float = DEFAULT_TIMEOUT_S) -> Path:
     """Run one worker stage in a child process; returns its log file.
 
@@ -63,9 +72,11 @@ def run_stage(stage: str, params: dict, work: Path, timeout: float = DEFAULT_TIM
         try:
             rc = proc.wait(timeout=timeout)
         except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)  # its own session: no grandchild survives
-            proc.wait()
+            _kill(proc)
             raise ReconstructionError(f"COLMAP {stage} did not finish within {timeout:g} s (log: {log})") from None
+        except BaseException:  # Ctrl-C: the child has its own session, so the terminal's SIGINT missed it
+            _kill(proc)
+            raise
     if rc != 0:
         how = f"was killed by {signal.Signals(-rc).name}" if rc < 0 else f"failed with exit status {rc}"
         raise ReconstructionError(f"COLMAP {stage} {how}: {_log_reason(log)} (log: {log})")
@@ -88,7 +99,8 @@ def extract_features(
 
     Args:
         image_size: (H, W) of the staged images (for a known ``focal``).
-        focal: known focal length in staged pixels, or None to estimate it.
+        focal: initial focal length in staged pixels (known, or an EXIF prior; whether it
+            is refined is decided at mapping), or None for COLMAP's default guess.
     Returns:
         the database path.
     """

@@ -303,6 +303,17 @@ def test_stage_images_skips_unreadable_and_rescales_same_aspect(tmp_path, caplog
     assert "broken.jpg" in caplog.text
 
 
+def test_exif_focal_prior_in_pixels(tmp_path):
+    from PIL import Image
+
+    exif = Image.Exif()
+    exif.get_ifd(0x8769)[0xA405] = 27  # FocalLengthIn35mmFilm: a typical phone main camera
+    Image.fromarray(np.zeros((30, 40, 3), np.uint8)).save(tmp_path / "a.jpg", exif=exif)
+    assert images.exif_focal_px(tmp_path / "a.jpg", 4000) == pytest.approx(27 / 36 * 4000)
+    cv2.imwrite(str(tmp_path / "b.png"), np.zeros((30, 40, 3), np.uint8))
+    assert images.exif_focal_px(tmp_path / "b.png", 40) is None
+
+
 def test_stage_images_refuses_another_aspect_ratio_naming_it(tmp_path):
     src = tmp_path / "in"
     src.mkdir()
