@@ -45,8 +45,8 @@ import cv2
 import numpy as np
 
 from . import config as kpn_config
-from .dataset import DatasetWriter, load_dataset, view_record
-from .shapes import CATEGORIES, LANDMARK_NAMES, Instance, discover_mesh_files, load_mesh_file, make_instance
+from .dataset import DatasetWriter, view_record
+from .shapes import CATEGORIES, LANDMARK_NAMES, MESH_SUFFIXES, Instance, discover_mesh_files, load_mesh_file, make_instance
 
 logger = logging.getLogger(__name__)
 
@@ -592,7 +592,8 @@ def _mesh_sources(cfg: RenderConfig) -> tuple[Path | None, list[Path | None]]:
     if cfg.split != "all":
         files = [f for f in files if split_of(f.relative_to(root).as_posix(), cfg.test_fraction) == cfg.split]
     if not files:
-        raise ValueError(f"--meshes {root}: no mesh files ({', '.join(('.obj', '.glb', '.ply', '.off', '.stl'))}) found for split {cfg.split!r}")
+        where = "" if cfg.split == "all" else f" in split {cfg.split!r}"
+        raise ValueError(f"--meshes {root}: no mesh files ({' '.join(MESH_SUFFIXES)}){where}")
     return root, files[: cfg.models] if cfg.models else files
 
 

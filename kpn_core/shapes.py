@@ -520,24 +520,3 @@ def load_mesh_file(path: str | os.PathLike, rotation: np.ndarray | None = None) 
     mesh.apply_transform(T)
     mesh.apply_transform(canonical_transform(np.stack([mesh.vertices[used].min(0), mesh.vertices[used].max(0)])))
     return Instance(mesh, None, (), str(path))
-
-
-def load_mesh_dir(root: str | os.PathLike) -> list[tuple[Path, Instance]]:
-    """Load every mesh file under ``root``; bad files are skipped with a warning naming them.
-
-    Raises:
-        ValueError: when no file under ``root`` could be loaded.
-    """
-    files = discover_mesh_files(root)
-    good, bad = [], 0
-    for f in files:
-        try:
-            good.append((f, load_mesh_file(f)))
-        except ValueError as e:
-            bad += 1
-            logger.warning("skipping mesh: %s", e)
-    if bad:
-        logger.warning("skipped %d of %d mesh files under %s", bad, len(files), root)
-    if not good:
-        raise ValueError(f"--meshes {root}: no loadable mesh among {len(files)} candidate files ({', '.join(MESH_SUFFIXES)})")
-    return good
