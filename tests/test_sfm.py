@@ -371,6 +371,23 @@ def test_colmap_failure_and_timeout_are_reported_not_fatal(colmap_seq, tmp_path)
         reconstruct.run_stage("features", params, tmp_path, timeout=0.01)
 
 
+def test_cli_reports_a_colmap_timeout_with_status_4_and_keeps_the_logs(colmap_seq, tmp_path, capsys):
+    root, _ = colmap_seq
+    rc, line = run_cli(["build", "--images", root / "images", "--out", tmp_path / "out", "--timeout", "0.01",
+                        "--work", tmp_path / "work"], capsys)
+    assert rc == 4 and "COLMAP features did not finish within 0.01 s" in line
+    assert not (tmp_path / "out").exists() and (tmp_path / "work" / "features.log").is_file()
+
+
+def test_console_script_help():
+    import subprocess
+    import sys
+
+    script = Path(sys.executable).parent / "sfm-labels"
+    res = subprocess.run([str(script), "build", "--help"], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0 and "--camera-model" in res.stdout and "--pairs" in res.stdout
+
+
 # ----------------------------------------------------------------------------- refusals (exit 2 / 3, no OUT)
 
 
