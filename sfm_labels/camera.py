@@ -6,16 +6,11 @@ point ``(cx, cy)`` becomes ``(cx - 0.5, cy - 0.5)`` here, and COLMAP keypoints s
 the same half pixel. The distortion models used here are the ones COLMAP shares with
 OpenCV, so their coefficients map one to one onto ``cv2`` distortion vectors:
 
-===============  ===========================  ==============================
-COLMAP model     COLMAP params                OpenCV ``dist``
-===============  ===========================  ==============================
-SIMPLE_PINHOLE   f, cx, cy                    (0, 0, 0, 0)
-PINHOLE          fx, fy, cx, cy               (0, 0, 0, 0)
-SIMPLE_RADIAL    f, cx, cy, k                 (k, 0, 0, 0)
-RADIAL           f, cx, cy, k1, k2            (k1, k2, 0, 0)
-OPENCV           fx, fy, cx, cy, k1, k2, p1, p2  (k1, k2, p1, p2)
-FULL_OPENCV      fx, fy, cx, cy, k1..k2, p1, p2, k3..k6  (k1, k2, p1, p2, k3, k4, k5, k6)
-===============  ===========================  ==============================
+* SIMPLE_PINHOLE (f, cx, cy) and PINHOLE (fx, fy, cx, cy): no distortion
+* SIMPLE_RADIAL (f, cx, cy, k): ``dist = (k, 0, 0, 0)``
+* RADIAL (f, cx, cy, k1, k2): ``dist = (k1, k2, 0, 0)``
+* OPENCV (fx, fy, cx, cy, k1, k2, p1, p2): ``dist = (k1, k2, p1, p2)``
+* FULL_OPENCV (fx, fy, cx, cy, k1, k2, p1, p2, k3, k4, k5, k6): ``dist`` the last eight
 """
 from __future__ import annotations
 

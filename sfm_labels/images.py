@@ -136,9 +136,12 @@ def _stage(
     max_image_size: int,
     masks_dir: Path | None,
     skipped: list[dict],
+    empty_message: str,
     video: str | None = None,
 ) -> StagedInput:
     """Write decoded frames (source, stem, BGR image) as PNGs of one common size.
+
+    Raises InputError(``empty_message``) when no frame came.
 
     Frames are consumed one at a time and written at once, so memory stays at one
     full-size image however long the sequence is.
@@ -158,7 +161,7 @@ def _stage(
         cv2.imwrite(str(out_dir / f"{stem}.png"), small, [cv2.IMWRITE_PNG_COMPRESSION, 1])
         records.append((src, stem, (h, w)))
     if not records:
-        raise InputError("no readable images" + (f" ({len(skipped)} file(s) skipped)" if skipped else ""))
+        raise InputError(empty_message)
     h0, w0 = _common_size({str(src): hw for src, _, hw in records})
     s0 = staged_scale(h0, w0, max_image_size)
     size = (round(h0 * s0), round(w0 * s0))
@@ -227,12 +230,8 @@ def stage_images(
             focals.append(exif_focal_px(path, max(img.shape[:2])))
             yield path.name, path.stem, img
 
-    try:
-        staged = _stage(decoded(), out_dir, max_image_size, Path(masks_dir) if masks_dir else None, skipped)
-    except InputError as e:
-        if str(e).startswith("no readable images"):
-            raise InputError(f"{folder}: none of its {len(files)} file(s) is a readable image") from None
-        raise
+    staged = _stage(decoded(), out_dir, max_image_size, Path(masks_dir) if masks_dir else None, skipped,
+                    f"{folder}: none of its {len(files)} file(s) is a readable image")
     known = [f for f in focals if f is not None]
     if known:
         staged.exif_focal = float(np.median(known))
@@ -287,9 +286,5 @@ def stage_video(
                 cv2.imwrite(str(keep_dir / f"{stem}.png"), img)
             yield index, stem, img
 
-    try:
-        return _stage(frames(), out_dir, max_image_size, Path(masks_dir) if masks_dir else None, [], Path(video).name)
-    except InputError as e:
-        if str(e).startswith("no readable images"):
-            raise InputError(f"{video}: no frame could be decoded") from None
-        raise
+    return _stage(frames(), out_dir, max_image_size, Path(masks_dir) if masks_dir else None, [],
+                  f"{video}: no frame could be decoded", Path(video).name)
