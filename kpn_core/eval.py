@@ -18,7 +18,9 @@ belongs to at least one evaluated pair whose rotation error is below 90 degrees 
 paper drops orientation failures this way); objects with fewer than two kept views
 do not count. The paper calls this a "standard error"; its figures (about 0.2 for a
 car of length 2) are a spread of locations, not a standard error of a mean, which is
-what is computed here.
+what is computed here. Degenerate keypoints score well on it (all keypoints at
+the image centre map to nearly one object point), so it means something only next
+to a low rotation error.
 
 Every step is a small function on arrays, so the same metric path scores any source
 of keypoints: :func:`landmark_predictions` feeds the ground-truth landmarks through it
@@ -498,8 +500,12 @@ def error_histogram_png(errors_deg: np.ndarray, title: str = "", log_count: bool
     ax.set_xlim(0, 180)
     ax.set_xticks(range(0, 181, 30))
     if log_count:
+        from matplotlib.ticker import FuncFormatter, NullFormatter
+
         ax.set_yscale("log")
         ax.set_ylim(bottom=0.7)  # a single pair still shows as a bar
+        ax.yaxis.set_major_formatter(FuncFormatter(lambda y, _: f"{y:g}"))  # counts, not 10^k
+        ax.yaxis.set_minor_formatter(NullFormatter())
     ax.set_xlabel("rotation error (degrees)")
     ax.set_ylabel("pairs" + (" (log)" if log_count else ""))
     ax.set_title(title, fontsize=9)
