@@ -18,6 +18,8 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q "$(TORCH)"
 	$(PY) -m pip install -q -e ".[ros,onnx,test]"
+	@# editable installs skip data files: register kpn_ros in the ament index for `ros2 run`
+	$(PY) -m kpn_ros.ament
 	@touch $(STAMP)
 
 demo: $(STAMP)
