@@ -62,21 +62,17 @@ def camera_from_colmap(model: str, width: int, height: int, params) -> Camera:
         ValueError: for a model this tool does not support (fisheye, ...).
     """
     p = np.asarray(params, dtype=np.float64)
-    z4 = np.zeros(4)
-    if model == "SIMPLE_PINHOLE":
-        fx = fy = p[0]; cx, cy = p[1:3]; dist = z4
-    elif model == "PINHOLE":
-        fx, fy, cx, cy = p[:4]; dist = z4
-    elif model == "SIMPLE_RADIAL":
-        fx = fy = p[0]; cx, cy = p[1:3]; dist = np.array([p[3], 0.0, 0.0, 0.0])
-    elif model == "RADIAL":
-        fx = fy = p[0]; cx, cy = p[1:3]; dist = np.array([p[3], p[4], 0.0, 0.0])
-    elif model == "OPENCV":
-        fx, fy, cx, cy = p[:4]; dist = p[4:8].copy()
-    elif model == "FULL_OPENCV":
-        fx, fy, cx, cy = p[:4]; dist = p[4:12].copy()
+    if model in ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL"):
+        fx = fy = p[0]
+        cx, cy = p[1], p[2]
+        extra = p[3:]
+    elif model in ("PINHOLE", "OPENCV", "FULL_OPENCV"):
+        fx, fy, cx, cy = p[:4]
+        extra = p[4:]
     else:
         raise ValueError(f"camera model {model!r} is not supported; use one of {', '.join(CAMERA_MODELS)}")
+    dist = np.zeros(8 if model == "FULL_OPENCV" else 4)
+    dist[: len(extra)] = extra  # COLMAP orders k1, k2, p1, p2, k3, ... as OpenCV does
     K = np.array(
         [[fx, 0.0, cx - COLMAP_PIXEL_OFFSET], [0.0, fy, cy - COLMAP_PIXEL_OFFSET], [0.0, 0.0, 1.0]], dtype=np.float64
     )
