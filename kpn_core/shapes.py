@@ -191,7 +191,15 @@ def _car(rng: np.random.Generator) -> tuple[list[_Part], np.ndarray]:
 
     body_col = _random_color(rng)
     glass = np.array([0.12, 0.16, 0.22]) * rng.uniform(0.7, 1.4)
-    parts = [_Part(body, body_col, rng.choice(["noise", "stripes", "speckle"])), _Part(cabin, glass, "grid")]
+    # A body-coloured roof panel on the glass cabin; the roof landmarks are its top corners.
+    tr = rng.uniform(0.03, 0.06)
+    roof_top = [[x, y_, z2 + tr] for x, y_, _ in roof]
+    roof_panel = _hull([[x, y_, z2 - 0.01] for x, y_, _ in roof] + roof_top)
+    parts = [
+        _Part(body, body_col, rng.choice(["noise", "stripes", "speckle"])),
+        _Part(cabin, glass, "grid"),
+        _Part(roof_panel, body_col, "noise"),
+    ]
 
     wb = L * rng.uniform(0.55, 0.68)  # wheelbase
     wx = L * rng.uniform(-0.04, 0.04)
@@ -217,7 +225,7 @@ def _car(rng: np.random.Generator) -> tuple[list[_Part], np.ndarray]:
             cx = sx * (L / 2 + ld / 2 - 0.01)
             parts.append(_Part(_box([ld, lw, lh], [cx, sy * ly, lz]), col, "flat", bright=True))
             lamp_lm.append([sx * (L / 2 + ld - 0.01), sy * ly, lz])
-    roof_lm = [roof[0], roof[1], roof[2], roof[3]]  # front-left, front-right, rear-left, rear-right
+    roof_lm = roof_top  # front-left, front-right, rear-left, rear-right
     landmarks = np.array(wheel_lm + lamp_lm + roof_lm, dtype=np.float64)
     return parts, landmarks
 
