@@ -1,6 +1,23 @@
 """kpn_core: KeypointNet (Suwajanakorn et al., NeurIPS 2018) in PyTorch.
 
+The one entry point for using a trained model::
+
+    from kpn_core import Detector
+    detector = Detector.from_checkpoint("model.safetensors")
+    prediction = detector(rgb_image, K=K)      # uv, z, points_cam, flag
+
 Modules, one per concept: geometry, dataset (the on-disk format), data (torch
-loading), render, model, losses, train, eval, predict, checkpoint, config.
+loading), shapes and render (synthetic data), model, losses, train, eval, predict,
+fast (inference paths), checkpoint, config, viz.
 """
 __version__ = "0.1.0"
+__all__ = ["Detector", "Prediction"]
+
+
+def __getattr__(name: str):
+    # Lazy, so `import kpn_core` (and the CLI's start-up) does not pay for torch.
+    if name in __all__:
+        from . import predict
+
+        return getattr(predict, name)
+    raise AttributeError(f"module 'kpn_core' has no attribute {name!r}")
