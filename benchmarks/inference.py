@@ -39,7 +39,7 @@ from torch import nn
 
 from kpn_core.checkpoint import load_model
 from kpn_core.config import ModelConfig
-from kpn_core.fast import FastKeypointNet, compile_for_inference, cpu_flags, resolve_precision, stand_in_model
+from kpn_core.fast import DEFAULT_TILE, FastKeypointNet, compile_for_inference, cpu_flags, resolve_precision, stand_in_model
 from kpn_core.model import KeypointNet
 
 PHOTOS = ("astronaut.png", "chelsea.png", "coffee.png", "rocket.jpg", "motorcycle_left.png", "color.png", "retina.jpg", "hubble_deep_field.jpg")
@@ -48,9 +48,17 @@ AVX512_FP32_FLOP_PER_CYCLE = 64  # two 16-lane FMA units
 
 
 def photos(size: int) -> torch.Tensor:
-    """(8, 3, size, size) RGB in [0, 1]: centred crops of scikit-image's sample photographs."""
-    import skimage.data
+    """(8, 3, size, size) RGB in [0, 1]: centred crops of scikit-image's sample photographs.
 
+    Where scikit-image is not installed (a bare GPU machine), smooth random colour
+    fields stand in: timings do not depend on pixel values.
+    """
+    try:
+        import skimage.data
+    except ImportError:
+        g = torch.Generator().manual_seed(0)
+        coarse = torch.rand(len(PHOTOS), 3, 8, 8, generator=g)
+        return torch.nn.functional.interpolate(coarse, size=(size, size), mode="bicubic", align_corners=False).clamp(0, 1)
     root = Path(skimage.data.__file__).parent
     out = []
     for name in PHOTOS:
@@ -121,7 +129,7 @@ def bench(args, cfg_name: str, size: int, batch: int, model: KeypointNet | None,
     precision = resolve_precision(args.precision, device)
     t0 = time.perf_counter()
     eager = compile_for_inference(model, device, "fp32")
-    fast = compile_for_inference(model, device, precision)
+    fast = compile_for_inference(model, device, precision, tile=args.tile)
     fast(images[:batch].to(device))  # first call: oneDNN primitive creation / cuDNN autotuning
     build_s = time.perf_counter() - t0
     fns = {"eager": eager, "fast": fast}
@@ -134,7 +142,7 @@ def bench(args, cfg_name: str, size: int, batch: int, model: KeypointNet | None,
     med = {k: statistics.median(v) for k, v in times.items()}
 
     ref = eager(images.to(device))
-    net = FastKeypointNet(model, torch.bfloat16 if precision == "bf16" else torch.float32).to(device)
+    net = FastKeypointNet(model, torch.bfloat16 if precision == "bf16" else torch.float32, tile=args.tile).to(device)
     with torch.inference_mode():
         out = net(images.to(device))
     diff = (out["uv"] - ref["uv"]).abs().amax(dim=(1, 2))
@@ -146,6 +154,7 @@ def bench(args, cfg_name: str, size: int, batch: int, model: KeypointNet | None,
         "batch": batch,
         "device": str(device),
         "precision": precision,
+        "tile": args.tile,
         "eager_fp32_ms": round(med["eager"], 2),
         "fast_ms": round(med["fast"], 2),
         "speedup": round(med["eager"] / med["fast"], 2),
@@ -191,6 +200,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--batch", type=int, nargs="+", default=[1, 8], help="batch sizes (default: 1 8)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--precision", default="auto", choices=("auto", "bf16", "fp32-fast"), help="fast path precision (default: auto)")
+    p.add_argument("--tile", type=int, default=DEFAULT_TILE, help=f"polyphase factor for large dilations, 0: off (default: {DEFAULT_TILE})")
     p.add_argument("--threads", type=int, help="torch.set_num_threads (default: torch's choice)")
     p.add_argument("--repeats", type=int, default=30, help="timed calls at batch 1 (fewer for larger batches)")
     p.add_argument("--warmup", type=int, default=3)
