@@ -168,7 +168,8 @@ def _car(rng: np.random.Generator) -> tuple[list[_Part], np.ndarray]:
     clear = r * rng.uniform(0.45, 0.75)  # body bottom height
     hb = rng.uniform(0.45, 0.8)  # body height
     z0, z1 = clear, clear + hb
-    zf = z0 + hb * rng.uniform(0.5, 0.75)  # top of the vertical front/rear faces (lamps live below)
+    # Top of the vertical front/rear faces (the lamps sit on them), above the axles.
+    zf = max(z0 + hb * rng.uniform(0.5, 0.75), r + 0.15)
     hood, trunk = rng.uniform(0.1, 0.35), rng.uniform(0.05, 0.3)  # slopes of the body's top edges
     tuck = rng.uniform(0.0, 0.08)  # top of the body slightly narrower than the bottom
     y, yt = W / 2, W / 2 - tuck
@@ -216,7 +217,7 @@ def _car(rng: np.random.Generator) -> tuple[list[_Part], np.ndarray]:
 
     # Lamps: thin boxes proud of the vertical front/rear faces.
     lw, lh, ld = W * rng.uniform(0.12, 0.22), (zf - z0) * rng.uniform(0.2, 0.4), 0.03
-    lz = zf - lh / 2 - (zf - z0) * rng.uniform(0.05, 0.2)
+    lz = max(zf - lh / 2 - (zf - z0) * rng.uniform(0.05, 0.2), r + lh / 2 + 0.01)  # lamps above the axles
     ly = y - lw / 2 - W * rng.uniform(0.03, 0.1)
     head, tail = np.array([1.0, 0.97, 0.8]), np.array([0.85, 0.05, 0.05])
     lamp_lm = []

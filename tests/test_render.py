@@ -152,8 +152,11 @@ def test_landmarks_sit_where_their_names_say(seed):
         assert car[f"front_{side}_wheel"][0] > 0 > car[f"rear_{side}_wheel"][0]
         assert car[f"{side}_headlight"][0] > 0.8 and car[f"{side}_taillight"][0] < -0.8
         assert car[f"roof_front_{side}"][2] > car[f"{side}_headlight"][2] > car[f"front_{side}_wheel"][2]
-    chair = _named(make_instance("chair", np.random.default_rng(seed)))
-    assert np.isclose(chair["front_left_foot"][2], -1.0) or chair["front_left_foot"][2] < -0.9
+    chair_inst = make_instance("chair", np.random.default_rng(seed))
+    chair = _named(chair_inst)
+    for foot in ("front_left_foot", "front_right_foot", "rear_left_foot", "rear_right_foot"):
+        assert np.isclose(chair[foot][2], chair_inst.mesh.bounds[0, 2])  # on the floor: the lowest points
+    assert chair["front_left_foot"][0] > 0 > chair["rear_left_foot"][0] and chair["front_left_foot"][1] > 0
     assert chair["seat_front_left"][0] > 0 > chair["seat_rear_left"][0]
     assert chair["back_top_left"][2] > chair["seat_rear_left"][2] > chair["rear_left_foot"][2]
     assert chair["back_top_left"][1] > 0 > chair["back_top_right"][1]
