@@ -160,8 +160,10 @@ def test_landmarks_sit_where_their_names_say(seed):
     assert chair["seat_front_left"][0] > 0 > chair["seat_rear_left"][0]
     assert chair["back_top_left"][2] > chair["seat_rear_left"][2] > chair["rear_left_foot"][2]
     assert chair["back_top_left"][1] > 0 > chair["back_top_right"][1]
-    plane = _named(make_instance("plane", np.random.default_rng(seed)))
-    assert plane["nose"][0] > 0.9 and plane["fin_top"][0] < 0 and plane["fin_top"][2] > plane["nose"][2]
+    plane_inst = make_instance("plane", np.random.default_rng(seed))
+    plane = _named(plane_inst)
+    assert np.isclose(plane["nose"][0], plane_inst.mesh.bounds[1, 0], atol=1e-6)  # the frontmost point
+    assert plane["fin_top"][0] < 0 and plane["fin_top"][2] > max(plane["nose"][2], plane["left_tailplane_tip"][2])
     assert plane["left_wing_tip"][1] > 0.5 and plane["right_wing_tip"][1] < -0.5
     assert plane["left_tailplane_tip"][0] < plane["left_wing_root"][0]
 
