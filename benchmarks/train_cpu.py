@@ -91,6 +91,38 @@ def table(results: dict[str, dict]) -> str:
     return "\n".join(lines)
 
 
+def plot_curves(work: Path, rows: str, out_png: Path) -> Path:
+    """Training loss and held-out median rotation error per step, one line per row."""
+    import csv
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax_loss, ax_val) = plt.subplots(1, 2, figsize=(10, 3.6))
+    for row in rows:
+        log_path = work / f"run_{row}" / "log.csv"
+        if not log_path.is_file():
+            continue
+        logged = list(csv.DictReader(log_path.open()))
+        train_rows = [r for r in logged if r["loss"]]
+        val_rows = [r for r in logged if r["val_median_deg"]]
+        ax_loss.plot([int(r["step"]) for r in train_rows], [float(r["loss"]) for r in train_rows], label=f"{row}: {ROWS[row]}")
+        ax_val.plot([int(r["step"]) for r in val_rows], [float(r["val_median_deg"]) for r in val_rows], "o-",
+                    label=f"{row}: {ROWS[row]}")
+    ax_loss.set(xlabel="step", ylabel="training loss (own objective)", yscale="log", title="training loss")
+    ax_val.set(xlabel="step", ylabel="median rotation error (deg)", title="held-out validation", ylim=(0, None))
+    for ax in (ax_loss, ax_val):
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    out_png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out_png, dpi=110)
+    plt.close(fig)
+    return out_png
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--work", type=Path, default=Path("bench_train_cpu"), help="datasets, runs and reports")
@@ -106,6 +138,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--backgrounds", default="none", help="none (black, as the paper's data) or builtin photos")
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--rows", default="dab", help="which rows to run, in order (b needs d)")
+    p.add_argument("--plot", type=Path, default=None, help="also write the loss/validation curves to this PNG")
     args = p.parse_args(argv)
     args.work.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -117,6 +150,8 @@ def main(argv: list[str] | None = None) -> int:
     text = table(ordered)
     (args.work / "table.md").write_text(text + "\n")
     print(text)
+    if args.plot is not None:
+        print(f"curves: {plot_curves(args.work, args.rows, args.plot)}")
     print(f"total wall time {time.perf_counter() - t0:.0f} s")
     return 0
 

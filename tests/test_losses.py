@@ -386,3 +386,42 @@ def test_supervised_loss_is_zero_at_the_landmarks():
     batch = {"K_a": p["K"], "K_b": p["K"], "landmarks_a": p["pa"], "landmarks_b": p["pb"]}
     total, parts = supervised_loss(out_a, out_b, batch, LossConfig())
     assert set(parts) == {"landmarks"} and float(total) < 1e-20
+
+
+def test_unsupervised_objective_recovers_the_pose_when_optimised_over_free_keypoints():
+    """Pose + consistency + separation, minimised directly over (u, v, z), find keypoints that give the rotation.
+
+    The network-free version of the learning test: from keypoints clustered at the image
+    centre (rotation error about 90 degrees or more), 150 Adam steps bring the noise-free
+    Procrustes error of every pair under 10 degrees (measured: 1.5 to 6.7, from 56 to 177).
+    """
+    gen = torch.Generator().manual_seed(0)
+    rng = np.random.default_rng(0)
+    B, N, size = 6, 10, 32
+    cam_a, cam_b = random_cameras(rng, B), random_cameras(rng, B)
+    T_b_a = relative_pose(cam_a, cam_b).float()
+    K = intrinsics_from_fov(20.0, size, size).float().expand(B, 3, 3)
+    uv_a = (15.5 + torch.randn(B, N, 2, generator=gen)).requires_grad_()
+    uv_b = (15.5 + torch.randn(B, N, 2, generator=gen)).requires_grad_()
+    z_a = (7.0 + 0.01 * torch.randn(B, N, generator=gen)).requires_grad_()
+    z_b = (7.0 + 0.01 * torch.randn(B, N, generator=gen)).requires_grad_()
+    opt = torch.optim.Adam([uv_a, uv_b, z_a, z_b], lr=0.05)
+    R = T_b_a[:, :3, :3]
+
+    def errors() -> torch.Tensor:
+        with torch.no_grad():
+            R_hat = estimate_rotation(unproject(uv_a, z_a, K), unproject(uv_b, z_b, K))
+            return torch.rad2deg(rotation_angle_loss(R_hat, R.double()))
+
+    before = errors()
+    for step in range(150):
+        pa, pb = unproject(uv_a, z_a, K), unproject(uv_b, z_b, K)
+        loss = (0.2 * pose_loss(pa, pb, R, 0.1, torch.Generator().manual_seed(step))
+                + consistency_loss(uv_a, z_a, uv_b, z_b, K, K, T_b_a, (size, size))
+                + separation_loss(pa, 0.05) + separation_loss(pb, 0.05))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    after = errors()
+    assert float(before.median()) > 45
+    assert float(after.max()) < 10, after
