@@ -19,6 +19,7 @@ import time
 from pathlib import Path
 
 from .render import RenderConfig, render_dataset
+from .shapes import LANDMARK_NAMES
 
 logger = logging.getLogger(__name__)
 
@@ -58,7 +59,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\nrendered {r['views']} views ({r['pairs']} pairs) of {DEMO_RENDER.models} procedural {DEMO_RENDER.category}s "
           f"in {r['seconds']} s (start-up included; `make bench` measures throughput)")
     print(f"  dataset:  {r['dataset']}  (format: docs/dataset-format.md)")
-    print(f"  pictures: {r['preview']}  (views with their 12 labelled landmarks)")
+    n_landmarks = len(LANDMARK_NAMES[DEMO_RENDER.category])
+    print(f"  pictures: {r['preview']}  (pairs of views with their {n_landmarks} named landmarks)")
     print(f"  numbers:  {out / 'summary.json'}")
     return 0
 
