@@ -283,22 +283,28 @@ class Renderer:
 
     Usage::
 
-        r = Renderer(size=128, K=K)
+        r = Renderer(128, K)                # or Renderer((480, 640), K): (H, W)
         r.set_instance(instance, rng)   # lights drawn from rng
         view = r.render(cam_from_world)   # a Rendering
     """
 
-    def __init__(self, size: int, K: np.ndarray, distance: float = kpn_config.DEFAULT_CAMERA_DISTANCE):
+    def __init__(self, size: int | tuple[int, int], K: np.ndarray, distance: float = kpn_config.DEFAULT_CAMERA_DISTANCE):
+        """
+        Args:
+            size: image side, or (H, W) for non-square images.
+            K: (3, 3) intrinsics in pixels of that image (OpenCV pixel-centre convention).
+            distance: typical camera distance; sets the near/far planes around the object.
+        """
         import pyrender
 
-        self.size = size
+        self.height, self.width = (size, size) if isinstance(size, int) else (int(size[0]), int(size[1]))
         self.K = np.asarray(K, dtype=np.float64)
         # pyrender's intrinsics put pixel *edges* at integers (OpenGL window
         # coordinates); ours put pixel centres there, hence the half-pixel shift.
         fx, fy, cx, cy = self.K[0, 0], self.K[1, 1], self.K[0, 2] + 0.5, self.K[1, 2] + 0.5
         self.camera = pyrender.IntrinsicsCamera(fx, fy, cx, cy, znear=max(0.05, distance - 2.5), zfar=distance + 3.0)
         self._flags = pyrender.RenderFlags.RGBA
-        self._renderer = pyrender.OffscreenRenderer(size, size)
+        self._renderer = pyrender.OffscreenRenderer(self.width, self.height)
         self._scene = None
         self._cam_node = None
 
@@ -327,13 +333,14 @@ class Renderer:
         self._renderer.delete()
 
 
-def render_views(instance: Instance, cams: np.ndarray, K: np.ndarray, size: int, seed: int = 0) -> Rendering:
+def render_views(instance: Instance, cams: np.ndarray, K: np.ndarray, size: int | tuple[int, int], seed: int = 0) -> Rendering:
     """Render an instance from several cameras (for tests and tools).
 
     Args:
         instance: what to render.
         cams: (V, 4, 4) cam_from_world.
-        K: (3, 3) intrinsics of a ``size`` x ``size`` image.
+        K: (3, 3) intrinsics of the image.
+        size: image side, or (H, W).
         seed: draws the lights.
     Returns:
         a :class:`Rendering` of stacked arrays with a leading V axis.

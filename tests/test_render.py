@@ -279,6 +279,20 @@ def test_silhouette_and_depth_pixel_convention():
         assert (dcols.min(), dcols.max()) == (int(np.ceil(u0 - du)), int(np.floor(u1 - du)))
 
 
+def test_non_square_images_keep_the_camera_model():
+    """A 640x480 render with an off-centre principal point: silhouette bounds = projected mesh bounds."""
+    K = np.array([[520.0, 0, 300.2], [0, 520.0, 250.7], [0, 0, 1]])
+    inst = R.procedural_instance("car", 0, 0)
+    cams = R.sample_cameras(np.random.default_rng(0), 3, R.RenderConfig())
+    view = R.render_views(inst, cams, K, (480, 640))
+    assert view.rgb.shape == (3, 480, 640, 3)
+    for mask, T in zip(view.mask, cams):
+        uv = project_cv(inst.mesh.vertices, T, K)
+        vs, us = np.nonzero(mask)
+        np.testing.assert_allclose([us.min(), us.max(), vs.min(), vs.max()],
+                                   [uv[:, 0].min(), uv[:, 0].max(), uv[:, 1].min(), uv[:, 1].max()], atol=1.0)
+
+
 def test_depth_matches_ray_cast(category_dataset):
     category, data = category_dataset
     rng = np.random.default_rng(0)
