@@ -3,7 +3,8 @@
 Prints one JSON object per configuration (JSON Lines) with ``eager_fp32_ms``,
 ``fast_ms``, ``speedup``, ``max_keypoint_diff_px`` and the machine. Both paths are timed
 on the same inputs, interleaved call by call (so that load from other processes hits
-both alike), warm-up excluded; times are medians.
+both alike), warm-up excluded; times are medians (``*_min_ms``: the fastest call,
+a hint of the unloaded figure when other processes compete for the cores).
 
     .venv/bin/python benchmarks/inference.py                  # paper net, 128 px, batch 1 and 8
     .venv/bin/python benchmarks/inference.py --sweep --onnx   # + 96 px, small net; + ONNX Runtime
@@ -158,6 +159,8 @@ def bench(args, cfg_name: str, size: int, batch: int, model: KeypointNet | None,
         "eager_fp32_ms": round(med["eager"], 2),
         "fast_ms": round(med["fast"], 2),
         "speedup": round(med["eager"] / med["fast"], 2),
+        "eager_fp32_min_ms": round(min(times["eager"]), 2),
+        "fast_min_ms": round(min(times["fast"]), 2),
         "fast_ms_per_image": round(med["fast"] / batch, 2),
         "fast_fps": round(1e3 * batch / med["fast"], 1),
         "max_keypoint_diff_px": round(float(diff.max()), 4),
@@ -175,6 +178,7 @@ def bench(args, cfg_name: str, size: int, batch: int, model: KeypointNet | None,
     }
     if "onnx" in med:
         result["onnx_fp32_ms"] = round(med["onnx"], 2)
+        result["onnx_fp32_min_ms"] = round(min(times["onnx"]), 2)
     if device.type == "cpu":
         info = cpu_info()
         result.update(info)

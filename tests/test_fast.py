@@ -101,15 +101,21 @@ def test_fp32_fast_matches_eager(paper128):
     torch.testing.assert_close(out["flag"], ref["flag"], rtol=0, atol=0)
 
 
-def test_fast_path_without_tiling_or_fusion_and_odd_size():
-    """100 px is not a multiple of the tile: the direct dilated path runs; small config."""
-    images = photos(100, PHOTOS[:2])
+@pytest.mark.parametrize(
+    "size,kw",
+    [
+        (100, {}),  # 100 px is not a multiple of the tile: the direct dilated path runs
+        (64, {"fuse": False}),  # plain conv + LeakyReLU on polyphase tiles: the code CUDA runs
+        (64, {"tile": 0, "fuse": False}),  # the graph ONNX exports
+    ],
+)
+def test_fast_path_variants_match_eager(size, kw):
+    images = photos(size, PHOTOS[:2])
     model = stand_in_model(ModelConfig.small(), images)
     ref = compile_for_inference(model, "cpu", "fp32")(images)
-    for kw in ({}, {"tile": 0, "fuse": False}):
-        out = compile_for_inference(model, "cpu", "fp32-fast", **kw)(images)
-        assert max_uv_diff(out, ref).max() < 1e-2, kw
-        torch.testing.assert_close(out["flag"], ref["flag"], rtol=0, atol=0)
+    out = compile_for_inference(model, "cpu", "fp32-fast", **kw)(images)
+    assert max_uv_diff(out, ref).max() < 1e-2
+    torch.testing.assert_close(out["flag"], ref["flag"], rtol=0, atol=0)
 
 
 def test_bf16_within_half_pixel_of_eager(paper128):
