@@ -15,7 +15,10 @@ BatchNorm calibrated on photographs, peaky matched-filter heads): timing does no
 depend on the weights, and keypoint differences are measured on photographs where
 its maps are both peaky and multi-modal. Timed frames are the peaky photograph
 (the guard's float32 recheck does not run); ``guard_recheck_fraction`` says how often
-it ran on the difference photographs.
+it ran on the difference photographs and ``fast_ms_when_guard_fires`` what such a
+frame costs. For scale, ``unguarded_max_keypoint_diff_px`` is the low-precision path
+without its guards, and ``fp32_half_grey_level_noise_max_keypoint_diff_px`` how far
+the float32 model itself moves when every pixel changes by up to half a grey level.
 
 FLOPs are counted from the convolutions' shapes (multiply-adds x 2). The bf16 peak
 assumes AMX: one TDPBF16PS (16 x 16 x 32 multiply-adds) per 16 cycles per core, i.e.
@@ -142,11 +145,27 @@ def bench(args, cfg_name: str, size: int, batch: int, model: KeypointNet | None,
     times = time_interleaved(fns, x, repeats, args.warmup, sync)
     med = {k: statistics.median(v) for k, v in times.items()}
 
-    ref = eager(images.to(device))
-    net = FastKeypointNet(model, torch.bfloat16 if precision == "bf16" else torch.float32, tile=args.tile).to(device)
+    dev_images = images.to(device)
+    ref = eager(dev_images)
+    dtype = torch.bfloat16 if precision == "bf16" else torch.float32
+    net = FastKeypointNet(model, dtype, tile=args.tile).to(device)
+    bare = FastKeypointNet(model, dtype, tile=args.tile, flag_margin_px=0.0, guard_px=0.0).to(device)
+    noise = (torch.rand(images.shape, generator=torch.Generator().manual_seed(1)) - 0.5) / 255  # +-half a grey level
     with torch.inference_mode():
-        out = net(images.to(device))
+        out = net(dev_images)
+        rechecks = dict(net.last_rechecks)
+        out_bare = bare(dev_images)
+    out_noisy = eager((images + noise).clamp(0, 1).to(device))
     diff = (out["uv"] - ref["uv"]).abs().amax(dim=(1, 2))
+    # A frame where the keypoint guard fires (if any): its cost, float32 recheck included.
+    guarded_ms = None
+    for i in range(1, len(images)):
+        with torch.inference_mode():
+            net(dev_images[i : i + 1])
+        if net.last_rechecks["keypoints"]:
+            guarded = {"g": lambda x: fast(x)}
+            guarded_ms = statistics.median(time_interleaved(guarded, dev_images[i : i + 1].repeat(batch, 1, 1, 1), 5, 1, sync)["g"])
+            break
     flops = conv_flops(model, size) * batch
     fast_s = med["fast"] / 1e3
     result = {
@@ -167,8 +186,11 @@ def bench(args, cfg_name: str, size: int, batch: int, model: KeypointNet | None,
         "median_keypoint_diff_px": round(float(diff.median()), 4),
         "max_depth_rel_diff": round(float(((out["z"] - ref["z"]).abs() / ref["z"].abs()).max()), 4),
         "flags_equal": bool(torch.equal(out["flag"], ref["flag"])),
-        "guard_recheck_fraction": round(net.last_rechecks["keypoints"] / len(images), 3),
-        "flag_recheck_fraction": round(net.last_rechecks["flag"] / len(images), 3),
+        "guard_recheck_fraction": round(rechecks["keypoints"] / len(images), 3),
+        "flag_recheck_fraction": round(rechecks["flag"] / len(images), 3),
+        "fast_ms_when_guard_fires": round(guarded_ms, 2) if guarded_ms is not None else None,
+        "unguarded_max_keypoint_diff_px": round(float((out_bare["uv"] - ref["uv"]).abs().max()), 4),
+        "fp32_half_grey_level_noise_max_keypoint_diff_px": round(float((out_noisy["uv"] - ref["uv"]).abs().max()), 4),
         "diff_images": len(images),
         "build_s": round(build_s, 2),
         "gflop_per_image": round(flops / batch / 1e9, 2),
