@@ -36,42 +36,21 @@ import sys
 import time
 from pathlib import Path
 
-import cv2
-import numpy as np
 import torch
 from torch import nn
 
 from kpn_core.checkpoint import load_model
 from kpn_core.config import ModelConfig
-from kpn_core.fast import DEFAULT_TILE, FastKeypointNet, compile_for_inference, cpu_flags, resolve_precision, stand_in_model
+from kpn_core.fast import DEFAULT_TILE, FastKeypointNet, compile_for_inference, cpu_flags, resolve_precision, sample_photos, stand_in_model
 from kpn_core.model import KeypointNet
 
-PHOTOS = ("astronaut.png", "chelsea.png", "coffee.png", "rocket.jpg", "motorcycle_left.png", "color.png", "retina.jpg", "hubble_deep_field.jpg")
 AMX_BF16_FLOP_PER_CYCLE = 1024
 AVX512_FP32_FLOP_PER_CYCLE = 64  # two 16-lane FMA units
 
 
 def photos(size: int) -> torch.Tensor:
-    """(8, 3, size, size) RGB in [0, 1]: centred crops of scikit-image's sample photographs.
-
-    Where scikit-image is not installed (a bare GPU machine), smooth random colour
-    fields stand in: timings do not depend on pixel values.
-    """
-    try:
-        import skimage.data
-    except ImportError:
-        g = torch.Generator().manual_seed(0)
-        coarse = torch.rand(len(PHOTOS), 3, 8, 8, generator=g)
-        return torch.nn.functional.interpolate(coarse, size=(size, size), mode="bicubic", align_corners=False).clamp(0, 1)
-    root = Path(skimage.data.__file__).parent
-    out = []
-    for name in PHOTOS:
-        bgr = cv2.imread(str(root / name), cv2.IMREAD_COLOR)
-        h, w = bgr.shape[:2]
-        s = min(h, w)
-        crop = np.ascontiguousarray(bgr[(h - s) // 2 : (h - s) // 2 + s, (w - s) // 2 : (w - s) // 2 + s, ::-1])
-        out.append(cv2.resize(crop, (size, size), interpolation=cv2.INTER_AREA))
-    return torch.from_numpy(np.stack(out)).permute(0, 3, 1, 2).float() / 255
+    """(8, 3, size, size): :func:`kpn_core.fast.sample_photos` (smooth random fields without scikit-image)."""
+    return sample_photos(size)
 
 
 def conv_flops(model: KeypointNet, size: int) -> float:

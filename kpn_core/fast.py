@@ -57,9 +57,12 @@ PRECISIONS = ("auto", "fp32", "fp32-fast", "bf16", "onnx")
 DEFAULT_TILE = 8
 DEFAULT_FLAG_MARGIN_PX = 1.0
 DEFAULT_GUARD_PX = 0.25  # half the 0.5 px budget: the bound is first order
-# Relative logit error of the bf16 graph, measured on the 12-layer paper network
-# (rms 0.33 for logits of standard deviation 8: 4 %; rounded up).
-BF16_LOGIT_REL_ERR = 0.05
+# The guard's relative logit error is measured per model when the fast path is built
+# (calibrate_rel_err) and multiplied by this margin: maps of other images differ.
+REL_ERR_SAFETY = 3.0
+MIN_REL_ERR = 0.005
+CALIBRATION_PHOTOS = ("motorcycle_left.png", "color.png", "retina.jpg", "hubble_deep_field.jpg")
+SAMPLE_PHOTOS = ("astronaut.png", "chelsea.png", "coffee.png", "rocket.jpg", "motorcycle_left.png", "color.png", "retina.jpg", "hubble_deep_field.jpg")
 
 
 # ---------------------------------------------------------------------------------------
@@ -245,9 +248,9 @@ def keypoint_sensitivity_px(prob: Tensor, logits: Tensor, rel_err: float) -> Ten
 
     Perturbing the logits by delta moves the expectation by Cov_p(x, delta) to first
     order, and by Cauchy-Schwarz |Cov_p(x, delta)| <= spread_p * std_p(delta), where
-    spread_p = sqrt(E_p |x - E_p x|^2). The perturbation's scale is taken as
-    ``rel_err`` times the standard deviation of the logit map over its pixels (low
-    precision errors grow with the activations' magnitude). Peaky unimodal maps give
+    spread_p = sqrt(E_p |x - E_p x|^2). std_p(delta) is taken as ``rel_err`` times the
+    standard deviation of the logit map over its pixels (low-precision errors grow with
+    the activations' magnitude; :func:`calibrate_rel_err` measures the ratio). Peaky unimodal maps give
     tiny bounds; maps with several distant, nearly equal modes give large ones, and
     there any perturbation (low precision, or one grey level of sensor noise) moves
     the keypoint by pixels.
@@ -265,6 +268,49 @@ def keypoint_sensitivity_px(prob: Tensor, logits: Tensor, rel_err: float) -> Ten
     second = torch.einsum("bnhw,hw->bn", prob, (grid * grid).sum(-1))
     spread = (second - (mean * mean).sum(-1)).clamp_min(0).sqrt()
     return spread * rel_err * logits.flatten(2).std(dim=-1)
+
+
+def logit_error_ratio(maps_low: Tensor, maps_ref: Tensor, num_keypoints: int) -> Tensor:
+    """The ratio :func:`keypoint_sensitivity_px` needs: std_p(delta) / std_pixels(logits).
+
+    Args:
+        maps_low, maps_ref: (B, 2N, H, W) float32 maps of the low-precision and the
+            float32 graph for the same inputs.
+    Returns:
+        (B, N) ratios, with p and the logits those of ``maps_low``.
+    """
+    low, ref = maps_low[:, :num_keypoints], maps_ref[:, :num_keypoints]
+    p = spatial_softmax(low)
+    delta = low - ref
+    mean = (p * delta).sum(dim=(-2, -1))
+    sd_p = ((p * delta * delta).sum(dim=(-2, -1)) - mean * mean).clamp_min(0).sqrt()
+    return sd_p / low.flatten(2).std(dim=-1).clamp_min(1e-12)
+
+
+def sample_photos(size: int, names: tuple[str, ...] = SAMPLE_PHOTOS) -> Tensor:
+    """(len(names), 3, size, size) RGB in [0, 1]: centred square crops of scikit-image's sample photographs.
+
+    Where scikit-image is missing (a bare deployment machine), smooth random colour
+    fields (seeded) stand in.
+    """
+    try:
+        import cv2
+        import numpy as np
+        import skimage
+
+        root = Path(skimage.__file__).parent / "data"
+        out = []
+        for name in names:
+            bgr = cv2.imread(str(root / name), cv2.IMREAD_COLOR)
+            h, w = bgr.shape[:2]
+            s = min(h, w)
+            crop = np.ascontiguousarray(bgr[(h - s) // 2 : (h - s) // 2 + s, (w - s) // 2 : (w - s) // 2 + s, ::-1])
+            out.append(cv2.resize(crop, (size, size), interpolation=cv2.INTER_AREA))
+        return torch.from_numpy(np.stack(out)).permute(0, 3, 1, 2).float() / 255
+    except (ImportError, AttributeError):  # AttributeError: cv2.imread gave None (file missing)
+        g = torch.Generator().manual_seed(0)
+        coarse = torch.rand(len(names), 3, 8, 8, generator=g)
+        return F.interpolate(coarse, size=(size, size), mode="bicubic", align_corners=False).clamp(0, 1)
 
 
 class FastKeypointNet(nn.Module):
@@ -286,7 +332,11 @@ class FastKeypointNet(nn.Module):
         fuse: fuse conv + LeakyReLU with oneDNN on CPU (ignored elsewhere).
         flag_margin_px: O-Net margin below which the flag is recomputed (0: never).
         guard_px: sensitivity above which a sample is recomputed (0: never).
-        rel_err: relative logit error assumed for ``dtype`` by the guard.
+        rel_err: relative logit error of ``dtype`` for the guard. None: measured now
+            on ``calibration_images`` (:meth:`calibrate_rel_err`), times
+            ``REL_ERR_SAFETY``, at least ``MIN_REL_ERR``.
+        calibration_images: (B, 3, H, W) in [0, 1]; default: :func:`sample_photos` of
+            ``CALIBRATION_PHOTOS`` at the model's image size.
     """
 
     def __init__(
@@ -297,7 +347,8 @@ class FastKeypointNet(nn.Module):
         fuse: bool = True,
         flag_margin_px: float = DEFAULT_FLAG_MARGIN_PX,
         guard_px: float = DEFAULT_GUARD_PX,
-        rel_err: float = BF16_LOGIT_REL_ERR,
+        rel_err: float | None = None,
+        calibration_images: Tensor | None = None,
     ):
         super().__init__()
         fuse = fuse and _onednn_fusion_available()
@@ -312,8 +363,27 @@ class FastKeypointNet(nn.Module):
         self.onet_check = FusedOrientationNet(model.onet, torch.float32, tile, fuse) if check else None
         self.flag_margin_px = flag_margin_px
         self.guard_px = guard_px
-        self.rel_err = rel_err
         self.last_rechecks = {"flag": 0, "keypoints": 0}  # per call, for benchmarks and logs
+        if self.maps_check is not None and rel_err is None:
+            if calibration_images is None:
+                calibration_images = sample_photos(model.cfg.image_size, CALIBRATION_PHOTOS)
+            rel_err = max(MIN_REL_ERR, REL_ERR_SAFETY * self.calibrate_rel_err(calibration_images))
+            logger.debug("bf16 guard: relative logit error %.4f (with margin)", rel_err)
+        self.rel_err = rel_err or 0.0
+
+    @torch.inference_mode()
+    def calibrate_rel_err(self, images: Tensor) -> float:
+        """Median :func:`logit_error_ratio` of this graph against float32 on ``images`` (B, 3, H, W).
+
+        The median, not the maximum: the ratio is largest on multi-modal maps, whose
+        large spread already makes their bound large.
+        """
+        images = images.float()
+        B, _, H, W = images.shape
+        flag = self.orientation_flag(images.to(self.dtype).contiguous(memory_format=torch.channels_last), images)
+        x = torch.cat([images, flag.view(B, 1, 1, 1).expand(B, 1, H, W)], dim=1).contiguous(memory_format=torch.channels_last)
+        ratio = logit_error_ratio(self.maps(x.to(self.dtype)), self.maps_check(x), self.num_keypoints)
+        return float(ratio.median())
 
     def orientation_flag(self, x: Tensor, images: Tensor) -> Tensor:
         """(B,) float 0/1 flags from the O-Net.

@@ -7,12 +7,7 @@ and multi-modal on the others (the case where low precision moves keypoints).
 """
 from __future__ import annotations
 
-from pathlib import Path
-
-import cv2
-import numpy as np
 import pytest
-import skimage.data
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -22,31 +17,25 @@ from kpn_core.cli import main as kpn_main
 from kpn_core.config import ModelConfig
 from kpn_core.export import OnnxKeypointNet
 from kpn_core.fast import (
+    CALIBRATION_PHOTOS,
+    SAMPLE_PHOTOS,
     FastKeypointNet,
     batch_to_space,
     compile_for_inference,
     fold_batchnorm,
     keypoint_sensitivity_px,
     resolve_precision,
+    sample_photos,
     space_to_batch,
     stand_in_model,
 )
 from kpn_core.model import spatial_softmax
 
-PHOTOS = ("astronaut.png", "chelsea.png", "coffee.png", "rocket.jpg", "motorcycle_left.png", "color.png")
+PHOTOS = tuple(p for p in SAMPLE_PHOTOS if p not in CALIBRATION_PHOTOS)  # the bf16 guard calibrates on the others
 
 
 def photos(size: int, names=PHOTOS) -> torch.Tensor:
-    """(B, 3, size, size) RGB in [0, 1]: centred square crops of scikit-image's sample photographs."""
-    root = Path(skimage.data.__file__).parent
-    out = []
-    for name in names:
-        bgr = cv2.imread(str(root / name), cv2.IMREAD_COLOR)
-        h, w = bgr.shape[:2]
-        s = min(h, w)
-        crop = bgr[(h - s) // 2 : (h - s) // 2 + s, (w - s) // 2 : (w - s) // 2 + s, ::-1]
-        out.append(cv2.resize(np.ascontiguousarray(crop), (size, size), interpolation=cv2.INTER_AREA))
-    return torch.from_numpy(np.stack(out)).permute(0, 3, 1, 2).float() / 255
+    return sample_photos(size, tuple(names))
 
 
 @pytest.fixture(scope="module")
@@ -145,7 +134,9 @@ def test_sensitivity_bound_flags_the_images_bf16_moves(paper128):
         x = torch.cat([images, out["flag"].view(B, 1, 1, 1).expand(B, 1, H, W)], dim=1)
         maps = bare.maps(x.bfloat16().contiguous(memory_format=torch.channels_last))
     N = model.cfg.num_keypoints
-    bound = keypoint_sensitivity_px(spatial_softmax(maps[:, :N]), maps[:, :N], bare.rel_err)  # (B, N)
+    rel_err = FastKeypointNet(model, torch.bfloat16).rel_err  # calibrated on other photographs
+    assert 0 < rel_err < 0.5
+    bound = keypoint_sensitivity_px(spatial_softmax(maps[:, :N]), maps[:, :N], rel_err)  # (B, N)
     err = (out["uv"] - ref["uv"]).abs().amax(dim=-1)  # (B, N)
     assert err.max() > 0.1  # bare bf16 does move some keypoints here (else this test shows nothing)
     assert (err <= bound + 0.01).all()  # first order: holds up to rounding on delta-like maps
