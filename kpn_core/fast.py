@@ -32,9 +32,9 @@ The inference graph (:class:`FastKeypointNet`) computes what the model computes,
   nearly coincide in u, which would mirror every keypoint. Samples whose margin
   |u_front - u_back| is below ``flag_margin_px`` get their flag recomputed in float32.
 * Where a keypoint map has several distant, nearly equal modes, any small logit
-  perturbation moves its expectation by pixels. Samples whose first-order bound
-  (:func:`keypoint_sensitivity_px`) exceeds ``guard_px`` are recomputed in float32,
-  so that the fast path stays within 0.5 px of the reference.
+  perturbation moves its expectation by pixels. Samples whose estimated shift
+  (:func:`keypoint_sensitivity_px`, calibrated per model) exceeds ``guard_px`` are
+  recomputed in float32, so that the fast path stays within 0.5 px of the reference.
 """
 from __future__ import annotations
 
@@ -56,11 +56,12 @@ InferenceFn = Callable[[Tensor], dict[str, Tensor]]
 PRECISIONS = ("auto", "fp32", "fp32-fast", "bf16", "onnx")
 DEFAULT_TILE = 8
 DEFAULT_FLAG_MARGIN_PX = 1.0
-DEFAULT_GUARD_PX = 0.25  # half the 0.5 px budget: the bound is first order
-# The guard's relative logit error is measured per model when the fast path is built
-# (calibrate_rel_err) and multiplied by this margin: maps of other images differ.
-REL_ERR_SAFETY = 3.0
-MIN_REL_ERR = 0.005
+DEFAULT_GUARD_PX = 0.25  # half the 0.5 px budget: the estimate is first order
+# The keypoint guard's shift coefficient is measured per model when the fast path is
+# built (FastKeypointNet.calibrate_shift_coef): median over maps, times this margin
+# (maps of other images differ), and at least MIN_SHIFT_COEF.
+SHIFT_COEF_SAFETY = 3.0
+MIN_SHIFT_COEF = 0.002
 CALIBRATION_PHOTOS = ("motorcycle_left.png", "color.png", "retina.jpg", "hubble_deep_field.jpg")
 SAMPLE_PHOTOS = ("astronaut.png", "chelsea.png", "coffee.png", "rocket.jpg", "motorcycle_left.png", "color.png", "retina.jpg", "hubble_deep_field.jpg")
 
@@ -243,48 +244,54 @@ class FusedKeypointMaps(nn.Module):
         return self.heads(self.backbone(x)).float()
 
 
-def keypoint_sensitivity_px(prob: Tensor, logits: Tensor, rel_err: float) -> Tensor:
-    """First-order bound on how far a logit perturbation can move each keypoint.
-
-    Perturbing the logits by delta moves the expectation by Cov_p(x, delta) to first
-    order, and by Cauchy-Schwarz |Cov_p(x, delta)| <= spread_p * std_p(delta), where
-    spread_p = sqrt(E_p |x - E_p x|^2). std_p(delta) is taken as ``rel_err`` times the
-    standard deviation of the logit map over its pixels (low-precision errors grow with
-    the activations' magnitude; :func:`calibrate_rel_err` measures the ratio). Peaky unimodal maps give
-    tiny bounds; maps with several distant, nearly equal modes give large ones, and
-    there any perturbation (low precision, or one grey level of sensor noise) moves
-    the keypoint by pixels.
-
-    Args:
-        prob: (B, N, H, W) spatial softmax of ``logits``, float32.
-        logits: (B, N, H, W) float32.
-        rel_err: relative logit error of the low-precision path.
-    Returns:
-        (B, N) bounds in pixels.
-    """
+def map_spread_px(prob: Tensor) -> Tensor:
+    """sqrt(E_p |x - E_p x|^2) of each map: (B, N, H, W) probabilities -> (B, N) pixels."""
     H, W = prob.shape[-2:]
     grid = pixel_grid(H, W, dtype=prob.dtype, device=prob.device)  # (H, W, 2)
     mean = torch.einsum("bnhw,hwc->bnc", prob, grid)
     second = torch.einsum("bnhw,hw->bn", prob, (grid * grid).sum(-1))
-    spread = (second - (mean * mean).sum(-1)).clamp_min(0).sqrt()
-    return spread * rel_err * logits.flatten(2).std(dim=-1)
+    return (second - (mean * mean).sum(-1)).clamp_min(0).sqrt()
 
 
-def logit_error_ratio(maps_low: Tensor, maps_ref: Tensor, num_keypoints: int) -> Tensor:
-    """The ratio :func:`keypoint_sensitivity_px` needs: std_p(delta) / std_pixels(logits).
+def keypoint_sensitivity_px(prob: Tensor, logits: Tensor, shift_coef: float) -> Tensor:
+    """Estimated keypoint shift caused by the low-precision path's logit errors.
+
+    A logit perturbation delta moves the expectation by Cov_p(x, delta) to first order,
+    and by Cauchy-Schwarz |Cov_p(x, delta)| <= spread_p * std_p(delta), where spread_p is
+    :func:`map_spread_px`. Low-precision errors grow with the activations, so std_p(delta)
+    scales with the logit map's standard deviation over pixels; the estimate is
+    ``shift_coef * spread_p * std_pixels(logits)``, with ``shift_coef`` measured for the
+    model (:func:`shift_coefficients`) because the bound itself is loose by 4x to 10x on
+    broad maps. Peaky unimodal maps give tiny estimates; maps with several distant,
+    nearly equal modes give large ones, and there any perturbation (low precision, or
+    one grey level of sensor noise) moves the keypoint by pixels.
+
+    Args:
+        prob: (B, N, H, W) spatial softmax of ``logits``, float32.
+        logits: (B, N, H, W) float32.
+        shift_coef: the model's shift coefficient.
+    Returns:
+        (B, N) estimates in pixels.
+    """
+    return shift_coef * map_spread_px(prob) * logits.flatten(2).std(dim=-1)
+
+
+def shift_coefficients(maps_low: Tensor, maps_ref: Tensor, num_keypoints: int, min_spread_px: float = 0.5) -> Tensor:
+    """Measured keypoint shift / (spread_p * std_pixels(logits)) per map.
 
     Args:
         maps_low, maps_ref: (B, 2N, H, W) float32 maps of the low-precision and the
             float32 graph for the same inputs.
+        min_spread_px: maps narrower than this are left out (their shift is rounding noise).
     Returns:
-        (B, N) ratios, with p and the logits those of ``maps_low``.
+        (M,) coefficients of the M maps whose low-precision spread is at least ``min_spread_px``.
     """
     low, ref = maps_low[:, :num_keypoints], maps_ref[:, :num_keypoints]
-    p = spatial_softmax(low)
-    delta = low - ref
-    mean = (p * delta).sum(dim=(-2, -1))
-    sd_p = ((p * delta * delta).sum(dim=(-2, -1)) - mean * mean).clamp_min(0).sqrt()
-    return sd_p / low.flatten(2).std(dim=-1).clamp_min(1e-12)
+    p_low, p_ref = spatial_softmax(low), spatial_softmax(ref)
+    shift = (expected_uv(p_low) - expected_uv(p_ref)).abs().amax(dim=-1)  # (B, N)
+    scale = map_spread_px(p_low) * low.flatten(2).std(dim=-1)
+    keep = map_spread_px(p_low) >= min_spread_px
+    return shift[keep] / scale[keep]
 
 
 def sample_photos(size: int, names: tuple[str, ...] = SAMPLE_PHOTOS) -> Tensor:
@@ -321,8 +328,8 @@ class FastKeypointNet(nn.Module):
 
     * the orientation flag is recomputed in float32 for samples whose O-Net margin
       |u_front - u_back| is below ``flag_margin_px``;
-    * a sample is recomputed in float32 when any keypoint's
-      :func:`keypoint_sensitivity_px` exceeds ``guard_px``.
+    * a sample is recomputed in float32 when any keypoint's estimated shift
+      (:func:`keypoint_sensitivity_px`) exceeds ``guard_px``.
 
     Args:
         model: the trained network (read, not modified; its mode does not matter:
@@ -332,9 +339,9 @@ class FastKeypointNet(nn.Module):
         fuse: fuse conv + LeakyReLU with oneDNN on CPU (ignored elsewhere).
         flag_margin_px: O-Net margin below which the flag is recomputed (0: never).
         guard_px: sensitivity above which a sample is recomputed (0: never).
-        rel_err: relative logit error of ``dtype`` for the guard. None: measured now
-            on ``calibration_images`` (:meth:`calibrate_rel_err`), times
-            ``REL_ERR_SAFETY``, at least ``MIN_REL_ERR``.
+        shift_coef: the guard's coefficient (:func:`keypoint_sensitivity_px`). None:
+            measured now on ``calibration_images`` (:meth:`calibrate_shift_coef`),
+            times ``SHIFT_COEF_SAFETY``, at least ``MIN_SHIFT_COEF``.
         calibration_images: (B, 3, H, W) in [0, 1]; default: :func:`sample_photos` of
             ``CALIBRATION_PHOTOS`` at the model's image size.
     """
@@ -347,7 +354,7 @@ class FastKeypointNet(nn.Module):
         fuse: bool = True,
         flag_margin_px: float = DEFAULT_FLAG_MARGIN_PX,
         guard_px: float = DEFAULT_GUARD_PX,
-        rel_err: float | None = None,
+        shift_coef: float | None = None,
         calibration_images: Tensor | None = None,
     ):
         super().__init__()
@@ -364,26 +371,25 @@ class FastKeypointNet(nn.Module):
         self.flag_margin_px = flag_margin_px
         self.guard_px = guard_px
         self.last_rechecks = {"flag": 0, "keypoints": 0}  # per call, for benchmarks and logs
-        if self.maps_check is not None and rel_err is None:
+        if self.maps_check is not None and shift_coef is None:
             if calibration_images is None:
                 calibration_images = sample_photos(model.cfg.image_size, CALIBRATION_PHOTOS)
-            rel_err = max(MIN_REL_ERR, REL_ERR_SAFETY * self.calibrate_rel_err(calibration_images))
-            logger.debug("bf16 guard: relative logit error %.4f (with margin)", rel_err)
-        self.rel_err = rel_err or 0.0
+            shift_coef = max(MIN_SHIFT_COEF, SHIFT_COEF_SAFETY * self.calibrate_shift_coef(calibration_images))
+            logger.debug("bf16 keypoint guard: shift coefficient %.4g (with margin)", shift_coef)
+        self.shift_coef = shift_coef or 0.0
 
     @torch.inference_mode()
-    def calibrate_rel_err(self, images: Tensor) -> float:
-        """Median :func:`logit_error_ratio` of this graph against float32 on ``images`` (B, 3, H, W).
+    def calibrate_shift_coef(self, images: Tensor) -> float:
+        """Median :func:`shift_coefficients` of this graph against float32 on ``images`` (B, 3, H, W).
 
-        The median, not the maximum: the ratio is largest on multi-modal maps, whose
-        large spread already makes their bound large.
+        Returns 0 when every calibration map is narrower than half a pixel.
         """
         images = images.float()
         B, _, H, W = images.shape
         flag = self.orientation_flag(images.to(self.dtype).contiguous(memory_format=torch.channels_last), images)
         x = torch.cat([images, flag.view(B, 1, 1, 1).expand(B, 1, H, W)], dim=1).contiguous(memory_format=torch.channels_last)
-        ratio = logit_error_ratio(self.maps(x.to(self.dtype)), self.maps_check(x), self.num_keypoints)
-        return float(ratio.median())
+        coef = shift_coefficients(self.maps(x.to(self.dtype)), self.maps_check(x), self.num_keypoints)
+        return float(coef.median()) if coef.numel() else 0.0
 
     def orientation_flag(self, x: Tensor, images: Tensor) -> Tensor:
         """(B,) float 0/1 flags from the O-Net.
@@ -420,7 +426,7 @@ class FastKeypointNet(nn.Module):
         maps = self.maps(x.to(self.dtype))  # (B, 2N, H, W) float32
         prob = spatial_softmax(maps[:, :N])
         if self.maps_check is not None:
-            bound = keypoint_sensitivity_px(prob, maps[:, :N], self.rel_err).amax(dim=1)  # (B,)
+            bound = keypoint_sensitivity_px(prob, maps[:, :N], self.shift_coef).amax(dim=1)  # (B,)
             idx = (bound > self.guard_px).nonzero().squeeze(1)
             self.last_rechecks["keypoints"] = len(idx)
             if len(idx):

@@ -25,6 +25,7 @@ from kpn_core.fast import (
     fold_batchnorm,
     keypoint_sensitivity_px,
     resolve_precision,
+    shift_coefficients,
     sample_photos,
     space_to_batch,
     stand_in_model,
@@ -124,8 +125,8 @@ def test_bf16_within_half_pixel_of_eager(paper128):
     assert max_uv_diff(first, ref)[0] <= 0.05
 
 
-def test_sensitivity_bound_flags_the_images_bf16_moves(paper128):
-    """Where bare bf16 moves a keypoint by more than the guard threshold, the bound is larger."""
+def test_guard_estimate_catches_every_keypoint_bf16_moves_too_far(paper128):
+    """Maps where bare bf16 moves a keypoint by more than guard_px have estimates above it."""
     model, images, ref = paper128
     bare = FastKeypointNet(model, torch.bfloat16, guard_px=0.0)
     with torch.inference_mode():
@@ -134,12 +135,23 @@ def test_sensitivity_bound_flags_the_images_bf16_moves(paper128):
         x = torch.cat([images, out["flag"].view(B, 1, 1, 1).expand(B, 1, H, W)], dim=1)
         maps = bare.maps(x.bfloat16().contiguous(memory_format=torch.channels_last))
     N = model.cfg.num_keypoints
-    rel_err = FastKeypointNet(model, torch.bfloat16).rel_err  # calibrated on other photographs
-    assert 0 < rel_err < 0.5
-    bound = keypoint_sensitivity_px(spatial_softmax(maps[:, :N]), maps[:, :N], rel_err)  # (B, N)
+    guarded = FastKeypointNet(model, torch.bfloat16)  # calibrated on other photographs
+    assert 0 < guarded.shift_coef < 1
+    est = keypoint_sensitivity_px(spatial_softmax(maps[:, :N]), maps[:, :N], guarded.shift_coef)  # (B, N)
     err = (out["uv"] - ref["uv"]).abs().amax(dim=-1)  # (B, N)
-    assert err.max() > 0.1  # bare bf16 does move some keypoints here (else this test shows nothing)
-    assert (err <= bound + 0.01).all()  # first order: holds up to rounding on delta-like maps
+    far = err > guarded.guard_px
+    assert far.any()  # bare bf16 does move some keypoints here (else this test shows nothing)
+    assert (est[far] > guarded.guard_px).all()
+
+
+def test_shift_coefficient_of_identical_maps_is_zero_and_narrow_maps_are_left_out():
+    torch.manual_seed(0)
+    maps = torch.randn(2, 6, 16, 16)
+    maps[1, 0] = -1e4
+    maps[1, 0, 3, 3] = 0.0  # a delta map: left out
+    coef = shift_coefficients(maps, maps.clone(), num_keypoints=3)
+    assert coef.numel() == 5
+    torch.testing.assert_close(coef, torch.zeros(5), rtol=0, atol=1e-6)
 
 
 def test_sensitivity_of_a_delta_map_is_zero_and_of_two_modes_is_half_their_distance():
@@ -147,7 +159,7 @@ def test_sensitivity_of_a_delta_map_is_zero_and_of_two_modes_is_half_their_dista
     logits[0, 0, 5, 7] = 0.0  # one mode
     logits[0, 1, 2, 2] = logits[0, 1, 2, 12] = 0.0  # two equal modes 10 px apart
     prob = spatial_softmax(logits)
-    bound = keypoint_sensitivity_px(prob, logits, rel_err=1.0) / logits.flatten(2).std(dim=-1)
+    bound = keypoint_sensitivity_px(prob, logits, shift_coef=1.0) / logits.flatten(2).std(dim=-1)
     torch.testing.assert_close(bound, torch.tensor([[0.0, 5.0]]), rtol=0, atol=1e-4)
 
 
