@@ -453,6 +453,7 @@ def compile_for_inference(
     fuse: bool = True,
     flag_margin_px: float = DEFAULT_FLAG_MARGIN_PX,
     guard_px: float = DEFAULT_GUARD_PX,
+    calibration_images: Tensor | None = None,
     num_threads: int | None = None,
     warmup: tuple[int, int, int] | None = None,
 ) -> InferenceFn:
@@ -464,7 +465,9 @@ def compile_for_inference(
         device: where to run.
         precision: one of :data:`PRECISIONS` (see the module docstring). ``fp32`` is the
             eager reference; ``auto`` is the fastest path this device supports.
-        tile, fuse, flag_margin_px, guard_px: :class:`FastKeypointNet` options (fast paths only).
+        tile, fuse, flag_margin_px, guard_px, calibration_images: :class:`FastKeypointNet`
+            options (fast paths only); pass a few real frames as ``calibration_images``
+            to calibrate the bf16 keypoint guard on the data it will see.
         num_threads: if given, ``torch.set_num_threads`` (process-wide) for CPU paths;
             ONNX Runtime gets the same count.
         warmup: optional (B, H, W): run one dummy batch now, so that the first real frame
@@ -493,7 +496,10 @@ def compile_for_inference(
     else:
         dtype = torch.bfloat16 if precision == "bf16" else torch.float32
         # Built from the weights and BatchNorm running statistics: the model's mode is irrelevant.
-        net = FastKeypointNet(model, dtype, tile=tile, fuse=fuse, flag_margin_px=flag_margin_px, guard_px=guard_px).to(device).eval()
+        net = FastKeypointNet(
+            model, dtype, tile=tile, fuse=fuse, flag_margin_px=flag_margin_px, guard_px=guard_px,
+            calibration_images=calibration_images,
+        ).to(device).eval()
 
     @torch.inference_mode()
     def run(images: Tensor) -> dict[str, Tensor]:
