@@ -57,17 +57,22 @@ def render(work: Path, args: argparse.Namespace) -> tuple[Path, Path]:
 def train_and_eval(row: str, work: Path, train_dir: Path, test_dir: Path, args: argparse.Namespace) -> dict:
     run, report = work / f"run_{row}", work / f"report_{row}"
     flags = ["--preset", "small", "--size", str(args.size), "--steps", str(args.steps), "--batch", str(args.batch),
-             "--keypoints", str(args.keypoints), "--workers", str(args.workers), "--device", "cpu"]
+             "--keypoints", str(args.keypoints), "--workers", str(args.workers), "--device", "cpu",
+             "--val-every", str(args.val_every), "--val-pairs", str(args.val_pairs)]
+    run_flags = [] if args.threads is None else ["--threads", str(args.threads)]
+    if args.channels is not None:
+        flags += ["--channels", str(args.channels), "--onet-channels", str(args.channels // 2)]
     if row == "a":
         flags += ["--supervised", "--onet-mode", "none"]
     elif row == "b":
         flags += ["--supervised", "--onet-mode", "pretrained", "--onet-checkpoint", str(work / "run_d" / "model.safetensors")]
     if not (run / "model.safetensors").exists():
-        kpn("train", "--data", str(train_dir), "--val", str(test_dir), "--out", str(run), *flags)
+        kpn("train", "--data", str(train_dir), "--val", str(test_dir), "--out", str(run), *flags, *run_flags)
     elif json.loads((run / "config.json").read_text())["steps"] > _step(run):
-        kpn("train", "--data", str(train_dir), "--val", str(test_dir), "--out", str(run), "--resume")
+        kpn("train", "--data", str(train_dir), "--val", str(test_dir), "--out", str(run), "--resume", *run_flags)
     if not (report / "metrics.json").exists():
-        kpn("eval", "--ckpt", str(run), "--data", str(test_dir), "--out", str(report), "--no-progress")
+        kpn("eval", "--ckpt", str(run), "--data", str(test_dir), "--out", str(report), "--no-progress",
+            "--workers", str(args.workers))
     return json.loads((report / "metrics.json").read_text())
 
 
@@ -129,6 +134,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--steps", type=int, default=3000)
     p.add_argument("--batch", type=int, default=8)
     p.add_argument("--size", type=int, default=64)
+    p.add_argument("--channels", type=int, default=None, help="backbone width (O-Net: half); default: the small preset's 32")
+    p.add_argument("--val-every", type=int, default=250)
+    p.add_argument("--val-pairs", type=int, default=100)
     p.add_argument("--keypoints", type=int, default=12,
                    help="the procedural car has 12 landmarks; every row uses the same N")
     p.add_argument("--train-models", type=int, default=200)
@@ -137,10 +145,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--test-pairs", type=int, default=10, help="pairs per held-out model")
     p.add_argument("--backgrounds", default="none", help="none (black, as the paper's data) or builtin photos")
     p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--threads", type=int, default=None, help="CPU threads per training process (1 on a busy machine)")
     p.add_argument("--rows", default="dab", help="which rows to run, in order (b needs d)")
     p.add_argument("--plot", type=Path, default=None, help="also write the loss/validation curves to this PNG")
     args = p.parse_args(argv)
     args.work.mkdir(parents=True, exist_ok=True)
+    if args.threads is not None:  # also for kpn render / kpn eval, which read it at start-up
+        os.environ["OMP_NUM_THREADS"] = str(args.threads)
     t0 = time.perf_counter()
     train_dir, test_dir = render(args.work, args)
     results = {}

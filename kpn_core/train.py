@@ -529,6 +529,7 @@ def train(
     device: str | torch.device = "auto",
     until_step: int | None = None,
     progress: bool = True,
+    threads: int | None = None,
 ) -> TrainResult:
     """Train a KeypointNet on the pairs of a dataset.
 
@@ -543,18 +544,27 @@ def train(
         until_step: stop early after this step with a checkpoint, as if the job were
             killed there (time-sliced clusters); ``resume`` continues it.
         progress: show a tqdm bar (rank 0).
+        threads: CPU threads for this process's PyTorch ops during the run (None: PyTorch's
+            default, one per core). On a shared CPU, 1 avoids OpenMP threads spinning
+            against other processes, which measured up to 10x slower here.
     Returns:
         the model path, the step reached and the validation figures.
     """
     validate_config(cfg)
     run = Path(out_dir)
     dev = resolve_device(device)
+    if threads is not None and threads < 1:
+        raise ValueError(f"threads must be at least 1, got {threads}")
     ddp, owns_group = init_distributed(dev)
     if dev.type == "cuda" and ddp.world_size > 1:
         dev = torch.device("cuda", ddp.local_rank)
+    old_threads = torch.get_num_threads()
+    if threads is not None:
+        torch.set_num_threads(threads)
     try:
         return _train(cfg, Path(data_dir), run, None if val_dir is None else Path(val_dir), resume, dev, ddp, until_step, progress)
     finally:
+        torch.set_num_threads(old_threads)
         if owns_group:
             dist.destroy_process_group()
 

@@ -82,10 +82,10 @@ def test_resume_continues_exactly(tiny, tmp_path):
     """
     cfg = tiny_config()
     assert not uses_true_flag(round(0.225 * 24), cfg) and uses_true_flag(4, cfg)
-    straight = train(cfg, tiny, tmp_path / "straight", progress=False)
-    first = train(cfg, tiny, tmp_path / "killed", progress=False, until_step=4)
+    straight = train(cfg, tiny, tmp_path / "straight", progress=False, threads=1)
+    first = train(cfg, tiny, tmp_path / "killed", progress=False, threads=1, until_step=4)
     assert first.step == 4
-    resumed = train(cfg, tiny, tmp_path / "killed", resume=True, progress=False)
+    resumed = train(cfg, tiny, tmp_path / "killed", resume=True, progress=False, threads=1)
     assert straight.step == resumed.step == 24
     a, b = weights(tmp_path / "straight"), weights(tmp_path / "killed")
     assert a.keys() == b.keys()
@@ -97,13 +97,13 @@ def test_resume_continues_exactly(tiny, tmp_path):
         for k in group_a:
             assert torch.equal(group_a[k], group_b[k])
     # and the weights did move
-    init = train(dataclasses.replace(cfg, steps=1), tiny, tmp_path / "one", progress=False)
+    init = train(dataclasses.replace(cfg, steps=1), tiny, tmp_path / "one", progress=False, threads=1)
     assert any(not torch.equal(a[k], weights(init.model_path.parent)[k]) for k in a if "conv" in k or "weight" in k)
 
 
 def test_run_files_and_model_info(tiny, tmp_path):
     cfg = tiny_config(steps=6)
-    result = train(cfg, tiny, tmp_path / "run", val_dir=tiny, progress=False)
+    result = train(cfg, tiny, tmp_path / "run", val_dir=tiny, progress=False, threads=1)
     run = tmp_path / "run"
     assert json.loads((run / "config.json").read_text()) == to_dict(cfg)
     model, info = load_model(run / "model")
@@ -120,15 +120,15 @@ def test_run_files_and_model_info(tiny, tmp_path):
 
 def test_resume_refuses_other_settings_and_fresh_runs_refuse_existing_ones(tiny, tmp_path):
     cfg = tiny_config(steps=2)
-    train(cfg, tiny, tmp_path / "run", progress=False)
+    train(cfg, tiny, tmp_path / "run", progress=False, threads=1)
     with pytest.raises(FileExistsError, match="already holds a training run"):
-        train(cfg, tiny, tmp_path / "run", progress=False)
+        train(cfg, tiny, tmp_path / "run", progress=False, threads=1)
     with pytest.raises(ValueError, match="cannot resume with a different lr"):
-        train(dataclasses.replace(cfg, lr=0.5), tiny, tmp_path / "run", resume=True, progress=False)
+        train(dataclasses.replace(cfg, lr=0.5), tiny, tmp_path / "run", resume=True, progress=False, threads=1)
     with pytest.raises(FileNotFoundError, match="config.json"):
-        train(cfg, tiny, tmp_path / "nothing", resume=True, progress=False)
+        train(cfg, tiny, tmp_path / "nothing", resume=True, progress=False, threads=1)
     # more steps is a legitimate change
-    assert train(dataclasses.replace(cfg, steps=4), tiny, tmp_path / "run", resume=True, progress=False).step == 4
+    assert train(dataclasses.replace(cfg, steps=4), tiny, tmp_path / "run", resume=True, progress=False, threads=1).step == 4
 
 
 def test_sampler_is_deterministic_sharded_and_resumable():
@@ -167,21 +167,21 @@ def test_ddp_two_processes_on_cpu(tiny, tmp_path):
     rows = (run / "log.csv").read_text().splitlines()[1:]
     assert [r.split(",")[0] for r in rows] == ["2", "4", "6"]
     with pytest.raises(ValueError, match="same number"):
-        train(dataclasses.replace(read_run_config(run), steps=8), tiny, run, resume=True, progress=False)
+        train(dataclasses.replace(read_run_config(run), steps=8), tiny, run, resume=True, progress=False, threads=1)
 
 
 # ----------------------------------------------------------------------------- O-Net modes and supervised
 
 
 def test_pretrained_onet_is_loaded_and_frozen_and_none_has_no_onet(tiny, tmp_path):
-    donor = train(tiny_config(steps=3), tiny, tmp_path / "donor", progress=False)
+    donor = train(tiny_config(steps=3), tiny, tmp_path / "donor", progress=False, threads=1)
     cfg = tiny_config(steps=3, onet_mode="pretrained", onet_checkpoint=str(donor.model_path), seed=1)
-    train(cfg, tiny, tmp_path / "frozen", progress=False)
+    train(cfg, tiny, tmp_path / "frozen", progress=False, threads=1)
     a, b = weights(tmp_path / "donor"), weights(tmp_path / "frozen")
     onet = [k for k in a if k.startswith("onet.")]
     assert onet and all(torch.equal(a[k], b[k]) for k in onet)  # weights and BN statistics untouched
     assert any(not torch.equal(a[k], b[k]) for k in a if k.startswith("backbone."))
-    train(tiny_config(steps=2, onet_mode="none"), tiny, tmp_path / "none", progress=False)
+    train(tiny_config(steps=2, onet_mode="none"), tiny, tmp_path / "none", progress=False, threads=1)
     assert not any(k.startswith("onet.") for k in weights(tmp_path / "none"))
     header = (tmp_path / "none" / "log.csv").read_text().splitlines()[0]
     assert "orientation" not in header
@@ -189,7 +189,7 @@ def test_pretrained_onet_is_loaded_and_frozen_and_none_has_no_onet(tiny, tmp_pat
 
 def test_supervised_baseline_trains_towards_landmarks(tiny, tmp_path):
     cfg = tiny_config(steps=30, supervised=True, onet_mode="none", log_every=10, lr=3e-3)
-    train(cfg, tiny, tmp_path / "sup", progress=False)
+    train(cfg, tiny, tmp_path / "sup", progress=False, threads=1)
     rows = [r.split(",") for r in (tmp_path / "sup" / "log.csv").read_text().splitlines()]
     col = rows[0].index("landmarks")
     first, last = float(rows[1][col]), float(rows[-1][col])
@@ -248,8 +248,53 @@ def test_cli_errors_name_the_culprit(tiny, tmp_path, capsys):
 def test_cli_trains_and_resumes(tiny, tmp_path, capsys):
     args = ["train", "--data", str(tiny), "--out", str(tmp_path / "r"), "--size", "16", "--channels", "4",
             "--onet-channels", "4", "--dilations", "1,2", "--keypoints", "4", "--batch", "2", "--steps", "4",
-            "--workers", "0", "--no-progress", "--device", "cpu"]
+            "--workers", "0", "--no-progress", "--device", "cpu", "--threads", "1"]
     assert kpn_main(args + ["--until-step", "2"]) == 0
     assert "(step 2)" in capsys.readouterr().out
-    assert kpn_main(["train", "--data", str(tiny), "--out", str(tmp_path / "r"), "--resume", "--no-progress"]) == 0
+    assert kpn_main(["train", "--data", str(tiny), "--out", str(tmp_path / "r"), "--resume", "--no-progress",
+                     "--threads", "1"]) == 0
     assert "(step 4)" in capsys.readouterr().out
+
+
+# ----------------------------------------------------------------------------- learning
+
+
+@pytest.fixture(scope="session")
+def cars(tmp_path_factory) -> tuple[Path, Path]:
+    """Procedural cars at 32 px: 40 training models, 20 held-out models from another seed."""
+    from kpn_core.render import render_dataset
+
+    root = tmp_path_factory.mktemp("cars")
+    common = dict(category="car", size=32, backgrounds="none", progress=False)
+    train_dir = render_dataset(root / "train", models=40, pairs_per_model=16, seed=1, **common)
+    test_dir = render_dataset(root / "test", models=20, pairs_per_model=10, seed=1001, **common)
+    return train_dir, test_dir
+
+
+def test_training_lowers_the_held_out_rotation_error(cars, tmp_path):
+    """1000 steps of the small network (32 px, 16 channels) on 40 cars; held-out error on 20 others.
+
+    The objective is the supervised baseline's (L2 to the 12 landmarks, no O-Net): it is the one
+    that learns within a CPU test budget. The unsupervised objective needs far more steps (the
+    paper trained 200k steps of batch 256); here it stayed at 80-86 degrees for 3000 steps
+    (docs/results.md). Its losses are shown to recover poses in tests/test_losses.py.
+
+    The figure is the mean of the held-out median rotation errors (200 pairs) at steps 600,
+    800 and 1000, which averages out the step-to-step noise of a short run. Calibration on this
+    data, busy CPU: seed 0: untrained 87.9, then 46.3 / 50.6 / 43.3 (mean 46.7, 53% of untrained);
+    seed 1: 86.3, then 57.3 / 45.8 / 55.9 (mean 53.0, 61%). The assertion asks for less than 75%
+    of the untrained figure and at most 65 degrees. About 70 s on a busy 2-core CPU (1 thread).
+    """
+    train_dir, test_dir = cars
+    cfg = dataclasses.replace(
+        preset("small"),
+        model=ModelConfig.small(image_size=32, channels=16, onet_channels=8, bn_momentum=0.01, num_keypoints=12),
+        steps=1000, supervised=True, onet_mode="none", seed=0, num_workers=0,
+        val_every=200, val_pairs=200, log_every=100, checkpoint_every=1000,
+    )
+    result = train(cfg, train_dir, tmp_path / "run", val_dir=test_dir, progress=False, threads=1)
+    history = {v["step"]: v for v in result.val_history}
+    assert sorted(history) == [0, 200, 400, 600, 800, 1000] and history[1000]["pairs"] == 200
+    untrained = history[0]["median_deg"]
+    trained = float(np.mean([history[s]["median_deg"] for s in (600, 800, 1000)]))
+    assert trained < 0.75 * untrained and trained < 65, (untrained, trained)

@@ -121,6 +121,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true", help="continue the run in --out exactly where it stopped")
     p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
     p.add_argument("--until-step", type=int, default=None, help="stop after this step with a checkpoint (resume later)")
+    p.add_argument("--threads", type=int, default=None,
+                   help="CPU threads per process (default: PyTorch's, one per core; 1 is faster on a busy machine)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--show-config", action="store_true", help="print the resolved configuration as JSON and exit")
 
@@ -211,7 +213,7 @@ def run(args: argparse.Namespace) -> int:
         return 0
     result = train(
         cfg, args.data, args.out, val_dir=args.val, resume=args.resume, device=args.device,
-        until_step=args.until_step, progress=not args.no_progress,
+        until_step=args.until_step, progress=not args.no_progress, threads=args.threads,
     )
     if int(os.environ.get("RANK", "0")) != 0:  # torchrun: one summary line, from rank 0
         return 0
