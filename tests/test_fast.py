@@ -48,6 +48,12 @@ def paper128():
     return model, images, ref
 
 
+@pytest.fixture(scope="module")
+def bf16_net(paper128):
+    """The guarded bf16 graph of the paper128 model (its guard calibrated on other photographs)."""
+    return FastKeypointNet(paper128[0], torch.bfloat16)
+
+
 def max_uv_diff(a: dict, b: dict) -> torch.Tensor:
     """(B,) max keypoint difference per image, pixels."""
     return (a["uv"] - b["uv"]).abs().amax(dim=(1, 2))
@@ -108,9 +114,9 @@ def test_fast_path_variants_match_eager(size, kw):
     torch.testing.assert_close(out["flag"], ref["flag"], rtol=0, atol=0)
 
 
-def test_bf16_within_half_pixel_of_eager(paper128):
+def test_bf16_within_half_pixel_of_eager(paper128, bf16_net):
     model, images, ref = paper128
-    net = FastKeypointNet(model, torch.bfloat16)
+    net = bf16_net
     with torch.inference_mode():
         out = net(images)
     assert max_uv_diff(out, ref).max() <= 0.5
@@ -125,7 +131,7 @@ def test_bf16_within_half_pixel_of_eager(paper128):
     assert max_uv_diff(first, ref)[0] <= 0.05
 
 
-def test_guard_estimate_catches_every_keypoint_bf16_moves_too_far(paper128):
+def test_guard_estimate_catches_every_keypoint_bf16_moves_too_far(paper128, bf16_net):
     """Maps where bare bf16 moves a keypoint by more than guard_px have estimates above it."""
     model, images, ref = paper128
     bare = FastKeypointNet(model, torch.bfloat16, guard_px=0.0)
@@ -135,7 +141,7 @@ def test_guard_estimate_catches_every_keypoint_bf16_moves_too_far(paper128):
         x = torch.cat([images, out["flag"].view(B, 1, 1, 1).expand(B, 1, H, W)], dim=1)
         maps = bare.maps(x.bfloat16().contiguous(memory_format=torch.channels_last))
     N = model.cfg.num_keypoints
-    guarded = FastKeypointNet(model, torch.bfloat16)  # calibrated on other photographs
+    guarded = bf16_net
     assert 0 < guarded.shift_coef < 1
     est = keypoint_sensitivity_px(spatial_softmax(maps[:, :N]), maps[:, :N], guarded.shift_coef)  # (B, N)
     err = (out["uv"] - ref["uv"]).abs().amax(dim=-1)  # (B, N)
@@ -165,7 +171,7 @@ def test_sensitivity_of_a_delta_map_is_zero_and_of_two_modes_is_half_their_dista
 
 def test_flag_recheck_recomputes_ambiguous_samples_in_fp32(paper128):
     model, images, ref = paper128
-    net = FastKeypointNet(model, torch.bfloat16, flag_margin_px=1e6)  # every sample is "ambiguous"
+    net = FastKeypointNet(model, torch.bfloat16, flag_margin_px=1e6, guard_px=0.0)  # every sample is "ambiguous"
     with torch.inference_mode():
         out = net(images)
     assert net.last_rechecks["flag"] == len(images)
@@ -194,9 +200,10 @@ def test_onnx_export_runs_in_onnxruntime_and_matches_eager(tmp_path):
     assert kpn_main(["export", str(path), "--onnx", str(out)]) == 0
     assert kpn_main(["export", str(path), "--onnx", str(out)]) == 2  # exists, no --force
     ref = compile_for_inference(model, "cpu", "fp32")(images)
-    got = OnnxKeypointNet(out)(images)
+    session = OnnxKeypointNet(out)
+    got = session(images)
     assert max_uv_diff(got, ref).max() < 1e-2
     torch.testing.assert_close(got["flag"], ref["flag"], rtol=0, atol=0)
     # Dynamic axes: another batch size and image size run without re-export.
     odd = photos(48, PHOTOS[:1])
-    torch.testing.assert_close(OnnxKeypointNet(out)(odd)["uv"], compile_for_inference(model, "cpu", "fp32")(odd)["uv"], rtol=0, atol=1e-2)
+    torch.testing.assert_close(session(odd)["uv"], compile_for_inference(model, "cpu", "fp32")(odd)["uv"], rtol=0, atol=1e-2)
