@@ -201,7 +201,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--model", help="a trained model file (default: a stand-in with the --config shape)")
     p.add_argument("--config", default="paper", choices=("paper", "small"), help="network shape without --model")
-    p.add_argument("--size", type=int, default=128, help="image side (default: 128)")
+    p.add_argument("--size", type=int, default=None, help="image side (default: 128, or the --model's training size)")
     p.add_argument("--batch", type=int, nargs="+", default=[1, 8], help="batch sizes (default: 1 8)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--precision", default="auto", choices=("auto", "bf16", "fp32-fast"), help="fast path precision (default: auto)")
@@ -217,7 +217,8 @@ def main(argv: list[str] | None = None) -> int:
     device = torch.device(args.device)
     model = load_model(args.model)[0] if args.model else None
     cfg_name = "trained" if model is not None else args.config
-    runs = [(cfg_name, args.size, b) for b in args.batch]
+    size = args.size or (model.cfg.image_size if model is not None else 128)
+    runs = [(cfg_name, size, b) for b in args.batch]
     if args.sweep and model is None:
         runs += [("paper", 96, 1), ("small", 128, 1), ("small", 64, 1)]
     for cfg, size, batch in runs:
