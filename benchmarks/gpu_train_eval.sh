@@ -14,7 +14,7 @@
 #
 # CARS_DATASET is a kpn dataset directory. The GPU machine has no pyrender, so render
 # it beforehand on a CPU machine and carry it over, e.g. (about 25 MB, one minute):
-#   kpn render --category car --out shared/cars128 --models 20 --pairs-per-model 40 --size 128
+#   kpn render --category car --out shared/cars128 --models 10 --pairs-per-model 40 --size 128
 # Needs torch with CUDA, numpy, opencv, safetensors, tqdm; scikit-image is optional.
 set -euo pipefail
 
