@@ -344,6 +344,7 @@ class FastKeypointNet(nn.Module):
             times ``SHIFT_COEF_SAFETY``, at least ``MIN_SHIFT_COEF``.
         calibration_images: (B, 3, H, W) in [0, 1]; default: :func:`sample_photos` of
             ``CALIBRATION_PHOTOS`` at the model's image size.
+        device: where the graph lives (and calibrates: bf16 kernels differ by device).
     """
 
     def __init__(
@@ -356,6 +357,7 @@ class FastKeypointNet(nn.Module):
         guard_px: float = DEFAULT_GUARD_PX,
         shift_coef: float | None = None,
         calibration_images: Tensor | None = None,
+        device: str | torch.device = "cpu",
     ):
         super().__init__()
         fuse = fuse and _onednn_fusion_available()
@@ -371,9 +373,11 @@ class FastKeypointNet(nn.Module):
         self.flag_margin_px = flag_margin_px
         self.guard_px = guard_px
         self.last_rechecks = {"flag": 0, "keypoints": 0}  # per call, for benchmarks and logs
+        self.to(device).eval()
         if self.maps_check is not None and shift_coef is None:
             if calibration_images is None:
                 calibration_images = sample_photos(model.cfg.image_size, CALIBRATION_PHOTOS)
+            calibration_images = calibration_images.to(device)
             shift_coef = max(MIN_SHIFT_COEF, SHIFT_COEF_SAFETY * self.calibrate_shift_coef(calibration_images))
             logger.debug("bf16 keypoint guard: shift coefficient %.4g (with margin)", shift_coef)
         self.shift_coef = shift_coef or 0.0
@@ -498,8 +502,8 @@ def compile_for_inference(
         # Built from the weights and BatchNorm running statistics: the model's mode is irrelevant.
         net = FastKeypointNet(
             model, dtype, tile=tile, fuse=fuse, flag_margin_px=flag_margin_px, guard_px=guard_px,
-            calibration_images=calibration_images,
-        ).to(device).eval()
+            calibration_images=calibration_images, device=device,
+        )
 
     @torch.inference_mode()
     def run(images: Tensor) -> dict[str, Tensor]:
