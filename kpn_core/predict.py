@@ -238,7 +238,7 @@ class Detector:
         model: KeypointNet,
         info: dict | None = None,
         device: str | torch.device = "cpu",
-        precision: str = "fp32",
+        precision: str = "auto",
         batch_size: int = 16,
     ):
         self.model = model
@@ -253,7 +253,7 @@ class Detector:
 
     @classmethod
     def from_checkpoint(
-        cls, path: str | os.PathLike, device: str | torch.device = "cpu", precision: str = "fp32", batch_size: int = 16
+        cls, path: str | os.PathLike, device: str | torch.device = "cpu", precision: str = "auto", batch_size: int = 16
     ) -> "Detector":
         """Load ``RUN/model``, ``RUN/model.safetensors`` or a run directory ``RUN``."""
         model, info = load_model(path, device="cpu")

@@ -14,6 +14,13 @@ Topics, parameters and frames: docs/ros.md.
 """
 from __future__ import annotations
 
+import os
+
+# Before torch is imported: with GNU OpenMP's default (spinning) wait policy two
+# threads on a busy 2-core robot computer are several times slower than one
+# (docs/performance.md). A user's own setting wins.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
 import dataclasses
 import sys
 import threading

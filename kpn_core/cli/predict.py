@@ -33,9 +33,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--device", default="cpu", help="torch device (default: cpu)")
     p.add_argument(
         "--precision",
-        default="fp32",
+        default="auto",
         choices=PRECISIONS,
-        help="inference path (kpn_core.fast): fp32 is the exact reference, auto the fastest for the device (default: fp32)",
+        help="inference path (kpn_core.fast): auto is the fastest for the device (within 0.5 px of the "
+        "reference), fp32 the exact eager reference (default: auto)",
     )
     p.add_argument("--batch", type=int, default=16, help="images per network call (default: 16)")
     p.add_argument("--crop", type=int, nargs=4, metavar=("X0", "Y0", "W", "H"), help="crop box in input pixels, for every image (default: centred square)")
