@@ -688,6 +688,11 @@ def _train(
         if ddp.is_main and (step % cfg.log_every == 0 or val is not None or step == stop):
             now = time.perf_counter()
             means = {k: float(v) / window_steps for k, v in sums.items()}
+            if not math.isfinite(means["loss"]):  # checked per log window, not per step: no sync in the hot path
+                raise FloatingPointError(
+                    f"non-finite training loss between steps {step - window_steps} and {step}; "
+                    f"the last checkpoint in {run} is from before (resume, or lower --lr)"
+                )
             row = {"step": step, "epoch": (step - 1) // sampler.per_epoch, "elapsed_s": now - t0,
                    "images_per_s": 2 * cfg.batch_size * ddp.world_size * window_steps / max(now - window_start, 1e-9),
                    "true_flag": int(uses_true_flag(step - 1, cfg)), **means}
