@@ -230,6 +230,9 @@ def test_cli_layers_preset_config_file_and_flags(tmp_path):
     cfg_file.write_text(json.dumps({"lerning_rate": 1}))
     with pytest.raises(ValueError, match="lerning_rate"):
         resolve_config(parse("--config", str(cfg_file)))
+    cfg_file.write_text(json.dumps({"steps": "100", "model": {"channels": 8}}))
+    with pytest.raises(ValueError, match="steps must be of type int"):
+        resolve_config(parse("--config", str(cfg_file)))
 
 
 def test_cli_errors_name_the_culprit(tiny, tmp_path, capsys):

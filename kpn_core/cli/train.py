@@ -198,9 +198,30 @@ def resolve_config(args: argparse.Namespace) -> TrainConfig:
         base = _merge(base, file_cfg)
     merged = _merge(base, explicit_overrides(args))
     try:
-        return from_dict(TrainConfig, merged)
+        cfg = from_dict(TrainConfig, merged)
     except (TypeError, ValueError) as e:
         raise ValueError(f"configuration: {e}") from None
+    _check_types(cfg, where=str(args.config) if args.config is not None else "configuration")
+    return cfg
+
+
+def _check_types(cfg: TrainConfig, where: str) -> None:
+    """Reject values of the wrong type (e.g. "steps": "100" in a config file), naming the field."""
+    for section, f, default in _fields():
+        value = getattr(getattr(cfg, section) if section else cfg, f.name)
+        if default is None:
+            ok = value is None or isinstance(value, str)
+        elif isinstance(default, bool):
+            ok = isinstance(value, bool)
+        elif isinstance(default, float):
+            ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+        elif isinstance(default, tuple):
+            ok = isinstance(value, tuple) and all(isinstance(d, int) for d in value)
+        else:
+            ok = isinstance(value, type(default)) and not isinstance(value, bool)
+        if not ok:
+            name = f"{section}.{f.name}" if section else f.name
+            raise ValueError(f"{where}: {name} must be of type {type(default).__name__}, got {value!r}")
 
 
 def run(args: argparse.Namespace) -> int:
