@@ -20,7 +20,15 @@ from kpn_core.cli.train import ALIASES, DERIVED, flag_name, resolve_config
 from kpn_core.config import LossConfig, ModelConfig, TrainConfig, to_dict
 from kpn_core.dataset import DatasetWriter, view_record
 from kpn_core.geometry import intrinsics_from_fov, look_at
-from kpn_core.train import PairBatchSampler, preset, read_run_config, train, uses_true_flag
+from kpn_core.train import (
+    PairBatchSampler,
+    autocast_dtype,
+    preset,
+    read_run_config,
+    train,
+    uses_true_flag,
+    validate_config,
+)
 
 TINY_MODEL = ModelConfig(image_size=16, channels=4, onet_channels=4, dilations=(1, 2), num_keypoints=4)
 
@@ -146,6 +154,29 @@ def test_sampler_is_deterministic_sharded_and_resumable():
     assert [next(resumed) for _ in range(4)] == straight[4:]
     with pytest.raises(ValueError, match="fewer than one batch"):
         PairBatchSampler(5, 3, seed=0, world_size=2)
+
+
+@pytest.mark.parametrize(
+    "change, culprit",
+    [({"onet_mode": "both"}, "onet_mode"), ({"onet_mode": "pretrained"}, "onet_checkpoint"),
+     ({"precision": "fp16"}, "precision"), ({"steps": 0}, "steps"), ({"lr": -1.0}, "lr"),
+     ({"flag_switch_fraction": 1.5}, "flag_switch_fraction"), ({"num_workers": -1}, "num_workers"),
+     ({"model": dataclasses.replace(TINY_MODEL, num_keypoints=2)}, "num_keypoints")],
+)
+def test_validate_config_names_the_bad_setting(change, culprit):
+    with pytest.raises(ValueError, match=culprit):
+        validate_config(tiny_config(**change))
+
+
+def test_flag_schedule_and_precision():
+    cfg = tiny_config(steps=100, flag_switch_fraction=0.25)
+    assert [uses_true_flag(s, cfg) for s in (0, 24, 25, 99)] == [True, True, False, False]
+    for mode in ("pretrained", "none"):
+        assert not uses_true_flag(0, dataclasses.replace(cfg, onet_mode=mode))
+    cpu = torch.device("cpu")
+    assert autocast_dtype("fp32", cpu) is None and autocast_dtype("bf16", cpu) is torch.bfloat16
+    native = torch.ops.mkldnn._is_mkldnn_bf16_supported()
+    assert autocast_dtype("auto", cpu) is (torch.bfloat16 if native else None)
 
 
 # ----------------------------------------------------------------------------- distributed
