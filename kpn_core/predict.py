@@ -30,6 +30,8 @@ Units are object units (the canonical object's longest side is 2), not metres.
 """
 from __future__ import annotations
 
+import dataclasses
+
 import logging
 import math
 import os
@@ -181,6 +183,17 @@ class Prediction:
     @property
     def num_keypoints(self) -> int:
         return len(self.uv)
+
+    def scaled(self, factor: float) -> "Prediction":
+        """The same keypoints with 3D quantities multiplied by ``factor`` (e.g. to metres).
+
+        The network's depth is in object units (the canonical object's longest side is
+        2); for a real object whose longest side is L metres, ``factor = L / 2``. Pixels
+        are unchanged and ``project(points_cam, K) == uv`` still holds.
+        """
+        if not factor > 0:
+            raise ValueError(f"scale factor must be positive, got {factor}")
+        return dataclasses.replace(self, z=self.z * factor, points_cam=self.points_cam * factor)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dict (plain lists and numbers)."""

@@ -52,7 +52,9 @@ PARAMETERS: tuple[Param, ...] = (
     Param("use_compressed", False, "also subscribe to image/compressed (sensor_msgs/CompressedImage)"),
     Param("camera_info_matrix", "k", "intrinsics from CameraInfo K (raw image) or P (rectified image)", choices=("k", "p")),
     Param("publish_markers", True, "publish visualization_msgs/MarkerArray on markers", dynamic=True),
-    Param("marker_diameter", 0.0, "sphere size in model units; 0: 3% of the median keypoint depth", dynamic=True),
+    Param("object_size", 0.0, "longest side of the real object in metres: points and poses are published in "
+          "metres; 0 keeps the model's units (the canonical object's longest side is 2)"),
+    Param("marker_diameter", 0.0, "sphere size in output units; 0: 3% of the median keypoint depth", dynamic=True),
     Param("diagnostics_period", 1.0, "seconds between /diagnostics messages"),
     Param("image_qos.reliability", "best_effort", "reliability of the image, image/compressed and camera_info "
           "subscriptions (best_effort matches every publisher)", choices=RELIABILITIES),
@@ -75,6 +77,7 @@ class NodeConfig:
     use_compressed: bool = False
     camera_info_matrix: str = "k"
     publish_markers: bool = True
+    object_size: float = 0.0
     marker_diameter: float = 0.0
     diagnostics_period: float = 1.0
     image_reliability: str = "best_effort"
@@ -148,6 +151,8 @@ def parse_config(values: dict[str, Any]) -> NodeConfig:
         raise ValueError(f"parameter num_threads: must be >= 0, got {v['num_threads']}")
     if not v["diagnostics_period"] > 0:
         raise ValueError(f"parameter diagnostics_period: must be > 0, got {v['diagnostics_period']}")
+    if v["object_size"] < 0:
+        raise ValueError(f"parameter object_size: must be >= 0 metres, got {v['object_size']}")
     if v["marker_diameter"] < 0:
         raise ValueError(f"parameter marker_diameter: must be >= 0, got {v['marker_diameter']}")
     return NodeConfig(
@@ -160,6 +165,7 @@ def parse_config(values: dict[str, Any]) -> NodeConfig:
         use_compressed=bool(v["use_compressed"]),
         camera_info_matrix=v["camera_info_matrix"],
         publish_markers=bool(v["publish_markers"]),
+        object_size=float(v["object_size"]),
         marker_diameter=float(v["marker_diameter"]),
         diagnostics_period=float(v["diagnostics_period"]),
         image_reliability=v["image_qos.reliability"],

@@ -249,6 +249,8 @@ class KeypointNode(Node):
         except ValueError as e:  # e.g. CameraInfo K the detector rejects
             self._reject(kind, e)
             return
+        if self.cfg.object_size > 0:  # model units (longest side 2) -> metres
+            pred = pred.scaled(self.cfg.object_size / 2.0)
         self._publish(msg.header, rgb, pred)
         now = time.monotonic()
         latency = self.get_clock().now().nanoseconds * 1e-9 - stamp_seconds(msg.header)

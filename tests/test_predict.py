@@ -334,3 +334,22 @@ def test_fast_paths_agree_with_the_reference(precision):
     for r, f in zip(ref, fast):
         np.testing.assert_allclose(f.uv, r.uv, atol=0.5 * 48 / SIZE)
         assert f.flag == r.flag
+
+
+def test_scaled_prediction_keeps_pixels_and_projection(tmp_path):
+    """Prediction.scaled (model units -> metres) multiplies 3D only; projection still gives uv."""
+    from kpn_core.predict import Prediction
+
+    pred = Prediction(uv=np.array([[10.0, 20.0], [30.5, 4.0]]), z=np.array([7.0, 6.5]),
+                      points_cam=np.zeros((2, 3)), flag=1, K=np.array([[90.0, 0, 31.5], [0, 90.0, 31.5], [0, 0, 1]]),
+                      intrinsics_source="given", crop=(0, 0, 64, 64), depth_scale=1.0, image_size=(64, 64),
+                      uv_model=np.zeros((2, 2)))
+    Kinv = np.linalg.inv(pred.K)
+    pred.points_cam = (Kinv @ np.c_[pred.uv, np.ones(2)].T).T * pred.z[:, None]
+    m = pred.scaled(0.15)  # a 30 cm toy car
+    np.testing.assert_allclose(m.z, pred.z * 0.15)
+    np.testing.assert_allclose(m.points_cam, pred.points_cam * 0.15)
+    uv = project(torch.from_numpy(m.points_cam), torch.from_numpy(m.K)).numpy()
+    np.testing.assert_allclose(uv, pred.uv, atol=1e-9)
+    with pytest.raises(ValueError, match="positive"):
+        pred.scaled(0.0)

@@ -48,6 +48,7 @@ def test_node_config_defaults_equal_declared_defaults(tmp_path):
         ("num_threads", -1, "parameter num_threads"),
         ("diagnostics_period", 0.0, "parameter diagnostics_period"),
         ("camera_info_matrix", "r", "parameter camera_info_matrix"),
+        ("object_size", -0.5, "parameter object_size: must be >= 0 metres"),
         ("model", "/definitely/not/here.safetensors", "parameter model: /definitely/not/here.safetensors: no such file"),
     ],
 )
