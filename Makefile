@@ -8,6 +8,8 @@ STAMP  := $(VENV)/.installed
 # The CPU build of torch that lies on this machine's disk; a bare `torch` could pull CUDA.
 TORCH  ?= torch==2.13.0
 export PYOPENGL_PLATFORM ?= egl
+# Spinning OpenMP threads are several times slower on a busy 2-core machine (docs/performance.md).
+export OMP_WAIT_POLICY ?= PASSIVE
 
 .PHONY: setup demo test bench clean
 
@@ -30,6 +32,10 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) benchmarks/render.py
+	$(PY) benchmarks/inference.py
+	$(PY) benchmarks/train_throughput.py
+	$(PY) benchmarks/sfm.py --threads 2
+	$(PY) benchmarks/node_latency.py
 
 clean:
 	rm -rf $(VENV) demo_out .pytest_cache

@@ -5,7 +5,12 @@
 Steps (one function each, so later steps can be added without touching these):
 
 1. :func:`render_step` renders a small car dataset (procedural shapes on builtin
-   photo backgrounds) with a preview contact sheet of views and landmarks.
+   photo backgrounds, instances the shipped model never saw) with a preview
+   contact sheet of views and landmarks.
+2. :func:`eval_step` evaluates the model shipped in ``kpn_core/models`` on it, as
+   ``kpn eval`` does: metrics.json, the rotation-error histogram, a keypoint grid.
+3. :func:`predict_step` runs the Detector API (``kpn predict``) on a few of the
+   images with their intrinsics and writes overlays and JSON.
 
 Prints where its pictures and numbers went.
 """
@@ -21,9 +26,12 @@ from pathlib import Path
 from .render import RenderConfig, render_dataset
 from .shapes import LANDMARK_NAMES
 
+SHIPPED_MODEL = Path(__file__).parent / "models" / "default.safetensors"
+
 logger = logging.getLogger(__name__)
 
-DEMO_RENDER = RenderConfig(category="car", models=8, pairs_per_model=4, size=128, seed=0, backgrounds="builtin", preview=True)
+# Seed 7 instances are disjoint from the shipped model's training instances (seed 1).
+DEMO_RENDER = RenderConfig(category="car", models=10, pairs_per_model=10, size=128, seed=7, backgrounds="builtin", preview=True)
 
 
 def render_step(out: Path, cfg: RenderConfig = DEMO_RENDER) -> dict:
@@ -46,6 +54,51 @@ def render_step(out: Path, cfg: RenderConfig = DEMO_RENDER) -> dict:
     }
 
 
+def eval_step(out: Path, data: Path, model_path: Path = SHIPPED_MODEL) -> dict:
+    """Evaluate ``model_path`` on ``data``; the report goes to ``out / "report"``.
+
+    Returns:
+        the headline figures and the paths of metrics.json and the pictures.
+    """
+    from .checkpoint import load_model
+    from .eval import evaluate, write_report
+
+    model, info = load_model(model_path)
+    result = evaluate(model, data, info=info, precision="auto", progress=True, workers=0)
+    paths = write_report(result, out / "report", grid=24)
+    m = result.metrics
+    return {
+        "model": str(model_path),
+        "pairs": m["pairs"],
+        "median_deg": round(m["rotation_error_deg"]["median"], 2),
+        "mean_deg": round(m["rotation_error_deg"]["mean"], 2),
+        "orientation_accuracy": m["orientation_accuracy"],
+        "metrics": str(paths["metrics"]),
+        "histogram": str(paths["histogram"]),
+        "grid": str(paths["grid"]),
+    }
+
+
+def predict_step(out: Path, data: Path, model_path: Path = SHIPPED_MODEL, count: int = 4) -> dict:
+    """Detector on the first ``count`` views of ``data`` (given their K): overlays and JSON."""
+    from .data import read_rgb
+    from .dataset import load_dataset
+    from .predict import Detector
+    from .viz import draw_points, save_png
+
+    dataset = load_dataset(data)
+    views = list(dataset.views.values())[:count]
+    detector = Detector.from_checkpoint(model_path)
+    images = [read_rgb(v.image) for v in views]
+    preds = detector(images, K=[v.K for v in views])
+    folder = out / "predict"
+    overlays = [str(save_png(folder / f"{v.id}_keypoints.png", draw_points(img, p.uv, labels=True)))
+                for v, img, p in zip(views, images, preds)]
+    json_path = folder / "predictions.json"
+    json_path.write_text(json.dumps({v.id: p.to_dict() for v, p in zip(views, preds)}, indent=1) + "\n")
+    return {"images": len(views), "json": str(json_path), "overlays": overlays}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m kpn_core.demo", description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="demo_out", help="folder for everything the demo makes (default: %(default)s)")
@@ -54,6 +107,12 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     summary = {"render": render_step(out)}
+    data = Path(summary["render"]["dataset"])
+    if SHIPPED_MODEL.is_file():
+        summary["eval"] = eval_step(out, data)
+        summary["predict"] = predict_step(out, data)
+    else:
+        logger.warning("no shipped model at %s: skipping evaluation and prediction", SHIPPED_MODEL)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     r = summary["render"]
     print(f"\nrendered {r['views']} views ({r['pairs']} pairs) of {DEMO_RENDER.models} procedural {DEMO_RENDER.category}s "
@@ -61,7 +120,15 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  dataset:  {r['dataset']}  (format: docs/dataset-format.md)")
     n_landmarks = len(LANDMARK_NAMES[DEMO_RENDER.category])
     print(f"  pictures: {r['preview']}  (pairs of views with their {n_landmarks} named landmarks)")
-    print(f"  numbers:  {out / 'summary.json'}")
+    if "eval" in summary:
+        e, p = summary["eval"], summary["predict"]
+        print(f"\nshipped model {e['model']} on {e['pairs']} held-out pairs: median rotation error "
+              f"{e['median_deg']} deg, mean {e['mean_deg']} deg (kpn eval)")
+        print(f"  numbers:  {e['metrics']}")
+        print(f"  pictures: {e['histogram']}  (rotation errors, as the paper's Figure 2)")
+        print(f"            {e['grid']}  (keypoints on held-out views, one colour per keypoint)")
+        print(f"  predict:  {p['json']} and {len(p['overlays'])} overlays in {Path(p['json']).parent}")
+    print(f"  summary:  {out / 'summary.json'}")
     return 0
 
 

@@ -8,6 +8,13 @@ on stderr with exit status 2.
 """
 from __future__ import annotations
 
+import os
+
+# Before torch is imported: GNU OpenMP's default spinning wait makes two threads
+# several times slower than one whenever anything else runs on a small CPU
+# (docs/performance.md). A user's own setting wins.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
 import argparse
 import importlib
 import importlib.util
