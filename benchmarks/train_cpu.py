@@ -8,6 +8,7 @@ paper's Table 1:
     a  supervised (L2 to the renderer's landmarks), no O-Net
     b  supervised, with the orientation flag of a pretrained (frozen) O-Net
     d  unsupervised, O-Net trained jointly (the paper's method)
+    e  as d with the pose loss weighted 1.0 instead of 0.2 (not run by default)
 
 Row b's O-Net is the one trained jointly in run d (the paper pretrains one the same
 way), so d runs first. Every step is a ``kpn`` command, printed before it runs, so
@@ -31,6 +32,7 @@ ROWS = {
     "a": "supervised",
     "b": "supervised + O-Net",
     "d": "ours (joint O-Net)",
+    "e": "ours, pose weight 1.0",
 }
 
 
@@ -64,6 +66,8 @@ def train_and_eval(row: str, work: Path, train_dir: Path, test_dir: Path, args: 
         flags += ["--channels", str(args.channels), "--onet-channels", str(args.channels // 2)]
     if row == "a":
         flags += ["--supervised", "--onet-mode", "none"]
+    elif row == "e":
+        flags += ["--loss-pose", "1.0"]
     elif row == "b":
         flags += ["--supervised", "--onet-mode", "pretrained", "--onet-checkpoint", str(work / "run_d" / "model.safetensors")]
     if not (run / "model.safetensors").exists():
