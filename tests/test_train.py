@@ -306,25 +306,27 @@ def cars(tmp_path_factory) -> tuple[Path, Path]:
 
 
 def test_training_lowers_the_held_out_rotation_error(cars, tmp_path):
-    """1000 steps of the small network (32 px, 16 channels) on 40 cars; held-out error on 20 others.
+    """1000 unsupervised steps of the small network (32 px, 16 channels) on 40 cars; held out: 20 others.
 
-    The objective is the supervised baseline's (L2 to the 12 landmarks, no O-Net): it is the one
-    that learns within a CPU test budget. The unsupervised objective needs far more steps (the
-    paper trained 200k steps of batch 256); here it stayed at 80-86 degrees for 3000 steps
-    (docs/results.md). Its losses are shown to recover poses in tests/test_losses.py.
+    The paper's objective with two changes for a CPU budget (measured in docs/results.md): the
+    pose loss weighs 1.0 instead of 0.2 (with 0.2 the keypoints stay packed at the object's centre
+    for thousands of steps: 88 -> 82-85 degrees after 3000), and the keypoint network is fed the
+    true orientation flag throughout (switching to the O-Net's flag, 60% right this early, undoes
+    the progress). Validation uses the O-Net's flag and no pose noise, as inference does.
 
-    The figure is the mean of the held-out median rotation errors (200 pairs) at steps 600,
-    800 and 1000, which averages out the step-to-step noise of a short run. Calibration on this
-    data, busy CPU: seed 0: untrained 87.9, then 46.3 / 50.6 / 43.3 (mean 46.7, 53% of untrained);
-    seed 1: 86.3, then 57.3 / 45.8 / 55.9 (mean 53.0, 61%). The assertion asks for less than 75%
-    of the untrained figure and at most 65 degrees. About 70 s on a busy 2-core CPU (1 thread).
+    The figure is the mean of the held-out median rotation errors (200 pairs) at steps 600, 800
+    and 1000, which averages out the step-to-step noise of a short run. Calibration on this data,
+    busy CPU: seed 0: untrained 87.8, then 33.1 / 23.6 / 35.0 (mean 30.6, 35% of untrained);
+    seed 1: 85.9, then 68.4 / 57.7 / 43.0 (mean 56.4, 66%). The supervised baseline, same budget:
+    seed 0 87.9 -> 46.7 (53%), seed 1 86.3 -> 53.0 (61%). The assertion (seed 0) asks for less
+    than 75% of the untrained figure and at most 65 degrees. About 70-120 s on a busy 2-core CPU.
     """
     train_dir, test_dir = cars
     cfg = dataclasses.replace(
         preset("small"),
-        model=ModelConfig.small(image_size=32, channels=16, onet_channels=8, bn_momentum=0.01, num_keypoints=12),
-        steps=1000, supervised=True, onet_mode="none", seed=0, num_workers=0,
-        val_every=200, val_pairs=200, log_every=100, checkpoint_every=1000,
+        model=ModelConfig.small(image_size=32, channels=16, onet_channels=8, bn_momentum=0.01),
+        loss=LossConfig(pose=1.0), flag_switch_fraction=1.0,
+        steps=1000, seed=0, num_workers=0, val_every=200, val_pairs=200, log_every=100, checkpoint_every=1000,
     )
     result = train(cfg, train_dir, tmp_path / "run", val_dir=test_dir, progress=False, threads=1)
     history = {v["step"]: v for v in result.val_history}
