@@ -36,13 +36,24 @@ def resolve_model_path(path: str | os.PathLike) -> Path:
     raise CheckpointError(f"{path}: no model file there (expected a {MODEL_SUFFIX} file or a run directory)")
 
 
+def umask_mode(base: int = 0o666) -> int:
+    """``base`` with the process umask applied (what ``open`` would have created)."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return base & ~mask
+
+
 def atomic_write(path: Path, write) -> None:
-    """Call ``write(tmp_path)`` and move the result to ``path`` atomically."""
+    """Call ``write(tmp_path)`` and move the result to ``path`` atomically.
+
+    The file gets the usual permissions (0666 less the umask), not mkstemp's 0600.
+    """
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     os.close(fd)
     try:
         write(Path(tmp))
+        os.chmod(tmp, umask_mode())
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

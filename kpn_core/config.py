@@ -42,7 +42,9 @@ class ModelConfig:
 
     @classmethod
     def small(cls, **kw: Any) -> "ModelConfig":
-        base = dict(image_size=64, channels=32, onet_channels=16, dilations=SMALL_DILATIONS)
+        # BN momentum 0.01 (statistics over ~100 steps): a short CPU run's running
+        # statistics would otherwise still sit near their initial values.
+        base = dict(image_size=64, channels=32, onet_channels=16, dilations=SMALL_DILATIONS, bn_momentum=0.01)
         base.update(kw)
         return cls(**base)
 

@@ -77,7 +77,7 @@ class PairDataset(TorchDataset):
         self.data = data if isinstance(data, Dataset) else load_dataset(data)
         self.size = size
         self.pairs = list(self.data.pairs if pairs is None else pairs)
-        self.canonical = self.data.meta["source"] == "render"
+        self.canonical = self.data.canonical_frame
         self._front_back = orientation_points(torch.float32)
 
     def __len__(self) -> int:

@@ -77,6 +77,13 @@ class Dataset:
         return int(h), int(w)
 
     @property
+    def canonical_frame(self) -> bool:
+        """Whether the world frame is the canonical object frame (+x front, +z up), so
+        true orientation flags exist: ``meta["canonical_frame"]`` when present, else
+        renders are and SfM scenes are not."""
+        return bool(self.meta.get("canonical_frame", self.meta["source"] == "render"))
+
+    @property
     def landmark_names(self) -> list[str]:
         return list(self.meta.get("landmark_names", []))
 
@@ -327,6 +334,9 @@ class DatasetWriter:
         self._pairs.close()
         (self.tmp / "meta.json").write_text(json.dumps(self.meta, indent=2) + "\n")
         load_dataset(self.tmp)  # never publish something our own loader rejects
+        mask = os.umask(0)
+        os.umask(mask)
+        os.chmod(self.tmp, 0o777 & ~mask)  # mkdtemp made it 0700
         if self.out.exists():
             old = self.out.with_name(f".kpn-tmp-old-{self.out.name}-{os.getpid()}")
             os.rename(self.out, old)

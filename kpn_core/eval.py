@@ -47,7 +47,7 @@ from tqdm import tqdm
 
 from .checkpoint import atomic_write
 from .config import to_dict
-from .data import PairDataset, load_view
+from .data import load_view
 from .dataset import Dataset, load_dataset
 from .fast import InferenceFn, compile_for_inference
 from .geometry import (
@@ -284,14 +284,6 @@ class EvalResult:
     size: int | None = None
 
 
-def is_canonical(dataset: Dataset) -> bool:
-    """Whether the world frame is the canonical object frame, so true orientation flags exist.
-
-    ``meta["canonical_frame"]`` when present, else renders are (``source == "render"``).
-    """
-    return bool(dataset.meta.get("canonical_frame", dataset.meta["source"] == "render"))
-
-
 def _as_dataset(data: Dataset | str | os.PathLike) -> Dataset:
     return data if isinstance(data, Dataset) else load_dataset(data)
 
@@ -341,7 +333,7 @@ def evaluate_predictions(
     objects = [dataset.views[v].object for v in preds.view_ids]
     spread = keypoint_spread_3d(object_frame_points(pts[kept], cfw[kept]), [o for o, k in zip(objects, kept) if k])
 
-    canonical = is_canonical(dataset)
+    canonical = dataset.canonical_frame
     true_flags = None
     if canonical:
         true_flags = np.array(
@@ -414,28 +406,6 @@ def evaluate(
         "views_per_s": len(view_ids) / seconds if seconds > 0 else None,
     }
     return result
-
-
-def rotation_errors_deg(model_fn: InferenceFn, dataset: PairDataset, batch_size: int = 16) -> np.ndarray:
-    """Rotation errors of every pair of a PairDataset: the light check for training.
-
-    Args:
-        model_fn: images (B, 3, S, S) -> dict with ``uv`` (B, N, 2), ``z`` (B, N), as
-            from :func:`kpn_core.fast.compile_for_inference` (which puts the model in
-            eval mode: call ``model.train()`` afterwards when training goes on).
-        dataset: a PairDataset whose ``size`` is the model's image size.
-    Returns:
-        (P,) degrees, in the dataset's pair order.
-    """
-    errors = []
-    for batch in DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=0):
-        pts = []
-        for tag in ("a", "b"):
-            out = model_fn(batch[f"image_{tag}"])
-            uv, z = out["uv"].detach().cpu().double(), out["z"].detach().cpu().double()
-            pts.append(unproject(uv, z, batch[f"K_{tag}"].double()).numpy())
-        errors.append(pair_rotation_errors_deg(pts[0], pts[1], batch["T_b_a"].double().numpy()))
-    return np.concatenate(errors) if errors else np.zeros(0)
 
 
 # ----------------------------------------------------------------------------- the report

@@ -55,8 +55,10 @@ def expected_uv(prob: Tensor) -> Tensor:
         (B, N, 2) (u, v) in pixels.
     """
     H, W = prob.shape[-2:]
-    grid = pixel_grid(H, W, dtype=prob.dtype, device=prob.device)  # (H, W, 2)
-    return torch.einsum("bnhw,hwc->bnc", prob, grid)
+    grid = pixel_grid(H, W, dtype=torch.float32, device=prob.device)  # (H, W, 2)
+    # Outside autocast: in bf16 the expectation would round positions by up to ~0.1 px.
+    with torch.autocast(prob.device.type, enabled=False):
+        return torch.einsum("bnhw,hwc->bnc", prob.float(), grid)
 
 
 class OrientationNet(nn.Module):
@@ -111,9 +113,11 @@ class KeypointNet(nn.Module):
         feat = self.backbone(torch.cat([image, flag_plane], dim=1))
         prob = spatial_softmax(self.logit_head(feat))
         depth = self.depth_head(feat).float() + self.cfg.depth_offset
+        with torch.autocast(image.device.type, enabled=False):
+            z = (prob * depth).sum(dim=(-2, -1))
         return {
             "uv": expected_uv(prob),
-            "z": (prob * depth).sum(dim=(-2, -1)),
+            "z": z,
             "prob": prob,
         }
 

@@ -16,6 +16,7 @@ from kpn_core.cli import main
 from kpn_core.config import DEFAULT_CAMERA_DISTANCE, DEFAULT_FOV_DEG, ModelConfig
 from kpn_core.data import PairDataset
 from kpn_core.dataset import DatasetWriter, load_dataset, view_record
+from kpn_core.train import rotation_errors_deg
 from kpn_core.eval import (
     evaluate,
     evaluate_predictions,
@@ -23,9 +24,7 @@ from kpn_core.eval import (
     landmark_predictions,
     pair_rotation_errors_deg,
     rotation_error_summary,
-    rotation_errors_deg,
 )
-from kpn_core.fast import compile_for_inference
 from kpn_core.geometry import intrinsics_from_fov, look_at
 from kpn_core.model import KeypointNet
 from kpn_core.predict import Detector
@@ -185,13 +184,14 @@ def test_noisy_keypoints_and_the_90_degree_cut(dataset):
 def test_evaluate_uses_the_inference_path_of_predict(dataset):
     model = small_model()
     result = evaluate(model, dataset, batch_size=5, progress=False, workers=0)
-    det = Detector(model)
+    det = Detector(model, precision="fp32")  # evaluate's default: the exact reference path
     for k in (0, 7):
         vid = result.predictions.view_ids[k]
         img = cv2.cvtColor(cv2.imread(str(dataset.views[vid].image)), cv2.COLOR_BGR2RGB)
         np.testing.assert_allclose(result.predictions.uv[k], det(img).uv_model, atol=1e-4)
-    fn = compile_for_inference(model)
-    np.testing.assert_allclose(rotation_errors_deg(fn, PairDataset(dataset, size=SIZE), batch_size=4), result.errors_deg, atol=1e-3)
+    # Training's validation figure is the same measurement as kpn eval's.
+    val = rotation_errors_deg(model, PairDataset(dataset, size=SIZE), torch.device("cpu"), batch_size=4)
+    np.testing.assert_allclose(val.numpy(), result.errors_deg, atol=1e-3)
 
 
 def test_cli_eval_writes_report(rendered, model_file, tmp_path, capsys):
