@@ -76,6 +76,7 @@ class TrainConfig:
     grad_clip: float = 5.0
     onet_mode: str = "joint"  # joint | pretrained | none
     onet_checkpoint: str | None = None  # for onet_mode = pretrained
+    init_checkpoint: str | None = None  # start from these weights (fine-tuning); same network shape
     flag_switch_fraction: float = 0.225  # joint mode: feed the true flag until this fraction of steps (45k / 200k)
     supervised: bool = False  # baseline: L2 to ground-truth landmarks instead of the unsupervised losses
     seed: int = 0

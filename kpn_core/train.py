@@ -162,6 +162,20 @@ def load_pretrained_onet(model: KeypointNet, path: str | os.PathLike) -> None:
     model.onet.requires_grad_(False)
 
 
+def load_initial_weights(model: KeypointNet, path: str | os.PathLike) -> None:
+    """Start from the weights of a model file (fine-tuning).
+
+    Raises:
+        ValueError: the file's network has another shape than this run's.
+    """
+    source, _ = load_model(path)
+    if source.cfg != model.cfg:
+        theirs, ours = to_dict(source.cfg), to_dict(model.cfg)
+        diff = sorted(k for k in ours if theirs.get(k) != ours[k])
+        raise ValueError(f"{path}: its network differs from this run's in {', '.join(diff)}")
+    model.load_state_dict(source.state_dict())
+
+
 def set_train_mode(model: KeypointNet, cfg: TrainConfig) -> None:
     """model.train(), except that a frozen O-Net keeps its batch-norm statistics."""
     model.train()
@@ -603,6 +617,8 @@ def _train(
     # ---- model and optimizer
     torch.manual_seed(cfg.seed)  # weight initialisation
     model = KeypointNet(model_config_for(cfg))
+    if cfg.init_checkpoint:
+        load_initial_weights(model, cfg.init_checkpoint)
     if cfg.onet_mode == "pretrained":
         load_pretrained_onet(model, cfg.onet_checkpoint)
     model.to(dev)

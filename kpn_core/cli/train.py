@@ -39,6 +39,7 @@ HELP = {
     ("", "batch_size"): "pairs per step and process",
     ("", "onet_mode"): "orientation network: joint (trained alongside), pretrained (frozen, from --onet-checkpoint) or none",
     ("", "onet_checkpoint"): "model file whose O-Net is loaded and frozen (--onet-mode pretrained)",
+    ("", "init_checkpoint"): "model file whose weights the run starts from (fine-tuning; same network shape)",
     ("", "flag_switch_fraction"): "joint O-Net: fraction of steps fed the true orientation flag",
     ("", "supervised"): "baseline: L2 loss to the dataset's landmarks instead of the unsupervised losses",
     ("", "precision"): "autocast precision; auto = bf16 where the hardware has it",

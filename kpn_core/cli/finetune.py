@@ -1,0 +1,49 @@
+"""``kpn finetune --real DATA --ckpt MODEL --out RUN``: adapt a model to a real camera."""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from ..finetune import DEFAULT_LR, DEFAULT_STEPS
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    p = subparsers.add_parser(
+        "finetune",
+        help="adapt a render-trained model to real images labelled by sfm-labels",
+        description="Fine-tune a model on real view pairs with SfM camera poses (from `sfm-labels build`). "
+        "The run starts from the model's weights with its own loss weights and a lower learning rate; its O-Net "
+        "is frozen (SfM scenes have no canonical object frame, so no orientation targets). The run directory is "
+        "a normal training run: `kpn eval`, `kpn predict` and --resume work on it.",
+    )
+    p.add_argument("--real", required=True, type=Path, metavar="DATA", help="dataset of real labelled pairs (sfm-labels build --out)")
+    p.add_argument("--ckpt", required=True, help="render-trained model: RUN/model, RUN/model.safetensors or RUN")
+    p.add_argument("--out", required=True, type=Path, help="run directory for the fine-tuned model")
+    p.add_argument("--val", type=Path, default=None, help="held-out real pairs: validation figure (step 0 = the base model)")
+    p.add_argument("--steps", type=int, default=DEFAULT_STEPS, help="optimisation steps (default: %(default)s)")
+    p.add_argument("--lr", type=float, default=DEFAULT_LR, help="Adam learning rate (default: %(default)s)")
+    p.add_argument("--batch", type=int, default=None, help="pairs per step (default: the base model's)")
+    p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N (default: auto)")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
+    p.add_argument("--workers", type=int, default=None, help="data loading processes (default: the base model's)")
+    p.add_argument("--resume", action="store_true", help="continue an interrupted fine-tuning run in --out")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..checkpoint import resolve_model_path
+    from ..finetune import finetune, finetune_config
+
+    model = resolve_model_path(args.ckpt)
+    overrides = {k: v for k, v in (("batch_size", args.batch), ("num_workers", args.workers)) if v is not None}
+    cfg = finetune_config(model, steps=args.steps, lr=args.lr, **overrides)
+    result = finetune(model, args.real, args.out, val_dir=args.val, cfg=cfg, device=args.device,
+                      resume=args.resume, progress=not args.no_progress, threads=args.threads)
+    line = f"{result.model_path} (step {result.step})"
+    if result.val_history:
+        first, last = result.val_history[0], result.val_history[-1]
+        line += f"; held-out median rotation error {first['median_deg']:.2f} -> {last['median_deg']:.2f} deg"
+    print(line)
+    return 0

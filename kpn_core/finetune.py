@@ -1,0 +1,96 @@
+"""Adapting a render-trained model to a real camera: ``kpn finetune --real``.
+
+The real labels come from ``sfm-labels build`` (docs/sfm.md): views of one static
+object with SfM camera poses, in the same dataset format as renders. Fine-tuning is
+training (kpn_core.train) started from the render-trained weights, with what real
+labels can and cannot supervise taken into account:
+
+* the unsupervised losses need only the relative poses, so they apply unchanged
+  (the silhouette term is zero where the dataset has no masks);
+* an SfM world frame is not the canonical object frame, so there are no true
+  orientation flags: the O-Net is loaded from the same model file and frozen, and
+  feeds the keypoint network its predicted flag, as at inference;
+* a lower learning rate and a short run keep the render-trained keypoints and adapt
+  them to the camera's images rather than relearning them.
+
+The loss weights are the base model's own (from its stored training config), so a
+model fine-tunes with the objective it was trained with.
+"""
+from __future__ import annotations
+
+import dataclasses
+import logging
+import os
+
+from .checkpoint import read_header
+from .config import TrainConfig, from_dict
+from .dataset import load_dataset
+from .train import TrainResult, train
+
+log = logging.getLogger(__name__)
+
+DEFAULT_STEPS = 2000
+DEFAULT_LR = 1e-4
+
+
+def finetune_config(model_path: str | os.PathLike, steps: int = DEFAULT_STEPS, lr: float = DEFAULT_LR, **overrides) -> TrainConfig:
+    """The TrainConfig that fine-tunes ``model_path``.
+
+    Args:
+        model_path: a model file from ``kpn train`` (its network and loss weights are kept).
+        steps, lr: length and Adam learning rate of the fine-tuning run.
+        overrides: any other TrainConfig field (batch_size, precision, seed, ...).
+    Returns:
+        the run's configuration: initialised from and O-Net frozen from ``model_path``.
+    """
+    model_cfg, info = read_header(model_path)
+    base = TrainConfig(model=model_cfg)
+    if isinstance(info.get("train_config"), dict):
+        base = from_dict(TrainConfig, info["train_config"])
+    path = str(model_path)
+    cfg = dataclasses.replace(
+        base,
+        model=model_cfg,
+        init_checkpoint=path,
+        onet_mode="pretrained" if model_cfg.use_onet else "none",
+        onet_checkpoint=path if model_cfg.use_onet else None,
+        supervised=False,
+        steps=steps,
+        lr=lr,
+        flag_switch_fraction=0.0,
+        checkpoint_every=min(base.checkpoint_every, 250),
+        val_every=min(base.val_every, 250),
+        log_every=min(base.log_every, 25),
+    )
+    return dataclasses.replace(cfg, **overrides)
+
+
+def finetune(
+    model_path: str | os.PathLike,
+    real_dir: str | os.PathLike,
+    out_dir: str | os.PathLike,
+    val_dir: str | os.PathLike | None = None,
+    cfg: TrainConfig | None = None,
+    **train_kwargs,
+) -> TrainResult:
+    """Fine-tune a model on real (or any) labelled pairs.
+
+    Args:
+        model_path: the render-trained model file.
+        real_dir: a kpn dataset, typically from ``sfm-labels build``.
+        out_dir: the run directory (as ``kpn train``'s).
+        val_dir: optional held-out real pairs for the validation figure; validation
+            at step 0 is the base model's error on them.
+        cfg: the run's config; default :func:`finetune_config` of ``model_path``.
+        train_kwargs: passed to :func:`kpn_core.train.train` (device, resume, progress, threads).
+    """
+    from .checkpoint import resolve_model_path
+
+    model_path = resolve_model_path(model_path)
+    cfg = cfg or finetune_config(model_path)
+    data = load_dataset(real_dir)
+    if data.meta["source"] != "sfm":
+        log.info("%s holds %s data, not SfM labels: fine-tuning on it all the same", real_dir, data.meta["source"])
+    if not data.pairs:
+        raise ValueError(f"{real_dir}: the dataset has no pairs to fine-tune on")
+    return train(cfg, real_dir, out_dir, val_dir=val_dir, **train_kwargs)

@@ -1,0 +1,86 @@
+"""kpn finetune --real: starts from the base weights, freezes the O-Net, adapts to a new domain."""
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from safetensors.torch import load_file
+
+from kpn_core.checkpoint import save_model
+from kpn_core.cli import main as kpn_main
+from kpn_core.config import ModelConfig, to_dict
+from kpn_core.dataset import DatasetWriter, load_dataset, view_record
+from kpn_core.finetune import finetune, finetune_config
+from kpn_core.model import KeypointNet
+from kpn_core.train import train
+from test_train import tiny_config, write_tiny_dataset
+
+
+def as_sfm_labels(src: Path, out: Path) -> Path:
+    """The same views as SfM labels would give them: source "sfm", no canonical frame, no landmarks."""
+    data = load_dataset(src)
+    meta = {k: v for k, v in data.meta.items() if k not in ("format", "version")}
+    meta.update(source="sfm", canonical_frame=False, landmark_names=[])
+    with DatasetWriter(out, meta) as w:
+        for v in data.views.values():
+            image = f"images/{v.id}.png"
+            shutil.copy(v.image, w.path(image))
+            mask = None
+            if v.mask is not None:
+                mask = f"masks/{v.id}.png"
+                shutil.copy(v.mask, w.path(mask))
+            w.add_view(view_record(v.id, image, mask, v.K, v.cam_from_world, v.object))
+        for a, b in data.pairs:
+            w.add_pair(a, b)
+    return out
+
+
+@pytest.fixture(scope="module")
+def base(tmp_path_factory) -> tuple[Path, Path]:
+    """A tiny 'render-trained' model and a tiny SfM-style dataset."""
+    root = tmp_path_factory.mktemp("ft")
+    renders = write_tiny_dataset(root / "renders")
+    result = train(tiny_config(steps=4), renders, root / "base", progress=False, threads=1)
+    return result.model_path, as_sfm_labels(renders, root / "real")
+
+
+def test_config_starts_from_the_model_and_freezes_its_onet(base):
+    model_path, _ = base
+    cfg = finetune_config(model_path, steps=7, lr=3e-5, batch_size=2)
+    assert cfg.init_checkpoint == cfg.onet_checkpoint == str(model_path)
+    assert cfg.onet_mode == "pretrained" and not cfg.supervised and cfg.flag_switch_fraction == 0.0
+    assert (cfg.steps, cfg.lr, cfg.batch_size) == (7, 3e-5, 2)
+    assert to_dict(cfg.model) == to_dict(tiny_config().model) | {"use_onet": True}
+
+
+def test_finetune_changes_the_keypoint_net_and_keeps_the_onet(base, tmp_path):
+    model_path, real = base
+    result = finetune(model_path, real, tmp_path / "ft", val_dir=real, progress=False, threads=1,
+                      cfg=finetune_config(model_path, steps=6, batch_size=2, num_workers=0))
+    assert result.step == 6 and [v["step"] for v in result.val_history][0] == 0
+    before, after = load_file(str(model_path)), load_file(str(result.model_path))
+    onet = [k for k in before if k.startswith("onet.")]
+    assert onet and all(np.array_equal(before[k].numpy(), after[k].numpy()) for k in onet)
+    assert any(not np.array_equal(before[k].numpy(), after[k].numpy()) for k in before if k.startswith("backbone."))
+
+
+def test_finetune_of_another_network_shape_names_the_difference(base, tmp_path):
+    _, real = base
+    other = save_model(tmp_path / "other", KeypointNet(ModelConfig(image_size=16, channels=8, onet_channels=4,
+                                                                     dilations=(1, 2), num_keypoints=4)))
+    cfg = finetune_config(other, steps=2, batch_size=2, num_workers=0)
+    cfg = type(cfg)(**{**cfg.__dict__, "model": tiny_config().model})  # a run whose network differs from the file's
+    with pytest.raises(ValueError, match="differs from this run's in channels"):
+        finetune(other, real, tmp_path / "ft", cfg=cfg, progress=False)
+
+
+def test_cli_finetunes_and_reports_errors(base, tmp_path, capsys):
+    model_path, real = base
+    args = ["finetune", "--real", str(real), "--ckpt", str(model_path.parent), "--out", str(tmp_path / "ft"),
+            "--steps", "3", "--batch", "2", "--workers", "0", "--threads", "1", "--no-progress", "--val", str(real)]
+    assert kpn_main(args) == 0
+    assert "(step 3); held-out median rotation error" in capsys.readouterr().out
+    assert kpn_main(args[:4] + [str(tmp_path / "nothing")] + args[5:]) == 2
+    assert "no model file there" in capsys.readouterr().err
