@@ -4,8 +4,8 @@
 
 Steps (one function each, so later steps can be added without touching these):
 
-1. :func:`render_step` renders a small car dataset (procedural shapes on builtin
-   photo backgrounds, instances the shipped model never saw) with a preview
+1. :func:`render_step` renders a small car dataset (procedural shapes on black, the
+   shipped model's training domain; instances it never saw) with a preview
    contact sheet of views and landmarks.
 2. :func:`eval_step` evaluates the model shipped in ``kpn_core/models`` on it, as
    ``kpn eval`` does: metrics.json, the rotation-error histogram, a keypoint grid.
@@ -30,8 +30,10 @@ SHIPPED_MODEL = Path(__file__).parent / "models" / "default.safetensors"
 
 logger = logging.getLogger(__name__)
 
-# Seed 7 instances are disjoint from the shipped model's training instances (seed 1).
-DEMO_RENDER = RenderConfig(category="car", models=10, pairs_per_model=10, size=128, seed=7, backgrounds="builtin", preview=True)
+# Seed 7 instances are disjoint from the shipped model's training instances (seed 1), and
+# black backgrounds are its training domain (as the authors' released data): on photo
+# backgrounds it has not been trained (docs/results.md) and errs like an untrained net.
+DEMO_RENDER = RenderConfig(category="car", models=10, pairs_per_model=10, size=128, seed=7, backgrounds="none", preview=True)
 
 
 def render_step(out: Path, cfg: RenderConfig = DEMO_RENDER) -> dict:
