@@ -69,6 +69,15 @@ def conv_flops(model: KeypointNet, size: int) -> float:
     return 2.0 * macs
 
 
+def run_facts() -> dict:
+    """When and under what a figure was measured: torch version, UTC date, load average."""
+    return {
+        "torch": torch.__version__,
+        "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%dT%H:%MZ"),
+        "load_average_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
+    }
+
+
 def cpu_info() -> dict:
     name, mhz = platform.processor(), None
     try:
@@ -191,9 +200,7 @@ def bench(args, cfg_name: str, size: int, batch: int, model: KeypointNet | None,
             result["ms_at_peak"] = round(flops / peak * 1e3, 2)
     else:
         result["gpu"] = torch.cuda.get_device_name(device)
-    result["torch"] = torch.__version__
-    result["date"] = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%dT%H:%MZ")
-    result["load_average_1min"] = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
+    result.update(run_facts())
     return result
 
 

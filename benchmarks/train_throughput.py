@@ -22,10 +22,8 @@ from __future__ import annotations
 
 import argparse
 import copy
-import datetime
 import json
 import math
-import os
 import statistics
 import sys
 import time
@@ -34,7 +32,7 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from inference import cpu_info, photos  # noqa: E402  (sibling benchmark script)
+from inference import cpu_info, photos, run_facts  # noqa: E402  (sibling benchmark script)
 
 from kpn_core.config import DEFAULT_CAMERA_DISTANCE, DEFAULT_FOV_DEG, ModelConfig, TrainConfig  # noqa: E402
 from kpn_core.geometry import intrinsics_from_fov, look_at, orientation_points, project, relative_pose, transform_points  # noqa: E402
@@ -125,9 +123,7 @@ def measure(cfg_name: str, size: int, pairs: int, steps: int, warmup: int, devic
         "data": data or "synthetic",
     }
     result.update(cpu_info() if device.type == "cpu" else {"gpu": torch.cuda.get_device_name(device)})
-    result["torch"] = torch.__version__
-    result["date"] = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%dT%H:%MZ")
-    result["load_average_1min"] = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
+    result.update(run_facts())
     return result
 
 

@@ -18,6 +18,7 @@ from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
 
 from .config import ModelConfig, from_dict, to_dict
+from .dataset import umask_mode
 from .model import KeypointNet
 
 MODEL_SUFFIX = ".safetensors"
@@ -34,13 +35,6 @@ def resolve_model_path(path: str | os.PathLike) -> Path:
         if candidate.is_file():
             return candidate
     raise CheckpointError(f"{path}: no model file there (expected a {MODEL_SUFFIX} file or a run directory)")
-
-
-def umask_mode(base: int = 0o666) -> int:
-    """``base`` with the process umask applied (what ``open`` would have created)."""
-    mask = os.umask(0)
-    os.umask(mask)
-    return base & ~mask
 
 
 def atomic_write(path: Path, write) -> None:

@@ -269,6 +269,14 @@ def view_record(
     return rec
 
 
+def umask_mode(base: int = 0o666) -> int:
+    """``base`` with the process umask applied: what a plain ``open``/``mkdir`` would create
+    (mkstemp and mkdtemp use 0600/0700 instead)."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return base & ~mask
+
+
 class DatasetWriter:
     """Build a dataset in a temporary directory and move it into place atomically.
 
@@ -334,9 +342,7 @@ class DatasetWriter:
         self._pairs.close()
         (self.tmp / "meta.json").write_text(json.dumps(self.meta, indent=2) + "\n")
         load_dataset(self.tmp)  # never publish something our own loader rejects
-        mask = os.umask(0)
-        os.umask(mask)
-        os.chmod(self.tmp, 0o777 & ~mask)  # mkdtemp made it 0700
+        os.chmod(self.tmp, umask_mode(0o777))  # mkdtemp made it 0700
         if self.out.exists():
             old = self.out.with_name(f".kpn-tmp-old-{self.out.name}-{os.getpid()}")
             os.rename(self.out, old)
