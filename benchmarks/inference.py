@@ -41,7 +41,15 @@ from torch import nn
 
 from kpn_core.checkpoint import load_model
 from kpn_core.config import ModelConfig
-from kpn_core.fast import DEFAULT_TILE, FastKeypointNet, compile_for_inference, cpu_flags, resolve_precision, sample_photos, stand_in_model
+from kpn_core.fast import (
+    DEFAULT_TILE,
+    FastKeypointNet,
+    compile_for_inference,
+    cpu_flags,
+    resolve_precision,
+    sample_photos,
+    stand_in_model,
+)
 from kpn_core.model import KeypointNet
 
 AMX_BF16_FLOP_PER_CYCLE = 1024
@@ -73,7 +81,7 @@ def run_facts() -> dict:
     """When and under what a figure was measured: torch version, UTC date, load average."""
     return {
         "torch": torch.__version__,
-        "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%dT%H:%MZ"),
+        "date": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%dT%H:%MZ"),
         "load_average_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
     }
 
@@ -152,7 +160,9 @@ def bench(args, cfg_name: str, size: int, batch: int, model: KeypointNet | None,
             net(dev_images[i : i + 1])
         if net.last_rechecks["keypoints"]:
             guarded = {"g": lambda x: fast(x)}
-            guarded_ms = statistics.median(time_interleaved(guarded, dev_images[i : i + 1].repeat(batch, 1, 1, 1), 5, 1, sync)["g"])
+            guarded_ms = statistics.median(
+                time_interleaved(guarded, dev_images[i : i + 1].repeat(batch, 1, 1, 1), 5, 1, sync)["g"]
+            )
             break
     flops = conv_flops(model, size) * batch
     fast_s = med["fast"] / 1e3
@@ -211,13 +221,22 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--size", type=int, default=None, help="image side (default: 128, or the --model's training size)")
     p.add_argument("--batch", type=int, nargs="+", default=[1, 8], help="batch sizes (default: 1 8)")
     p.add_argument("--device", default="cpu")
-    p.add_argument("--precision", default="auto", choices=("auto", "bf16", "fp32-fast"), help="fast path precision (default: auto)")
-    p.add_argument("--tile", type=int, default=DEFAULT_TILE, help=f"polyphase factor for large dilations, 0: off (default: {DEFAULT_TILE})")
+    p.add_argument(
+        "--precision", default="auto", choices=("auto", "bf16", "fp32-fast"), help="fast path precision (default: auto)"
+    )
+    p.add_argument(
+        "--tile",
+        type=int,
+        default=DEFAULT_TILE,
+        help=f"polyphase factor for large dilations, 0: off (default: {DEFAULT_TILE})",
+    )
     p.add_argument("--threads", type=int, help="torch.set_num_threads (default: torch's choice)")
     p.add_argument("--repeats", type=int, default=30, help="timed calls at batch 1 (fewer for larger batches)")
     p.add_argument("--warmup", type=int, default=3)
     p.add_argument("--onnx", action="store_true", help="also time the ONNX Runtime path (CPU)")
-    p.add_argument("--sweep", action="store_true", help="also the paper net at 96 px and the small net at 128 and 64 px (batch 1)")
+    p.add_argument(
+        "--sweep", action="store_true", help="also the paper net at 96 px and the small net at 128 and 64 px (batch 1)"
+    )
     args = p.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)

@@ -9,12 +9,14 @@ ROS domain (localhost, UDPv4), publishes camera frames (``--size``, ``--encoding
 at ``--rate`` Hz with the header stamp set at publication, and receives
 ``keypoints``, both over reliable QoS by default (``--reliability best_effort`` measures
 the node's default input QoS, where FastDDS with default socket buffers loses most
-fragmented 640x480 frames before they reach the node). Latency is receive time minus header stamp (one machine, one clock):
+fragmented 640x480 frames before they reach the node). Latency is receive time minus header stamp (one machine,
+one clock):
 transport in, decoding, inference, packing and transport out. The first
 ``--warmup`` seconds are not counted. Printed: frames in / out, output rate, drop
 rate, latency p50 / p95 / max, and p50 in each third of the run (a queue would show
 as growth), plus the node's own /diagnostics.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -64,7 +66,9 @@ def percentile_ms(x: list[float], q: float) -> float:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--model", default=None, help=f"model file (default: the shipped {SHIPPED_MODEL.name})")
-    p.add_argument("--untrained", choices=("paper", "small"), help="benchmark a randomly initialised model of this shape")
+    p.add_argument(
+        "--untrained", choices=("paper", "small"), help="benchmark a randomly initialised model of this shape"
+    )
     p.add_argument("--precision", default=DEFAULT_PRECISION, choices=PRECISIONS)
     p.add_argument("--device", default="cpu")
     p.add_argument("--num-threads", type=int, default=0, help="torch threads in the node (0: torch default)")
@@ -74,11 +78,19 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--size", default="640x480", help="frame WxH")
     p.add_argument("--encoding", default="bgr8", choices=list(cv.IMAGE_ENCODINGS))
     p.add_argument("--domain-id", type=int, default=1 + os.getpid() % 100)
-    p.add_argument("--reliability", default="reliable", choices=("best_effort", "reliable"),
-                   help="QoS of the image publisher and the node's input (image_qos.reliability); best effort "
-                        "loses fragmented 640x480 frames in FastDDS's UDP transport here, which is not the node's time")
-    p.add_argument("--transport", default="default", choices=("default", "UDPv4", "SHM", "LARGE_DATA"),
-                   help="FASTDDS_BUILTIN_TRANSPORTS (default: FastDDS's own, shared memory between local processes)")
+    p.add_argument(
+        "--reliability",
+        default="reliable",
+        choices=("best_effort", "reliable"),
+        help="QoS of the image publisher and the node's input (image_qos.reliability); best effort "
+        "loses fragmented 640x480 frames in FastDDS's UDP transport here, which is not the node's time",
+    )
+    p.add_argument(
+        "--transport",
+        default="default",
+        choices=("default", "UDPv4", "SHM", "LARGE_DATA"),
+        help="FASTDDS_BUILTIN_TRANSPORTS (default: FastDDS's own, shared memory between local processes)",
+    )
     args = p.parse_args(argv)
     width, height = (int(v) for v in args.size.lower().split("x"))
 
@@ -88,7 +100,10 @@ def main(argv: list[str] | None = None) -> int:
     else:
         model = Path(args.model) if args.model else SHIPPED_MODEL
         if not model.exists():
-            print(f"error: {model}: no such model (pass --model PATH, or --untrained paper for speed alone)", file=sys.stderr)
+            print(
+                f"error: {model}: no such model (pass --model PATH, or --untrained paper for speed alone)",
+                file=sys.stderr,
+            )
             return 2
 
     dds = {"ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}
@@ -96,10 +111,26 @@ def main(argv: list[str] | None = None) -> int:
         dds["FASTDDS_BUILTIN_TRANSPORTS"] = args.transport
     env = {**os.environ, "ROS_DOMAIN_ID": str(args.domain_id), **dds}
     os.environ.update(dds)
-    node_cmd = [sys.executable, "-m", "kpn_ros.keypoint_node", "--ros-args", "-p", f"model:={model}",
-                "-p", f"precision:={args.precision}", "-p", f"device:={args.device}",
-                "-p", f"num_threads:={args.num_threads}", "-p", f"image_qos.reliability:={args.reliability}",
-                "-p", "publish_markers:=false", "--log-level", "warn"]
+    node_cmd = [
+        sys.executable,
+        "-m",
+        "kpn_ros.keypoint_node",
+        "--ros-args",
+        "-p",
+        f"model:={model}",
+        "-p",
+        f"precision:={args.precision}",
+        "-p",
+        f"device:={args.device}",
+        "-p",
+        f"num_threads:={args.num_threads}",
+        "-p",
+        f"image_qos.reliability:={args.reliability}",
+        "-p",
+        "publish_markers:=false",
+        "--log-level",
+        "warn",
+    ]
     node = subprocess.Popen(node_cmd, env=env)
 
     ctx = Context()
@@ -118,8 +149,11 @@ def main(argv: list[str] | None = None) -> int:
 
     client.create_subscription(PointCloud2, "keypoints", on_keypoints, 10)
     client.create_subscription(DiagnosticArray, "/diagnostics", diagnostics.append, 10)
-    qos = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE) \
-        if args.reliability == "reliable" else qos_profile_sensor_data
+    qos = (
+        QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE)
+        if args.reliability == "reliable"
+        else qos_profile_sensor_data
+    )
     pub = client.create_publisher(Image, "image", qos)
     frame = test_frame(width, height)
     template = cv.make_test_image(frame, args.encoding, Header(frame_id="camera_optical_frame"))
@@ -170,14 +204,19 @@ def main(argv: list[str] | None = None) -> int:
 
     with lock:
         n_in = sum(t_measure <= t < t_end for t in sent.values())
-        lat = [(s, l) for s, l in received if t_measure <= s < t_end]
-    lat_all = [l for _, l in lat]
-    thirds = [[l for s, l in lat if t_measure + i * args.duration / 3 <= s < t_measure + (i + 1) * args.duration / 3]
-              for i in range(3)]
+        lat = [(s, dt) for s, dt in received if t_measure <= s < t_end]
+    lat_all = [dt for _, dt in lat]
+    thirds = [
+        [dt for s, dt in lat if t_measure + i * args.duration / 3 <= s < t_measure + (i + 1) * args.duration / 3]
+        for i in range(3)
+    ]
     n_out = len(lat_all)
-    print(f"keypoint node latency: model {model.name}, precision {args.precision}, device {args.device}, "
-          f"{width}x{height} {args.encoding} at {args.rate:g} Hz for {args.duration:g} s (after {args.warmup:g} s warm-up), "
-          f"{args.reliability}, transport {args.transport}")
+    print(
+        f"keypoint node latency: model {model.name}, precision {args.precision}, device {args.device}, "
+        f"{width}x{height} {args.encoding} at {args.rate:g} Hz for {args.duration:g} s "
+        f"(after {args.warmup:g} s warm-up), "
+        f"{args.reliability}, transport {args.transport}"
+    )
     rows = [
         ("frames in", f"{n_in}"),
         ("frames out", f"{n_out}"),
@@ -191,8 +230,13 @@ def main(argv: list[str] | None = None) -> int:
     if diagnostics:
         d = cv.diagnostic_values(diagnostics[-1])
         rows.append(("node: processing", f"{float(d['processing_mean_ms']):.1f} ms mean (arrival to publish)"))
-        rows.append(("node: received/dropped", f"{d['frames_received']} / {d['frames_dropped']} (whole run; the rest "
-                     "were replaced in DDS's depth-1 reader)"))
+        rows.append(
+            (
+                "node: received/dropped",
+                f"{d['frames_received']} / {d['frames_dropped']} (whole run; the rest "
+                "were replaced in DDS's depth-1 reader)",
+            )
+        )
     for name, value in rows:
         print(f"  {name:<24}{value}")
     return 0

@@ -67,13 +67,27 @@ def main() -> None:
     ap.add_argument("--models", type=int, default=2, help="instances per worker in the smaller run")
     ap.add_argument("--pairs-per-model", type=int, default=100)
     ap.add_argument("--size", type=int, default=128)
-    ap.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="for the parallel run (default: all cores)")
+    ap.add_argument(
+        "--workers", type=int, default=os.cpu_count() or 1, help="for the parallel run (default: all cores)"
+    )
     args = ap.parse_args()
     runs = [measure(args.category, args.models, args.pairs_per_model, args.size, 1)]
     if args.workers > 1:
         runs.append(measure(args.category, args.models, args.pairs_per_model, args.size, args.workers))
-    print(json.dumps({"benchmark": "render", "category": args.category, "size": args.size, "backgrounds": "builtin",
-                      "cpu_count": os.cpu_count(), "load_avg_1min": round(os.getloadavg()[0], 2), "runs": runs}, indent=2))
+    print(
+        json.dumps(
+            {
+                "benchmark": "render",
+                "category": args.category,
+                "size": args.size,
+                "backgrounds": "builtin",
+                "cpu_count": os.cpu_count(),
+                "load_avg_1min": round(os.getloadavg()[0], 2),
+                "runs": runs,
+            },
+            indent=2,
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -54,21 +54,31 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=None, help="COLMAP threads (default: all cores)")
     p.add_argument("--size", type=int, default=128, help="stored view side (default %(default)s)")
     p.add_argument("--only", choices=("orbit", "colmap"), help="run one sequence only")
-    p.add_argument("--picture", type=Path, help="copy the orbit's trajectory picture here (docs/images/sfm_trajectory.png)")
+    p.add_argument(
+        "--picture", type=Path, help="copy the orbit's trajectory picture here (docs/images/sfm_trajectory.png)"
+    )
     args = p.parse_args(argv)
     results = []
     with tempfile.TemporaryDirectory(prefix="sfm-bench-") as tmp:
         tmp = Path(tmp)
         if args.only in (None, "orbit"):
-            truth = synthetic.orbit_sequence(tmp / "orbit", num_frames=args.frames, size=args.render_size,
-                                             arc_deg=360.0 * (args.frames - 1) / args.frames, masks_dir=tmp / "orbit_masks")
-            results.append(run("rendered_orbit_360", tmp / "orbit", truth, tmp / "orbit_out", args, tmp / "orbit_masks"))
+            truth = synthetic.orbit_sequence(
+                tmp / "orbit",
+                num_frames=args.frames,
+                size=args.render_size,
+                arc_deg=360.0 * (args.frames - 1) / args.frames,
+                masks_dir=tmp / "orbit_masks",
+            )
+            results.append(
+                run("rendered_orbit_360", tmp / "orbit", truth, tmp / "orbit_out", args, tmp / "orbit_masks")
+            )
             if args.picture:
                 args.picture.parent.mkdir(parents=True, exist_ok=True)
                 shutil.copyfile(tmp / "orbit_out" / "trajectory.png", args.picture)
         if args.only in (None, "colmap"):
-            truth = synthetic.colmap_sequence(tmp / "colmap", num_frames=args.frames, width=800, height=600,
-                                              num_points=300)
+            truth = synthetic.colmap_sequence(
+                tmp / "colmap", num_frames=args.frames, width=800, height=600, num_points=300
+            )
             results.append(run("pycolmap_synthetic", tmp / "colmap", truth, tmp / "colmap_out", args))
     print(json.dumps({"mapper": args.mapper, "threads": args.threads or os.cpu_count(), "results": results}, indent=2))
     return 0

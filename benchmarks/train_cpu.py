@@ -51,16 +51,44 @@ def render(work: Path, args: argparse.Namespace) -> tuple[Path, Path]:
         kpn("render", "--out", str(train_dir), "--models", str(args.train_models), "--pairs-per-model", str(args.pairs),
             "--seed", "1", *common, env=egl)
     if not test_dir.exists():
-        kpn("render", "--out", str(test_dir), "--models", str(args.test_models), "--pairs-per-model", str(args.test_pairs),
-            "--seed", "1001", *common, env=egl)
+        kpn(
+            "render",
+            "--out",
+            str(test_dir),
+            "--models",
+            str(args.test_models),
+            "--pairs-per-model",
+            str(args.test_pairs),
+            "--seed",
+            "1001",
+            *common,
+            env=egl,
+        )
     return train_dir, test_dir
 
 
 def train_and_eval(row: str, work: Path, train_dir: Path, test_dir: Path, args: argparse.Namespace) -> dict:
     run, report = work / f"run_{row}", work / f"report_{row}"
-    flags = ["--preset", "small", "--size", str(args.size), "--steps", str(args.steps), "--batch", str(args.batch),
-             "--keypoints", str(args.keypoints), "--workers", str(args.workers), "--device", "cpu",
-             "--val-every", str(args.val_every), "--val-pairs", str(args.val_pairs)]
+    flags = [
+        "--preset",
+        "small",
+        "--size",
+        str(args.size),
+        "--steps",
+        str(args.steps),
+        "--batch",
+        str(args.batch),
+        "--keypoints",
+        str(args.keypoints),
+        "--workers",
+        str(args.workers),
+        "--device",
+        "cpu",
+        "--val-every",
+        str(args.val_every),
+        "--val-pairs",
+        str(args.val_pairs),
+    ]
     run_flags = [] if args.threads is None else ["--threads", str(args.threads)]
     if args.channels is not None:
         flags += ["--channels", str(args.channels), "--onet-channels", str(args.channels // 2)]
@@ -69,14 +97,30 @@ def train_and_eval(row: str, work: Path, train_dir: Path, test_dir: Path, args: 
     elif row == "e":
         flags += ["--loss-pose", "1.0"]
     elif row == "b":
-        flags += ["--supervised", "--onet-mode", "pretrained", "--onet-checkpoint", str(work / "run_d" / "model.safetensors")]
+        flags += [
+            "--supervised",
+            "--onet-mode",
+            "pretrained",
+            "--onet-checkpoint",
+            str(work / "run_d" / "model.safetensors"),
+        ]
     if not (run / "model.safetensors").exists():
         kpn("train", "--data", str(train_dir), "--val", str(test_dir), "--out", str(run), *flags, *run_flags)
     elif json.loads((run / "config.json").read_text())["steps"] > _step(run):
         kpn("train", "--data", str(train_dir), "--val", str(test_dir), "--out", str(run), "--resume", *run_flags)
     if not (report / "metrics.json").exists():
-        kpn("eval", "--ckpt", str(run), "--data", str(test_dir), "--out", str(report), "--no-progress",
-            "--workers", str(args.workers))
+        kpn(
+            "eval",
+            "--ckpt",
+            str(run),
+            "--data",
+            str(test_dir),
+            "--out",
+            str(report),
+            "--no-progress",
+            "--workers",
+            str(args.workers),
+        )
     return json.loads((report / "metrics.json").read_text())
 
 
@@ -87,8 +131,10 @@ def _step(run: Path) -> int:
 
 
 def table(results: dict[str, dict]) -> str:
-    lines = ["| row | method | pairs | mean (deg) | median (deg) | 3D-SE | O-Net accuracy |",
-             "| --- | --- | --- | --- | --- | --- | --- |"]
+    lines = [
+        "| row | method | pairs | mean (deg) | median (deg) | 3D-SE | O-Net accuracy |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
     for row, m in results.items():
         rot = m["rotation_error_deg"]
         acc = m.get("orientation_accuracy")
@@ -117,9 +163,15 @@ def plot_curves(work: Path, rows: str, out_png: Path) -> Path:
         logged = list(csv.DictReader(log_path.open()))
         train_rows = [r for r in logged if r["loss"]]
         val_rows = [r for r in logged if r["val_median_deg"]]
-        ax_loss.plot([int(r["step"]) for r in train_rows], [float(r["loss"]) for r in train_rows], label=f"{row}: {ROWS[row]}")
-        ax_val.plot([int(r["step"]) for r in val_rows], [float(r["val_median_deg"]) for r in val_rows], "o-",
-                    label=f"{row}: {ROWS[row]}")
+        ax_loss.plot(
+            [int(r["step"]) for r in train_rows], [float(r["loss"]) for r in train_rows], label=f"{row}: {ROWS[row]}"
+        )
+        ax_val.plot(
+            [int(r["step"]) for r in val_rows],
+            [float(r["val_median_deg"]) for r in val_rows],
+            "o-",
+            label=f"{row}: {ROWS[row]}",
+        )
     ax_loss.set(xlabel="step", ylabel="training loss (own objective)", yscale="log", title="training loss")
     ax_val.set(xlabel="step", ylabel="median rotation error (deg)", title="held-out validation", ylim=(0, None))
     for ax in (ax_loss, ax_val):
@@ -138,11 +190,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--steps", type=int, default=3000)
     p.add_argument("--batch", type=int, default=8)
     p.add_argument("--size", type=int, default=64)
-    p.add_argument("--channels", type=int, default=None, help="backbone width (O-Net: half); default: the small preset's 32")
+    p.add_argument(
+        "--channels", type=int, default=None, help="backbone width (O-Net: half); default: the small preset's 32"
+    )
     p.add_argument("--val-every", type=int, default=250)
     p.add_argument("--val-pairs", type=int, default=100)
-    p.add_argument("--keypoints", type=int, default=12,
-                   help="the procedural car has 12 landmarks; every row uses the same N")
+    p.add_argument(
+        "--keypoints", type=int, default=12, help="the procedural car has 12 landmarks; every row uses the same N"
+    )
     p.add_argument("--train-models", type=int, default=200)
     p.add_argument("--pairs", type=int, default=20, help="pairs per training model")
     p.add_argument("--test-models", type=int, default=20)

@@ -53,7 +53,14 @@ def synthetic_batch(pairs: int, size: int, seed: int = 0) -> dict[str, torch.Ten
         az = torch.rand(pairs, generator=g) * 2 * math.pi
         el = torch.rand(pairs, generator=g) * math.radians(40) + math.radians(5)
         eye = DEFAULT_CAMERA_DISTANCE * torch.stack([el.cos() * az.cos(), el.cos() * az.sin(), el.sin()], dim=1)
-        T = torch.stack([look_at(e.double(), torch.zeros(3, dtype=torch.float64), torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)) for e in eye])
+        T = torch.stack(
+            [
+                look_at(
+                    e.double(), torch.zeros(3, dtype=torch.float64), torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
+                )
+                for e in eye
+            ]
+        )
         cams[tag] = T
         uv = project(transform_points(T.float(), orientation_points()), K)  # (B, 2, 2)
         idx = torch.randint(len(imgs), (pairs,), generator=g)
@@ -80,9 +87,13 @@ def dataset_batch(path: str, pairs: int, size: int) -> dict[str, torch.Tensor]:
     return default_collate([data[i] for i in range(pairs)])
 
 
-def measure(cfg_name: str, size: int, pairs: int, steps: int, warmup: int, device: torch.device, data: str | None) -> dict:
+def measure(
+    cfg_name: str, size: int, pairs: int, steps: int, warmup: int, device: torch.device, data: str | None
+) -> dict:
     mcfg = ModelConfig.paper(image_size=size) if cfg_name == "paper" else ModelConfig.small(image_size=size)
-    tcfg = TrainConfig(model=mcfg, batch_size=pairs, steps=10**6)  # late flag switch: the true flag is fed, as early in training
+    tcfg = TrainConfig(
+        model=mcfg, batch_size=pairs, steps=10**6
+    )  # late flag switch: the true flag is fed, as early in training
     batch = dataset_batch(data, pairs, size) if data else synthetic_batch(pairs, size)
     torch.manual_seed(0)
     base = KeypointNet(mcfg)
@@ -130,7 +141,9 @@ def measure(cfg_name: str, size: int, pairs: int, steps: int, warmup: int, devic
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--device", default="cpu")
-    p.add_argument("--config", nargs="+", default=None, metavar="NAME:SIZE", help="configurations (default: paper:128 small:64)")
+    p.add_argument(
+        "--config", nargs="+", default=None, metavar="NAME:SIZE", help="configurations (default: paper:128 small:64)"
+    )
     p.add_argument("--batch", type=int, default=None, help="pairs per step (default: 2 on CPU, 32 on CUDA)")
     p.add_argument("--steps", type=int, default=None, help="timed steps per path (default: 3 on CPU, 30 on CUDA)")
     p.add_argument("--warmup", type=int, default=None, help="untimed steps first (default: 1 on CPU, 5 on CUDA)")
@@ -149,8 +162,13 @@ def main(argv: list[str] | None = None) -> int:
         if name not in ("paper", "small") or not size.isdigit():
             raise SystemExit(f"--config {spec}: expected paper:SIZE or small:SIZE")
         res = measure(
-            name, int(size), args.batch or (32 if gpu else 2), args.steps or (30 if gpu else 3),
-            args.warmup if args.warmup is not None else (5 if gpu else 1), device, args.data,
+            name,
+            int(size),
+            args.batch or (32 if gpu else 2),
+            args.steps or (30 if gpu else 3),
+            args.warmup if args.warmup is not None else (5 if gpu else 1),
+            device,
+            args.data,
         )
         print(json.dumps(res), flush=True)
     return 0

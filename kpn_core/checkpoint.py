@@ -101,5 +101,7 @@ def load_model(path: str | os.PathLike, device: str | torch.device = "cpu") -> t
         state = load_file(str(p), device="cpu")
         model.load_state_dict(state)
     except (SafetensorError, RuntimeError, OSError) as e:
-        raise CheckpointError(f"{p}: weights do not match the stored configuration ({str(e).splitlines()[0]})") from None
+        raise CheckpointError(
+            f"{p}: weights do not match the stored configuration ({str(e).splitlines()[0]})"
+        ) from None
     return model.to(device).eval(), info

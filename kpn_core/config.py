@@ -37,11 +37,11 @@ class ModelConfig:
     leaky_slope: float = 0.1
 
     @classmethod
-    def paper(cls, **kw: Any) -> "ModelConfig":
+    def paper(cls, **kw: Any) -> ModelConfig:
         return cls(**kw)
 
     @classmethod
-    def small(cls, **kw: Any) -> "ModelConfig":
+    def small(cls, **kw: Any) -> ModelConfig:
         # BN momentum 0.01 (statistics over ~100 steps): a short CPU run's running
         # statistics would otherwise still sit near their initial values.
         base = dict(image_size=64, channels=32, onet_channels=16, dilations=SMALL_DILATIONS, bn_momentum=0.01)
@@ -102,7 +102,6 @@ def from_dict(cls: type, data: dict) -> Any:
         raise ValueError(f"unknown {cls.__name__} keys: {sorted(unknown)}")
     kwargs = {}
     for key, value in data.items():
-        f = names[key]
         sub = {"model": ModelConfig, "loss": LossConfig}.get(key) if cls is TrainConfig else None
         if sub is not None and isinstance(value, dict):
             value = from_dict(sub, value)

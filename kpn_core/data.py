@@ -87,7 +87,11 @@ class PairDataset(TorchDataset):
         v = load_view(view, self.size)
         T, K = v["cam_from_world"], v["K"]
         uv = project(transform_points(T, self._front_back), K)  # (2, 2)
-        lm = torch.zeros(0, 3) if view.landmarks is None else transform_points(T, torch.from_numpy(view.landmarks).float())
+        lm = (
+            torch.zeros(0, 3)
+            if view.landmarks is None
+            else transform_points(T, torch.from_numpy(view.landmarks).float())
+        )
         v.update(flag=(uv[0, 0] > uv[1, 0]).float(), onet_uv=uv, landmarks=lm)
         return {f"{k}_{tag}": x for k, x in v.items()}
 

@@ -33,7 +33,9 @@ logger = logging.getLogger(__name__)
 # Seed 7 instances are disjoint from the shipped model's training instances (seed 1), and
 # black backgrounds are its training domain (as the authors' released data): on photo
 # backgrounds it has not been trained (docs/results.md) and errs like an untrained net.
-DEMO_RENDER = RenderConfig(category="car", models=10, pairs_per_model=10, size=128, seed=7, backgrounds="none", preview=True)
+DEMO_RENDER = RenderConfig(
+    category="car", models=10, pairs_per_model=10, size=128, seed=7, backgrounds="none", preview=True
+)
 
 
 def render_step(out: Path, cfg: RenderConfig = DEMO_RENDER) -> dict:
@@ -94,10 +96,12 @@ def predict_step(out: Path, data: Path, model_path: Path = SHIPPED_MODEL, count:
     images = [read_rgb(v.image) for v in views]
     preds = detector(images, K=[v.K for v in views])
     folder = out / "predict"
-    overlays = [str(save_png(folder / f"{v.id}_keypoints.png", draw_points(img, p.uv, labels=True)))
-                for v, img, p in zip(views, images, preds)]
+    overlays = [
+        str(save_png(folder / f"{v.id}_keypoints.png", draw_points(img, p.uv, labels=True)))
+        for v, img, p in zip(views, images, preds, strict=True)
+    ]
     json_path = folder / "predictions.json"
-    json_path.write_text(json.dumps({v.id: p.to_dict() for v, p in zip(views, preds)}, indent=1) + "\n")
+    json_path.write_text(json.dumps({v.id: p.to_dict() for v, p in zip(views, preds, strict=True)}, indent=1) + "\n")
     return {"images": len(views), "json": str(json_path), "overlays": overlays}
 
 
@@ -117,15 +121,20 @@ def main(argv: list[str] | None = None) -> int:
         logger.warning("no shipped model at %s: skipping evaluation and prediction", SHIPPED_MODEL)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     r = summary["render"]
-    print(f"\nrendered {r['views']} views ({r['pairs']} pairs) of {DEMO_RENDER.models} procedural {DEMO_RENDER.category}s "
-          f"in {r['seconds']} s (start-up included; `make bench` measures throughput)")
+    print(
+        f"\nrendered {r['views']} views ({r['pairs']} pairs) of {DEMO_RENDER.models} procedural "
+        f"{DEMO_RENDER.category}s "
+        f"in {r['seconds']} s (start-up included; `make bench` measures throughput)"
+    )
     print(f"  dataset:  {r['dataset']}  (format: docs/dataset-format.md)")
     n_landmarks = len(LANDMARK_NAMES[DEMO_RENDER.category])
     print(f"  pictures: {r['preview']}  (pairs of views with their {n_landmarks} named landmarks)")
     if "eval" in summary:
         e, p = summary["eval"], summary["predict"]
-        print(f"\nshipped model {e['model']} on {e['pairs']} held-out pairs: median rotation error "
-              f"{e['median_deg']} deg, mean {e['mean_deg']} deg (kpn eval)")
+        print(
+            f"\nshipped model {e['model']} on {e['pairs']} held-out pairs: median rotation error "
+            f"{e['median_deg']} deg, mean {e['mean_deg']} deg (kpn eval)"
+        )
         print(f"  numbers:  {e['metrics']}")
         print(f"  pictures: {e['histogram']}  (rotation errors, as the paper's Figure 2)")
         print(f"            {e['grid']}  (keypoints on held-out views, one colour per keypoint)")

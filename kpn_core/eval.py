@@ -35,9 +35,10 @@ import logging
 import math
 import os
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -148,7 +149,8 @@ def predict_views(
             flag.append(out["flag"].detach().cpu().numpy().round().astype(int))
             K.append(Ks.numpy())
             bar.update(len(images))
-    return ViewPredictions(list(view_ids), np.concatenate(uv), np.concatenate(z), np.concatenate(flag), np.concatenate(K))
+    arrays = (np.concatenate(x) for x in (uv, z, flag, K))
+    return ViewPredictions(list(view_ids), *arrays)
 
 
 def landmark_predictions(dataset: Dataset, view_ids: Sequence[str], size: int | None = None) -> ViewPredictions:
@@ -331,7 +333,8 @@ def evaluate_predictions(
     kept[ia[good]] = True
     kept[ib[good]] = True
     objects = [dataset.views[v].object for v in preds.view_ids]
-    spread = keypoint_spread_3d(object_frame_points(pts[kept], cfw[kept]), [o for o, k in zip(objects, kept) if k])
+    kept_objects = [o for o, k in zip(objects, kept, strict=True) if k]
+    spread = keypoint_spread_3d(object_frame_points(pts[kept], cfw[kept]), kept_objects)
 
     canonical = dataset.canonical_frame
     true_flags = None
@@ -443,7 +446,7 @@ def _pairs_csv(result: EvalResult) -> str:
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(["a", "b", "object", "rotation_error_deg", "flag_a", "flag_b", "true_flag_a", "true_flag_b"])
-    for (a, b), e in zip(result.pairs, result.errors_deg):
+    for (a, b), e in zip(result.pairs, result.errors_deg, strict=True):
         tf = ("", "") if result.true_flags is None else (result.true_flags[idx[a]], result.true_flags[idx[b]])
         w.writerow([a, b, result.dataset.views[a].object, f"{e:.4f}", flags[idx[a]], flags[idx[b]], *tf])
     return buf.getvalue()
@@ -505,7 +508,7 @@ def keypoint_grid(result: EvalResult, count: int = 32, min_side: int = 128, colu
     picks = np.unique(np.linspace(0, V - 1, min(count, V)).round().astype(int))
     tiles = []
     for i in picks:
-        img = (load_view(result.dataset.views[preds.view_ids[i]], result.size)["image"].permute(1, 2, 0).numpy() * 255)
+        img = load_view(result.dataset.views[preds.view_ids[i]], result.size)["image"].permute(1, 2, 0).numpy() * 255
         img = img.round().astype(np.uint8)
         k = max(1, math.ceil(min_side / min(img.shape[:2])))
         if k > 1:

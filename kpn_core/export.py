@@ -59,7 +59,12 @@ def export_onnx_bytes(model: KeypointNet, image_size: int | None = None, opset: 
     size = image_size or model.cfg.image_size
     example = torch.rand(1, 3, size, size)
     buf = io.BytesIO()
-    axes = {"images": {0: "batch", 2: "height", 3: "width"}, "uv": {0: "batch"}, "z": {0: "batch"}, "flag": {0: "batch"}}
+    axes = {
+        "images": {0: "batch", 2: "height", 3: "width"},
+        "uv": {0: "batch"},
+        "z": {0: "batch"},
+        "flag": {0: "batch"},
+    }
     with torch.no_grad(), warnings.catch_warnings():
         # The TorchScript-based exporter (onnxscript, needed by the dynamo exporter, is not
         # a dependency) warns about its own deprecation and about shape-dependent Python ints.
@@ -108,7 +113,9 @@ def export_onnx(
         out = OnnxKeypointNet(data)(images)
         diff = float((out["uv"] - ref["uv"]).abs().max())
         if diff > 0.01 or not torch.equal(out["flag"], ref["flag"]):
-            raise ValueError(f"{path}: the exported model disagrees with PyTorch (max keypoint difference {diff:.3g} px)")
+            raise ValueError(
+                f"{path}: the exported model disagrees with PyTorch (max keypoint difference {diff:.3g} px)"
+            )
         result["max_keypoint_diff_px"] = diff
     logger.info("wrote %s", path)
     return result
@@ -140,7 +147,7 @@ class OnnxKeypointNet:
         """images (B, 3, H, W) float32 -> dict ``uv`` (B, N, 2), ``z`` (B, N), ``flag`` (B,)."""
         arr = images.detach().to("cpu", torch.float32).contiguous().numpy()
         outs = self.session.run(list(OUTPUT_NAMES), {"images": arr})
-        return {name: torch.from_numpy(o) for name, o in zip(OUTPUT_NAMES, outs)}
+        return {name: torch.from_numpy(o) for name, o in zip(OUTPUT_NAMES, outs, strict=True)}
 
 
 def onnx_inference_session(model: KeypointNet, num_threads: int | None = None) -> OnnxKeypointNet:

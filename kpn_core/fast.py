@@ -39,8 +39,8 @@ The inference graph (:class:`FastKeypointNet`) computes what the model computes,
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import torch
 import torch.nn.functional as F
@@ -63,7 +63,16 @@ DEFAULT_GUARD_PX = 0.25  # half the 0.5 px budget: the estimate is first order
 SHIFT_COEF_SAFETY = 3.0
 MIN_SHIFT_COEF = 0.002
 CALIBRATION_PHOTOS = ("motorcycle_left.png", "color.png", "retina.jpg", "hubble_deep_field.jpg")
-SAMPLE_PHOTOS = ("astronaut.png", "chelsea.png", "coffee.png", "rocket.jpg", "motorcycle_left.png", "color.png", "retina.jpg", "hubble_deep_field.jpg")
+SAMPLE_PHOTOS = (
+    "astronaut.png",
+    "chelsea.png",
+    "coffee.png",
+    "rocket.jpg",
+    "motorcycle_left.png",
+    "color.png",
+    "retina.jpg",
+    "hubble_deep_field.jpg",
+)
 
 
 # ---------------------------------------------------------------------------------------
@@ -169,7 +178,16 @@ class ConvLeaky(nn.Module):
         if self.fuse and x.device.type == "cpu":
             # oneDNN convolution with the LeakyReLU as a post-op (the kernel inductor uses).
             return torch.ops.mkldnn._convolution_pointwise(
-                x, self.weight, self.bias, [dilation, dilation], [1, 1], [dilation, dilation], 1, "leaky_relu", [self.slope], ""
+                x,
+                self.weight,
+                self.bias,
+                [dilation, dilation],
+                [1, 1],
+                [dilation, dilation],
+                1,
+                "leaky_relu",
+                [self.slope],
+                "",
             )
         y = F.conv2d(x, self.weight, self.bias, padding=dilation, dilation=dilation)
         return F.leaky_relu(y, self.slope, inplace=True)
@@ -189,7 +207,7 @@ class FusedBackbone(nn.Module):
         super().__init__()
         mods = list(backbone)
         layers = []
-        for conv, bn, act in zip(mods[0::3], mods[1::3], mods[2::3]):
+        for conv, bn, act in zip(mods[0::3], mods[1::3], mods[2::3], strict=True):
             w, b = fold_batchnorm(conv, bn)
             layers.append(ConvLeaky(w.to(dtype), b.to(dtype), conv.dilation[0], act.negative_slope, fuse))
         self.layers = nn.ModuleList(layers)
@@ -391,7 +409,9 @@ class FastKeypointNet(nn.Module):
         images = images.float()
         B, _, H, W = images.shape
         flag = self.orientation_flag(images.to(self.dtype).contiguous(memory_format=torch.channels_last), images)
-        x = torch.cat([images, flag.view(B, 1, 1, 1).expand(B, 1, H, W)], dim=1).contiguous(memory_format=torch.channels_last)
+        x = torch.cat([images, flag.view(B, 1, 1, 1).expand(B, 1, H, W)], dim=1).contiguous(
+            memory_format=torch.channels_last
+        )
         coef = shift_coefficients(self.maps(x.to(self.dtype)), self.maps_check(x), self.num_keypoints)
         return float(coef.median()) if coef.numel() else 0.0
 
@@ -501,8 +521,14 @@ def compile_for_inference(
         dtype = torch.bfloat16 if precision == "bf16" else torch.float32
         # Built from the weights and BatchNorm running statistics: the model's mode is irrelevant.
         net = FastKeypointNet(
-            model, dtype, tile=tile, fuse=fuse, flag_margin_px=flag_margin_px, guard_px=guard_px,
-            calibration_images=calibration_images, device=device,
+            model,
+            dtype,
+            tile=tile,
+            fuse=fuse,
+            flag_margin_px=flag_margin_px,
+            guard_px=guard_px,
+            calibration_images=calibration_images,
+            device=device,
         )
 
     @torch.inference_mode()
@@ -545,7 +571,13 @@ def stand_in_model(cfg: ModelConfig, images: Tensor, seed: int = 0, sharpness: f
         torch.manual_seed(seed)
         model = KeypointNet(cfg)
         B, _, H, W = images.shape
-        picks = torch.stack([torch.randint(H // 8, H - H // 8, (cfg.num_keypoints + 2,)), torch.randint(W // 8, W - W // 8, (cfg.num_keypoints + 2,))], 1)
+        picks = torch.stack(
+            [
+                torch.randint(H // 8, H - H // 8, (cfg.num_keypoints + 2,)),
+                torch.randint(W // 8, W - W // 8, (cfg.num_keypoints + 2,)),
+            ],
+            1,
+        )
     bns = [m for m in model.modules() if isinstance(m, nn.BatchNorm2d)]
     with torch.no_grad():
         for bn in bns:  # cumulative average over the calibration batch

@@ -33,7 +33,9 @@ DEFAULT_STEPS = 2000
 DEFAULT_LR = 1e-4
 
 
-def finetune_config(model_path: str | os.PathLike, steps: int = DEFAULT_STEPS, lr: float = DEFAULT_LR, **overrides) -> TrainConfig:
+def finetune_config(
+    model_path: str | os.PathLike, steps: int = DEFAULT_STEPS, lr: float = DEFAULT_LR, **overrides
+) -> TrainConfig:
     """The TrainConfig that fine-tunes ``model_path``.
 
     Args:

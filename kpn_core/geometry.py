@@ -195,8 +195,8 @@ def scale_intrinsics(K: Tensor, sx: float, sy: float) -> Tensor:
     Returns:
         (*, 3, 3).
     """
-    S = torch.tensor([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5], [0.0, 0.0, 1.0]], dtype=K.dtype, device=K.device)
-    return S @ K
+    S = [[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5], [0.0, 0.0, 1.0]]
+    return torch.tensor(S, dtype=K.dtype, device=K.device) @ K
 
 
 def crop_intrinsics(K: Tensor, x0: float, y0: float) -> Tensor:

@@ -22,7 +22,6 @@ from torch import Tensor
 from .config import LossConfig
 from .geometry import invert_rigid, pixel_grid, procrustes, project, transform_points, unproject
 
-
 # ----------------------------------------------------------------------------- helpers
 
 
@@ -56,7 +55,14 @@ def keypoints_3d(uv: Tensor, z: Tensor, K: Tensor) -> Tensor:
 
 
 def consistency_loss(
-    uv_a: Tensor, z_a: Tensor, uv_b: Tensor, z_b: Tensor, K_a: Tensor, K_b: Tensor, T_b_a: Tensor, image_hw: tuple[int, int]
+    uv_a: Tensor,
+    z_a: Tensor,
+    uv_b: Tensor,
+    z_b: Tensor,
+    K_a: Tensor,
+    K_b: Tensor,
+    T_b_a: Tensor,
+    image_hw: tuple[int, int],
 ) -> Tensor:
     """Symmetric multi-view consistency (paper Sec. 4.1), in image space only.
 

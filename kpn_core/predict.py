@@ -31,12 +31,12 @@ Units are object units (the canonical object's longest side is 2), not metres.
 from __future__ import annotations
 
 import dataclasses
-
 import logging
 import math
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any, Sequence
+from typing import Any
 
 import cv2
 import numpy as np
@@ -184,7 +184,7 @@ class Prediction:
     def num_keypoints(self) -> int:
         return len(self.uv)
 
-    def scaled(self, factor: float) -> "Prediction":
+    def scaled(self, factor: float) -> Prediction:
         """The same keypoints with 3D quantities multiplied by ``factor`` (e.g. to metres).
 
         The network's depth is in object units (the canonical object's longest side is
@@ -221,8 +221,11 @@ def _check_image(image: Any, where: str) -> np.ndarray:
 
 def _check_K(K: Any, where: str) -> np.ndarray:
     K = np.asarray(K, dtype=np.float64)
-    if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0 or not np.allclose(K[2], [0, 0, 1]):
-        raise ValueError(f"{where}: K must be a finite 3x3 [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0, got {K.tolist()}")
+    pinhole = K.shape == (3, 3) and np.all(np.isfinite(K)) and np.allclose(K[2], [0, 0, 1])
+    if not pinhole or K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise ValueError(
+            f"{where}: K must be a finite 3x3 [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0, got {K.tolist()}"
+        )
     return K
 
 
@@ -267,7 +270,7 @@ class Detector:
     @classmethod
     def from_checkpoint(
         cls, path: str | os.PathLike, device: str | torch.device = "cpu", precision: str = "auto", batch_size: int = 16
-    ) -> "Detector":
+    ) -> Detector:
         """Load ``RUN/model``, ``RUN/model.safetensors`` or a run directory ``RUN``."""
         model, info = load_model(path, device="cpu")
         return cls(model, info, device=device, precision=precision, batch_size=batch_size)
@@ -300,7 +303,7 @@ class Detector:
         if not images:
             return []
         prepared = []
-        for i, (img, K, crop) in enumerate(zip(images, Ks, crops)):
+        for i, (img, K, crop) in enumerate(zip(images, Ks, crops, strict=True)):
             where = f"image {i}"
             img = _check_image(img, where)
             H, W = img.shape[:2]
@@ -326,7 +329,9 @@ class Detector:
         z = z_net * depth_scale
         uv = model_to_input_uv(uv_model, box, self.size)
         pts = unproject(torch.from_numpy(uv), torch.from_numpy(z), torch.from_numpy(K_in)).numpy()
-        return Prediction(uv, z, pts, int(round(float(flag))), K_in, source, box, float(depth_scale), tuple(hw), uv_model)
+        return Prediction(
+            uv, z, pts, int(round(float(flag))), K_in, source, box, float(depth_scale), tuple(hw), uv_model
+        )
 
 
 def _per_image(value, n: int, what: str, single_shape: tuple[int, ...]) -> list:

@@ -32,21 +32,31 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "egl")  # headless; must precede any 
 
 import collections
 import concurrent.futures
+import contextlib
 import functools
 import logging
 import math
 import multiprocessing
 import zlib
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Iterator, NamedTuple
+from typing import NamedTuple
 
 import cv2
 import numpy as np
 
 from . import config as kpn_config
 from .dataset import DatasetWriter, view_record
-from .shapes import CATEGORIES, LANDMARK_NAMES, MESH_SUFFIXES, Instance, discover_mesh_files, load_mesh_file, make_instance
+from .shapes import (
+    CATEGORIES,
+    LANDMARK_NAMES,
+    MESH_SUFFIXES,
+    Instance,
+    discover_mesh_files,
+    load_mesh_file,
+    make_instance,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -54,8 +64,15 @@ logger = logging.getLogger(__name__)
 # synthetic charts or logos). They install with the package, so the default
 # backgrounds need no download.
 BUILTIN_BACKGROUNDS = (
-    "astronaut.png", "chelsea.png", "coffee.png", "hubble_deep_field.jpg", "ihc.png",
-    "motorcycle_left.png", "motorcycle_right.png", "retina.jpg", "rocket.jpg",
+    "astronaut.png",
+    "chelsea.png",
+    "coffee.png",
+    "hubble_deep_field.jpg",
+    "ihc.png",
+    "motorcycle_left.png",
+    "motorcycle_right.png",
+    "retina.jpg",
+    "rocket.jpg",
 )
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".webp", ".tif", ".tiff")
 # Half-width of the paper's view at the object (distance 30, 5-degree field of view):
@@ -110,7 +127,7 @@ class RenderConfig:
     preview: bool = False
     png_compression: int = 1
 
-    def validate(self) -> "RenderConfig":
+    def validate(self) -> RenderConfig:
         """Raise ValueError naming the first bad field; returns self."""
         if self.category not in CATEGORIES:
             raise ValueError(f"category {self.category!r} is not one of {list(CATEGORIES)}")
@@ -123,7 +140,9 @@ class RenderConfig:
         if not 0.5 <= self.fov_deg <= 120:
             raise ValueError(f"fov_deg must be in [0.5, 120], got {self.fov_deg}")
         if self.distance <= 1.8:
-            raise ValueError(f"distance must exceed 1.8 (the object's bounding radius is up to sqrt(3)), got {self.distance}")
+            raise ValueError(
+                f"distance must exceed 1.8 (the object's bounding radius is up to sqrt(3)), got {self.distance}"
+            )
         if self.jitter < 0:
             raise ValueError(f"jitter must be non-negative, got {self.jitter}")
         lo, hi = self.elevation_deg
@@ -177,7 +196,11 @@ def sample_cameras(rng: np.random.Generator, n: int, cfg: RenderConfig) -> np.nd
     azim = rng.uniform(0.0, 2 * math.pi, n)
     eye = cfg.distance * np.stack([np.cos(elev) * np.cos(azim), np.cos(elev) * np.sin(azim), np.sin(elev)], -1)
     shift = rng.uniform(-1.0, 1.0, (n, 3)) * jitter_scale(cfg)
-    T = look_at(torch.from_numpy(eye), torch.zeros(n, 3, dtype=torch.float64), torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64).expand(n, 3)).numpy()
+    T = look_at(
+        torch.from_numpy(eye),
+        torch.zeros(n, 3, dtype=torch.float64),
+        torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64).expand(n, 3),
+    ).numpy()
     R = T[:, :3, :3]
     T[:, :3, 3] = -np.einsum("nij,nj->ni", R, eye + shift)  # move the centre, keep the aim
     return T
@@ -226,7 +249,11 @@ def pyrender_mesh(mesh):
     normals = np.repeat(mesh.face_normals, 3, axis=0)
     visual = mesh.visual
     image = None
-    if isinstance(visual, trimesh.visual.TextureVisuals) and visual.uv is not None and len(visual.uv) == len(mesh.vertices):
+    if (
+        isinstance(visual, trimesh.visual.TextureVisuals)
+        and visual.uv is not None
+        and len(visual.uv) == len(mesh.vertices)
+    ):
         mat = visual.material
         image = getattr(mat, "image", None) or getattr(mat, "baseColorTexture", None)
     procedural = mesh.metadata.get("kpn_procedural", False)
@@ -235,16 +262,18 @@ def pyrender_mesh(mesh):
         material = pyrender.MetallicRoughnessMaterial(
             baseColorTexture=tex, metallicFactor=0.0, roughnessFactor=0.7, doubleSided=not procedural
         )
-        prim = pyrender.Primitive(positions=tri, normals=normals, texcoord_0=visual.uv[mesh.faces].reshape(-1, 2), material=material)
+        prim = pyrender.Primitive(
+            positions=tri, normals=normals, texcoord_0=visual.uv[mesh.faces].reshape(-1, 2), material=material
+        )
     else:
         colors = None
-        try:
+        with contextlib.suppress(Exception):  # visuals trimesh cannot turn into colours: render grey
             colors = np.repeat(np.asarray(visual.face_colors)[:, :3], 3, axis=0).astype(np.float32) / 255.0
-        except Exception:  # visuals trimesh cannot turn into colours: render grey
-            pass
         material = pyrender.MetallicRoughnessMaterial(
             baseColorFactor=[1.0, 1.0, 1.0, 1.0] if colors is not None else [0.6, 0.6, 0.6, 1.0],
-            metallicFactor=0.0, roughnessFactor=0.7, doubleSided=True,
+            metallicFactor=0.0,
+            roughnessFactor=0.7,
+            doubleSided=True,
         )
         prim = pyrender.Primitive(positions=tri, normals=normals, color_0=colors, material=material)
     return pyrender.Mesh(primitives=[prim])
@@ -288,7 +317,9 @@ class Renderer:
         view = r.render(cam_from_world)   # a Rendering
     """
 
-    def __init__(self, size: int | tuple[int, int], K: np.ndarray, distance: float = kpn_config.DEFAULT_CAMERA_DISTANCE):
+    def __init__(
+        self, size: int | tuple[int, int], K: np.ndarray, distance: float = kpn_config.DEFAULT_CAMERA_DISTANCE
+    ):
         """
         Args:
             size: image side, or (H, W) for non-square images.
@@ -317,7 +348,9 @@ class Renderer:
         az, el = rng.uniform(0, 2 * math.pi), math.radians(rng.uniform(35, 75))
         key = -np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
         scene.add(pyrender.DirectionalLight(intensity=rng.uniform(2.5, 3.5)), pose=_light_pose(key))
-        scene.add(pyrender.DirectionalLight(intensity=rng.uniform(1.0, 1.8)), pose=_light_pose(np.array([0.0, 0.0, -1.0])))
+        scene.add(
+            pyrender.DirectionalLight(intensity=rng.uniform(1.0, 1.8)), pose=_light_pose(np.array([0.0, 0.0, -1.0]))
+        )
         self._cam_node = scene.add(self.camera, pose=np.eye(4))
         self._scene = scene
 
@@ -333,7 +366,9 @@ class Renderer:
         self._renderer.delete()
 
 
-def render_views(instance: Instance, cams: np.ndarray, K: np.ndarray, size: int | tuple[int, int], seed: int = 0) -> Rendering:
+def render_views(
+    instance: Instance, cams: np.ndarray, K: np.ndarray, size: int | tuple[int, int], seed: int = 0
+) -> Rendering:
     """Render an instance from several cameras (for tests and tools).
 
     Args:
@@ -351,7 +386,7 @@ def render_views(instance: Instance, cams: np.ndarray, K: np.ndarray, size: int 
         out = [r.render(T) for T in cams]
     finally:
         r.close()
-    return Rendering(*(np.stack(x) for x in zip(*out)))
+    return Rendering(*(np.stack(x) for x in zip(*out, strict=True)))
 
 
 # ----------------------------------------------------------------------------- backgrounds
@@ -432,7 +467,9 @@ def composite(rgb: np.ndarray, alpha: np.ndarray, background: np.ndarray | None)
 # ----------------------------------------------------------------------------- landmarks
 
 
-def landmark_visibility(landmarks: np.ndarray, cam_from_world: np.ndarray, K: np.ndarray, depth: np.ndarray, tol: float = 0.04) -> np.ndarray:
+def landmark_visibility(
+    landmarks: np.ndarray, cam_from_world: np.ndarray, K: np.ndarray, depth: np.ndarray, tol: float = 0.04
+) -> np.ndarray:
     """Which landmarks are seen: in the image and not hidden behind the rendered surface.
 
     A landmark counts as visible when some rendered depth in its 3x3 pixel
@@ -546,7 +583,12 @@ def _render_job(job: _Job) -> _Result:
         photos = [p for p in (load_background(files[i], cfg.size) for i in picks) if p is not None]
     # Huffman-only deflate is faster than the default strategy and smaller on photos;
     # masks (two values) compress best with the default one.
-    png_rgb = [cv2.IMWRITE_PNG_COMPRESSION, cfg.png_compression, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY]
+    png_rgb = [
+        cv2.IMWRITE_PNG_COMPRESSION,
+        cfg.png_compression,
+        cv2.IMWRITE_PNG_STRATEGY,
+        cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY,
+    ]
     png_mask = [cv2.IMWRITE_PNG_COMPRESSION, cfg.png_compression]
     (root / "images" / job.object_id).mkdir(parents=True, exist_ok=True)
     (root / "masks" / job.object_id).mkdir(parents=True, exist_ok=True)
@@ -567,7 +609,9 @@ def _render_job(job: _Job) -> _Result:
         if instance.landmarks is not None:
             extra["landmarks_visible"] = [bool(v) for v in landmark_visibility(instance.landmarks, T, K, view.depth)]
         records.append(
-            view_record(f"{job.object_id}-v{k:0{digits}d}", img_rel, mask_rel, K, T, job.object_id, instance.landmarks, **extra)
+            view_record(
+                f"{job.object_id}-v{k:0{digits}d}", img_rel, mask_rel, K, T, job.object_id, instance.landmarks, **extra
+            )
         )
     return _Result(job.index, job.object_id, records)
 
@@ -606,7 +650,9 @@ def _mesh_sources(cfg: RenderConfig) -> tuple[Path | None, list[Path | None]]:
 
 def _jobs(cfg: RenderConfig, mesh_root: Path | None, sources: list[Path | None]) -> Iterator[_Job]:
     for i, src in enumerate(sources):
-        cams = sample_cameras(np.random.default_rng(instance_seeds(cfg.seed, i)["cameras"]), 2 * cfg.pairs_per_model, cfg)
+        cams = sample_cameras(
+            np.random.default_rng(instance_seeds(cfg.seed, i)["cameras"]), 2 * cfg.pairs_per_model, cfg
+        )
         yield _Job(i, object_id(cfg, i, src, mesh_root), cams, None if src is None else str(src))
 
 
@@ -627,7 +673,9 @@ def _run_jobs(cfg: RenderConfig, root: Path, backgrounds: list[Path], jobs: Iter
         return
     ctx = multiprocessing.get_context("forkserver")
     ctx.set_forkserver_preload(["kpn_core.render"])
-    with concurrent.futures.ProcessPoolExecutor(cfg.workers, mp_context=ctx, initializer=_init_worker, initargs=(cfg, K, str(root), backgrounds, True)) as pool:
+    with concurrent.futures.ProcessPoolExecutor(
+        cfg.workers, mp_context=ctx, initializer=_init_worker, initargs=(cfg, K, str(root), backgrounds, True)
+    ) as pool:
         window: collections.deque = collections.deque()
         try:
             for job in jobs:
@@ -701,8 +749,14 @@ def dataset_meta(cfg: RenderConfig) -> dict:
     }
 
 
-def render_dataset(out: str | os.PathLike, config: RenderConfig | None = None, *, overwrite: bool = False,
-                   progress: bool = True, **fields) -> Path:
+def render_dataset(
+    out: str | os.PathLike,
+    config: RenderConfig | None = None,
+    *,
+    overwrite: bool = False,
+    progress: bool = True,
+    **fields,
+) -> Path:
     """Render a dataset (format v1) into ``out``, atomically.
 
     Examples::
@@ -733,7 +787,12 @@ def render_dataset(out: str | os.PathLike, config: RenderConfig | None = None, *
     with DatasetWriter(out, dataset_meta(cfg), overwrite=overwrite) as writer:
         failed: list[str] = []
         picked: list[dict] = []
-        bar = tqdm(total=len(sources) * 2 * cfg.pairs_per_model, unit="img", disable=not progress, desc=f"render {cfg.category}")
+        bar = tqdm(
+            total=len(sources) * 2 * cfg.pairs_per_model,
+            unit="img",
+            disable=not progress,
+            desc=f"render {cfg.category}",
+        )
         with bar:
             for res in _run_jobs(cfg, writer.root, backgrounds, _jobs(cfg, mesh_root, sources)):
                 if res.error:

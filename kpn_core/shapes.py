@@ -129,7 +129,10 @@ def _loft_x(xs, radii, zs, sections: int = 18, squash: float = 1.0) -> trimesh.T
     xs, radii, zs = (np.asarray(a, dtype=np.float64) for a in (xs, radii, zs))
     ang = np.linspace(0, 2 * np.pi, sections, endpoint=False)
     rings = np.stack(
-        [np.stack([np.full_like(ang, x), r * np.cos(ang), z + squash * r * np.sin(ang)], -1) for x, r, z in zip(xs, radii, zs)]
+        [
+            np.stack([np.full_like(ang, x), r * np.cos(ang), z + squash * r * np.sin(ang)], -1)
+            for x, r, z in zip(xs, radii, zs, strict=True)
+        ]
     )  # (S, A, 3)
     n_st, n_a = rings.shape[:2]
     verts = np.concatenate([rings.reshape(-1, 3), [[xs[0], 0, zs[0]], [xs[-1], 0, zs[-1]]]])
@@ -270,8 +273,18 @@ def _chair(rng: np.random.Generator) -> tuple[list[_Part], np.ndarray]:
     return parts, landmarks
 
 
-def _wing(x_root: float, chord_root: float, chord_tip: float, span: float, sweep: float,
-          z: float, dihedral: float, thick: float, side: int, y0: float = 0.0) -> trimesh.Trimesh:
+def _wing(
+    x_root: float,
+    chord_root: float,
+    chord_tip: float,
+    span: float,
+    sweep: float,
+    z: float,
+    dihedral: float,
+    thick: float,
+    side: int,
+    y0: float = 0.0,
+) -> trimesh.Trimesh:
     """One half-wing (or tailplane) as the hull of its root and tip sections.
 
     ``x_root`` is the root leading edge; the tip leading edge is ``sweep`` further aft
@@ -279,7 +292,8 @@ def _wing(x_root: float, chord_root: float, chord_tip: float, span: float, sweep
     """
     pts = []
     for yy, xl, c, zz, t in (
-        (y0, x_root, chord_root, z, thick), (y0 + span, x_root - sweep, chord_tip, z + span * np.tan(dihedral), thick * 0.5)
+        (y0, x_root, chord_root, z, thick),
+        (y0 + span, x_root - sweep, chord_tip, z + span * np.tan(dihedral), thick * 0.5),
     ):
         for dx in (0.0, -c):
             for dz in (-t / 2, t / 2):
@@ -381,8 +395,12 @@ def _tile(rng: np.random.Generator, color: np.ndarray, pattern: str, bright: boo
         k = int(f)
         cells = (np.floor(xx * k) + np.floor(yy * k)) % 2
         lines = ((xx * k) % 1 < 0.08) | ((yy * k) % 1 < 0.08)
-        m = {"checker": 0.7 + 0.3 * cells, "grid": 1.0 - 0.5 * lines, "panels": 1.0 - 0.3 * lines,
-             "weave": 0.8 + 0.2 * cells - 0.2 * lines}[pattern]
+        m = {
+            "checker": 0.7 + 0.3 * cells,
+            "grid": 1.0 - 0.5 * lines,
+            "panels": 1.0 - 0.3 * lines,
+            "weave": 0.8 + 0.2 * cells - 0.2 * lines,
+        }[pattern]
     elif pattern == "spokes":
         ang = np.arctan2(yy - 0.5, xx - 0.5)
         m = 0.6 + 0.4 * (np.cos(ang * int(rng.integers(4, 8))) > 0)
@@ -396,7 +414,9 @@ def _tile(rng: np.random.Generator, color: np.ndarray, pattern: str, bright: boo
         spots = np.zeros((n, n), np.float32)
         for _ in range(int(rng.integers(12, 30))):
             centre = tuple(int(c) for c in rng.integers(0, n, 2))
-            cv2.circle(spots, centre, int(rng.uniform(0.01, 0.06) * n) + 1, float(rng.choice([-1.0, 1.0])), -1, cv2.LINE_AA)
+            cv2.circle(
+                spots, centre, int(rng.uniform(0.01, 0.06) * n) + 1, float(rng.choice([-1.0, 1.0])), -1, cv2.LINE_AA
+            )
         m = m * (1.0 + 0.3 * cv2.GaussianBlur(spots, (0, 0), 0.6))
     if bright:
         m = 0.9 + 0.1 * (m - m.mean())
@@ -426,7 +446,9 @@ def _assemble(parts: list[_Part], rng: np.random.Generator) -> trimesh.Trimesh:
     verts, uvs = [], []
     for k, part in enumerate(parts):
         r, c = divmod(k, ATLAS_GRID)
-        atlas[r * TILE_PX : (r + 1) * TILE_PX, c * TILE_PX : (c + 1) * TILE_PX] = _tile(rng, part.color, part.pattern, part.bright)
+        atlas[r * TILE_PX : (r + 1) * TILE_PX, c * TILE_PX : (c + 1) * TILE_PX] = _tile(
+            rng, part.color, part.pattern, part.bright
+        )
         uv = TILE_MARGIN + (1 - 2 * TILE_MARGIN) * _box_uv(part.mesh)  # within the tile
         # Atlas uv: origin at the image's bottom-left (glTF/trimesh flip v on load).
         u = (c + uv[..., 0]) / ATLAS_GRID

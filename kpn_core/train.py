@@ -27,9 +27,10 @@ import math
 import os
 import random
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import numpy as np
 import torch
@@ -290,7 +291,9 @@ class PairBatchSampler(Sampler[list[int]]):
     ``s // per_epoch``: starting at ``start_step`` reproduces a resumed run exactly.
     """
 
-    def __init__(self, num_pairs: int, batch_size: int, seed: int, rank: int = 0, world_size: int = 1, start_step: int = 0):
+    def __init__(
+        self, num_pairs: int, batch_size: int, seed: int, rank: int = 0, world_size: int = 1, start_step: int = 0
+    ):
         self.per_epoch = num_pairs // (batch_size * world_size)
         if self.per_epoch == 0:
             raise ValueError(
@@ -338,7 +341,11 @@ def rotation_errors_deg(
     was_training = model.training
     model.eval()
     n = len(data)
-    idx = list(range(n)) if max_pairs is None or max_pairs >= n else torch.linspace(0, n - 1, max_pairs).round().long().tolist()
+    idx = (
+        list(range(n))
+        if max_pairs is None or max_pairs >= n
+        else torch.linspace(0, n - 1, max_pairs).round().long().tolist()
+    )
     errors = []
     loader = DataLoader(torch.utils.data.Subset(data, idx), batch_size=batch_size, shuffle=False)
     for batch in loader:
@@ -404,7 +411,10 @@ def _rng_state() -> dict[str, Any]:
     return {
         "torch": torch.get_rng_state(),
         "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
-        "numpy": {**np_state, "state": {"key": np_state["state"]["key"].tolist(), "pos": int(np_state["state"]["pos"])}},
+        "numpy": {
+            **np_state,
+            "state": {"key": np_state["state"]["key"].tolist(), "pos": int(np_state["state"]["pos"])},
+        },
         "python": random.getstate(),
     }
 
@@ -576,7 +586,9 @@ def train(
     if threads is not None:
         torch.set_num_threads(threads)
     try:
-        return _train(cfg, Path(data_dir), run, None if val_dir is None else Path(val_dir), resume, dev, ddp, until_step, progress)
+        return _train(
+            cfg, Path(data_dir), run, None if val_dir is None else Path(val_dir), resume, dev, ddp, until_step, progress
+        )
     finally:
         torch.set_num_threads(old_threads)
         if owns_group:
@@ -602,7 +614,8 @@ def _train(
         state = load_run_state(run)
         if state["world_size"] != ddp.world_size:
             raise ValueError(
-                f"{run}: the run used {state['world_size']} processes; resume it with the same number (got {ddp.world_size})"
+                f"{run}: the run used {state['world_size']} processes; "
+                f"resume it with the same number (got {ddp.world_size})"
             )
     else:
         state = None
@@ -642,7 +655,10 @@ def _train(
 
     sampler = PairBatchSampler(len(train_data), cfg.batch_size, cfg.seed, ddp.rank, ddp.world_size, start_step)
     loader = DataLoader(
-        train_data, batch_sampler=sampler, num_workers=cfg.num_workers, pin_memory=dev.type == "cuda",
+        train_data,
+        batch_sampler=sampler,
+        num_workers=cfg.num_workers,
+        pin_memory=dev.type == "cuda",
         persistent_workers=False,
     )
 
@@ -653,13 +669,29 @@ def _train(
         run.mkdir(parents=True, exist_ok=True)
         if state is None:
             atomic_write(run / CONFIG_FILE, lambda tmp: tmp.write_text(json.dumps(to_dict(cfg), indent=2) + "\n"))
-        columns = ["step", "epoch", "elapsed_s", "images_per_s", "loss", *names, "grad_norm", "true_flag",
-                   "val_median_deg", "val_mean_deg"]
+        columns = [
+            "step",
+            "epoch",
+            "elapsed_s",
+            "images_per_s",
+            "loss",
+            *names,
+            "grad_norm",
+            "true_flag",
+            "val_median_deg",
+            "val_mean_deg",
+        ]
         csv_log = CsvLog(run / LOG_FILE, columns, keep_until_step=start_step if state is not None else None)
         tb = _tensorboard(run)
         log.info(
             "training %s: %d pairs, %d steps of %d x %d process(es), %s, autocast %s",
-            run, len(train_data), cfg.steps, cfg.batch_size, ddp.world_size, dev, amp or "off",
+            run,
+            len(train_data),
+            cfg.steps,
+            cfg.batch_size,
+            ddp.world_size,
+            dev,
+            amp or "off",
         )
 
     def validate(step: int) -> dict[str, float] | None:
@@ -672,16 +704,27 @@ def _train(
 
     def checkpoint(step: int, elapsed: float) -> Path:
         val = val_history[-1] if val_history else None
-        save_run_state(run, model, optimizer, step, {"elapsed_s": elapsed, "val_history": val_history,
-                                                     "world_size": ddp.world_size})
-        info = {"train_config": to_dict(cfg), "step": step, "val": val, "world_size": ddp.world_size,
-                "data": str(data_dir)}
+        save_run_state(
+            run,
+            model,
+            optimizer,
+            step,
+            {"elapsed_s": elapsed, "val_history": val_history, "world_size": ddp.world_size},
+        )
+        info = {
+            "train_config": to_dict(cfg),
+            "step": step,
+            "val": val,
+            "world_size": ddp.world_size,
+            "data": str(data_dir),
+        }
         return save_model(run / MODEL_FILE, model, info)
 
     # ---- loop
     stop = min(cfg.steps, until_step) if until_step is not None else cfg.steps
-    bar = tqdm(total=cfg.steps, initial=start_step, desc="train", disable=not (progress and ddp.is_main),
-               dynamic_ncols=True)
+    bar = tqdm(
+        total=cfg.steps, initial=start_step, desc="train", disable=not (progress and ddp.is_main), dynamic_ncols=True
+    )
     if start_step == 0 and (v := validate(0)) is not None:
         log.info("step 0 (untrained): held-out median rotation error %.1f deg", v["median_deg"])
         csv_log.append({"step": 0, "val_median_deg": v["median_deg"], "val_mean_deg": v["mean_deg"]})
@@ -709,9 +752,14 @@ def _train(
                     f"non-finite training loss between steps {step - window_steps} and {step}; "
                     f"the last checkpoint in {run} is from before (resume, or lower --lr)"
                 )
-            row = {"step": step, "epoch": (step - 1) // sampler.per_epoch, "elapsed_s": now - t0,
-                   "images_per_s": 2 * cfg.batch_size * ddp.world_size * window_steps / max(now - window_start, 1e-9),
-                   "true_flag": int(uses_true_flag(step - 1, cfg)), **means}
+            row = {
+                "step": step,
+                "epoch": (step - 1) // sampler.per_epoch,
+                "elapsed_s": now - t0,
+                "images_per_s": 2 * cfg.batch_size * ddp.world_size * window_steps / max(now - window_start, 1e-9),
+                "true_flag": int(uses_true_flag(step - 1, cfg)),
+                **means,
+            }
             if val is not None:
                 row.update(val_median_deg=val["median_deg"], val_mean_deg=val["mean_deg"])
             csv_log.append(row)
@@ -733,7 +781,9 @@ def _train(
         tb.close()
     if ddp.is_main:
         v = val_history[-1] if val_history else None
-        log.info("stopped at step %d%s", step, f"; held-out median rotation error {v['median_deg']:.1f} deg" if v else "")
+        log.info(
+            "stopped at step %d%s", step, f"; held-out median rotation error {v['median_deg']:.1f} deg" if v else ""
+        )
     return TrainResult(model_path, step, val_history[-1] if val_history else None, list(val_history))
 
 

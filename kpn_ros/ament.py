@@ -50,7 +50,9 @@ def install_ament_index(prefix: str | os.PathLike = sys.prefix) -> list[Path]:
     """
     prefix = Path(prefix)
     if not (prefix / "bin" / EXECUTABLE).is_file():
-        raise FileNotFoundError(f"{prefix / 'bin' / EXECUTABLE}: no keypoint_node console script; install kpn into {prefix} first")
+        raise FileNotFoundError(
+            f"{prefix / 'bin' / EXECUTABLE}: no keypoint_node console script; install kpn into {prefix} first"
+        )
     written = []
     for dest, src in ament_files(prefix).items():
         dest.parent.mkdir(parents=True, exist_ok=True)
@@ -69,7 +71,9 @@ def install_ament_index(prefix: str | os.PathLike = sys.prefix) -> list[Path]:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m kpn_ros.ament", description=__doc__.splitlines()[0])
-    parser.add_argument("--prefix", default=sys.prefix, help="install prefix (default: this interpreter's, %(default)s)")
+    parser.add_argument(
+        "--prefix", default=sys.prefix, help="install prefix (default: this interpreter's, %(default)s)"
+    )
     args = parser.parse_args(argv)
     try:
         for path in install_ament_index(args.prefix):

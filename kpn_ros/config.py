@@ -40,7 +40,8 @@ class Param:
 
 
 PARAMETERS: tuple[Param, ...] = (
-    Param("model", str(SHIPPED_MODEL) if SHIPPED_MODEL.is_file() else "", "model file (.safetensors) or run directory; empty: the model shipped with kpn_core"),
+    Param("model", str(SHIPPED_MODEL) if SHIPPED_MODEL.is_file() else "",
+          "model file (.safetensors) or run directory; empty: the model shipped with kpn_core"),
     Param("device", "cpu", "torch device: cpu, cuda or cuda:N"),
     Param("precision", DEFAULT_PRECISION, "inference path of kpn_core.fast: " + ", ".join(PRECISIONS),
           choices=PRECISIONS),
@@ -50,7 +51,8 @@ PARAMETERS: tuple[Param, ...] = (
     Param("reference", "previous", "relative_pose is from this frame to the current one: previous | first "
           "(first: the first frame after start or ~/reset_reference)", dynamic=True, choices=REFERENCE_MODES),
     Param("use_compressed", False, "also subscribe to image/compressed (sensor_msgs/CompressedImage)"),
-    Param("camera_info_matrix", "k", "intrinsics from CameraInfo K (raw image) or P (rectified image)", choices=("k", "p")),
+    Param("camera_info_matrix", "k", "intrinsics from CameraInfo K (raw image) or P (rectified image)",
+          choices=("k", "p")),
     Param("publish_markers", True, "publish visualization_msgs/MarkerArray on markers", dynamic=True),
     Param("object_size", 0.0, "longest side of the real object in metres: points and poses are published in "
           "metres; 0 keeps the model's units (the canonical object's longest side is 2)"),

@@ -19,7 +19,7 @@ Camera frame and pixels follow docs/conventions.md (OpenCV optical frame; pixel
 from __future__ import annotations
 
 import array
-from typing import Mapping
+from collections.abc import Mapping
 
 import cv2
 import numpy as np
@@ -143,7 +143,10 @@ def camera_info_to_K(msg: CameraInfo, matrix: str = "k") -> np.ndarray:
     """
     if matrix not in ("k", "p"):
         raise ValueError(f"camera_info matrix must be 'k' or 'p', got {matrix!r}")
-    K = np.asarray(msg.k, dtype=np.float64).reshape(3, 3) if matrix == "k" else np.asarray(msg.p, np.float64).reshape(3, 4)[:, :3]
+    if matrix == "k":
+        K = np.asarray(msg.k, dtype=np.float64).reshape(3, 3)
+    else:
+        K = np.asarray(msg.p, dtype=np.float64).reshape(3, 4)[:, :3]
     name = "K" if matrix == "k" else "P"
     if K[0, 0] == 0:
         raise ValueError(f"CameraInfo {name}[0] == 0: the camera is not calibrated")
@@ -291,7 +294,9 @@ def pointcloud2_to_structured(msg: PointCloud2) -> np.ndarray:
     if msg.row_step < msg.point_step * width:
         raise ValueError(f"row_step {msg.row_step} is shorter than width * point_step = {width * msg.point_step}")
     if len(msg.data) != msg.row_step * height:
-        raise ValueError(f"point cloud data has {len(msg.data)} bytes, expected row_step * height = {msg.row_step * height}")
+        raise ValueError(
+            f"point cloud data has {len(msg.data)} bytes, expected row_step * height = {msg.row_step * height}"
+        )
     if height * width == 0:
         return np.zeros(0, dtype=dtype)
     buf = np.frombuffer(msg.data, dtype=np.uint8)
@@ -368,7 +373,9 @@ def pose_to_msg(T_b_a: np.ndarray, covariance: np.ndarray, header: Header) -> Po
 # ----------------------------------------------------------------------------- RViz markers
 
 
-def keypoints_to_markers(points_cam: np.ndarray, header: Header, diameter: float | None = None, ns: str = "kpn") -> MarkerArray:
+def keypoints_to_markers(
+    points_cam: np.ndarray, header: Header, diameter: float | None = None, ns: str = "kpn"
+) -> MarkerArray:
     """RViz markers for the keypoints: a DELETEALL first, then spheres and labels.
 
     The leading DELETEALL clears everything this publisher showed before, so a
@@ -414,7 +421,12 @@ def keypoints_to_markers(points_cam: np.ndarray, header: Header, diameter: float
 
 # ----------------------------------------------------------------------------- diagnostics
 
-DIAGNOSTIC_LEVELS = {"ok": DiagnosticStatus.OK, "warn": DiagnosticStatus.WARN, "error": DiagnosticStatus.ERROR, "stale": DiagnosticStatus.STALE}
+DIAGNOSTIC_LEVELS = {
+    "ok": DiagnosticStatus.OK,
+    "warn": DiagnosticStatus.WARN,
+    "error": DiagnosticStatus.ERROR,
+    "stale": DiagnosticStatus.STALE,
+}
 
 
 def diagnostics_msg(
@@ -429,7 +441,9 @@ def diagnostics_msg(
     if level not in DIAGNOSTIC_LEVELS:
         raise ValueError(f"diagnostic level must be one of {sorted(DIAGNOSTIC_LEVELS)}, got {level!r}")
     kv = [KeyValue(key=str(k), value=f"{v:.4g}" if isinstance(v, float) else str(v)) for k, v in values.items()]
-    status = DiagnosticStatus(level=DIAGNOSTIC_LEVELS[level], name=name, message=message, hardware_id=hardware_id, values=kv)
+    status = DiagnosticStatus(
+        level=DIAGNOSTIC_LEVELS[level], name=name, message=message, hardware_id=hardware_id, values=kv
+    )
     return DiagnosticArray(header=header, status=[status])
 
 

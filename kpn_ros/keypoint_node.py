@@ -31,14 +31,14 @@ from typing import Any
 import numpy as np
 import rclpy
 import torch
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PoseWithCovarianceStamped
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.qos_overriding_options import QoSOverridingOptions
-from diagnostic_msgs.msg import DiagnosticArray
-from geometry_msgs.msg import PoseWithCovarianceStamped
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
 from std_msgs.msg import Header
 from std_srvs.srv import Trigger
@@ -61,7 +61,8 @@ _RELIABILITY = {"best_effort": ReliabilityPolicy.BEST_EFFORT, "reliable": Reliab
 def qos_profile(reliability: str, depth: int) -> QoSProfile:
     """Keep-last, volatile QoS (sensor-data style with ``best_effort``)."""
     return QoSProfile(
-        history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=_RELIABILITY[reliability], durability=DurabilityPolicy.VOLATILE
+        history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=_RELIABILITY[reliability],
+        durability=DurabilityPolicy.VOLATILE,
     )
 
 
@@ -104,12 +105,15 @@ class KeypointNode(Node):
         if cfg.device.startswith("cuda"):
             index = int(cfg.device.partition(":")[2] or 0)
             if not torch.cuda.is_available() or index >= torch.cuda.device_count():
-                raise ValueError(f"parameter device: {cfg.device} requested but torch sees {torch.cuda.device_count()} CUDA devices")
+                n = torch.cuda.device_count()
+                raise ValueError(f"parameter device: {cfg.device} requested but torch sees {n} CUDA devices")
         if cfg.num_threads:
             torch.set_num_threads(cfg.num_threads)
         detector = Detector.from_checkpoint(cfg.model, device=cfg.device, precision=cfg.precision)
         if detector.num_keypoints < 3:
-            raise ValueError(f"parameter model: {cfg.model} predicts {detector.num_keypoints} keypoints; relative_pose needs 3")
+            raise ValueError(
+                f"parameter model: {cfg.model} predicts {detector.num_keypoints} keypoints; relative_pose needs 3"
+            )
         detector(np.zeros((detector.size, detector.size, 3), np.uint8))  # warm-up: the first frame is not slower
         self.cfg, self.detector = cfg, detector
         self.tracker = ReferenceTracker(cfg.reference)
@@ -122,7 +126,9 @@ class KeypointNode(Node):
         sub = dict(qos_profile=qin, qos_overriding_options=overrides)
         self.create_subscription(Image, "image", lambda m: self._enqueue("image", m), **sub)
         if cfg.use_compressed:
-            self.create_subscription(CompressedImage, "image/compressed", lambda m: self._enqueue("compressed", m), **sub)
+            self.create_subscription(
+                CompressedImage, "image/compressed", lambda m: self._enqueue("compressed", m), **sub
+            )
         self.create_subscription(CameraInfo, "camera_info", self._on_camera_info, **sub)
         pub = dict(qos_profile=qout, qos_overriding_options=overrides)
         self.pub_keypoints = self.create_publisher(PointCloud2, "keypoints", **pub)
@@ -145,7 +151,8 @@ class KeypointNode(Node):
         """Runtime changes of the dynamic parameters (the others are read-only)."""
         for p in params:
             if p.name == "reference" and p.value not in ("previous", "first"):
-                return SetParametersResult(successful=False, reason=f"reference must be previous or first, got {p.value!r}")
+                reason = f"reference must be previous or first, got {p.value!r}"
+                return SetParametersResult(successful=False, reason=reason)
             if p.name == "marker_diameter" and not p.value >= 0:
                 return SetParametersResult(successful=False, reason=f"marker_diameter must be >= 0, got {p.value}")
         for p in params:
@@ -194,7 +201,9 @@ class KeypointNode(Node):
         values = {**s, "intrinsics": intrinsics, "model": str(self.cfg.model), "device": self.cfg.device}
         header = Header(stamp=self.get_clock().now().to_msg())
         self.pub_diagnostics.publish(
-            conv.diagnostics_msg(f"{self.get_fully_qualified_name()}: keypoints", self.cfg.device, level, text, values, header)
+            conv.diagnostics_msg(
+                f"{self.get_fully_qualified_name()}: keypoints", self.cfg.device, level, text, values, header
+            )
         )
 
     # ------------------------------------------------------------------ worker thread
@@ -210,7 +219,9 @@ class KeypointNode(Node):
                 if self._slot.closed or not self.context.ok():
                     return  # shutting down: publishers are gone
                 self.stats.error()
-                self.get_logger().error(f"processing a frame failed:\n{traceback.format_exc()}", throttle_duration_sec=10.0)
+                self.get_logger().error(
+                    f"processing a frame failed:\n{traceback.format_exc()}", throttle_duration_sec=10.0
+                )
 
     def _decode(self, kind: str, msg: Any) -> np.ndarray | None:
         """RGB of an Image / CompressedImage message, or None (counted) if it is bad."""
@@ -233,7 +244,8 @@ class KeypointNode(Node):
             return None
         K, size = info
         if size != (0, 0) and size != (width, height):
-            self._reject("camera_info", ValueError(f"CameraInfo is for {size[0]}x{size[1]} images, this image is {width}x{height}"))
+            problem = f"CameraInfo is for {size[0]}x{size[1]} images, this image is {width}x{height}"
+            self._reject("camera_info", ValueError(problem))
             return None
         self._notice_once("info", f"using intrinsics from {self.resolve_topic_name('camera_info')}")
         return K
@@ -267,7 +279,8 @@ class KeypointNode(Node):
             self.pub_pose.publish(conv.pose_to_msg(T, cov, header))
         cfg = self.cfg
         if cfg.publish_markers:
-            self.pub_markers.publish(conv.keypoints_to_markers(pred.points_cam, header, diameter=cfg.marker_diameter or None))
+            markers = conv.keypoints_to_markers(pred.points_cam, header, diameter=cfg.marker_diameter or None)
+            self.pub_markers.publish(markers)
         if self.pub_debug.get_subscription_count() > 0:  # the overlay costs a copy and drawing: only on demand
             self.pub_debug.publish(conv.rgb_to_image(draw_points(rgb, pred.uv, labels=True), header))
 

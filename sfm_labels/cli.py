@@ -55,25 +55,47 @@ def build_parser() -> argparse.ArgumentParser:
                      help="COLMAP incremental or GLOMAP global mapping (default %(default)s)")
     sfm.add_argument("--camera-model", choices=CAMERA_MODELS, default=d.camera_model,
                      help="camera model shared by all images (default %(default)s)")
-    sfm.add_argument("--focal", type=_positive_float, help="known focal length in pixels of the input images (held fixed)")
-    sfm.add_argument("--max-image-size", type=int, default=d.max_image_size,
-                     help="longer image side SfM works at, in pixels; 0 = full size (default %(default)s)")
+    sfm.add_argument(
+        "--focal", type=_positive_float, help="known focal length in pixels of the input images (held fixed)"
+    )
+    sfm.add_argument(
+        "--max-image-size",
+        type=int,
+        default=d.max_image_size,
+        help="longer image side SfM works at, in pixels; 0 = full size (default %(default)s)",
+    )
     sfm.add_argument("--threads", type=int, default=d.threads, help="CPU threads (default: all cores)")
-    sfm.add_argument("--timeout", type=_positive_float, default=d.timeout,
-                     help="seconds allowed per COLMAP stage (default %(default)g)")
+    sfm.add_argument(
+        "--timeout",
+        type=_positive_float,
+        default=d.timeout,
+        help="seconds allowed per COLMAP stage (default %(default)g)",
+    )
     out = b.add_argument_group("output")
     out.add_argument("--size", type=int, default=d.size, help="side of the stored square views (default %(default)s)")
-    out.add_argument("--pairs", default=d.pairs,
-                     help="all | sequential | N (views at most N apart in input order) (default %(default)s)")
-    out.add_argument("--margin", type=float, default=d.margin,
-                     help="crop padding per side, fraction of the object's size (default %(default)s)")
+    out.add_argument(
+        "--pairs",
+        default=d.pairs,
+        help="all | sequential | N (views at most N apart in input order) (default %(default)s)",
+    )
+    out.add_argument(
+        "--margin",
+        type=float,
+        default=d.margin,
+        help="crop padding per side, fraction of the object's size (default %(default)s)",
+    )
     out.add_argument("--category", default=d.category, help="category written to meta.json (default %(default)s)")
     out.add_argument("--object", dest="object_id", help="object id of the views (default: the input's name)")
     out.add_argument("--report", type=Path, help="also write report.json here (written even when refused)")
     out.add_argument("--work", type=Path, help="keep COLMAP's workspace (database, models, logs) in this folder")
     out.add_argument("--force", action="store_true", help="replace an existing --out once the new one is complete")
-    out.add_argument("--gate", action="append", default=[], metavar="NAME=VALUE",
-                     help="override a quality-gate threshold, e.g. --gate min_registered_fraction=0.4 (repeatable)")
+    out.add_argument(
+        "--gate",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="override a quality-gate threshold, e.g. --gate min_registered_fraction=0.4 (repeatable)",
+    )
     out.add_argument("-v", "--verbose", action="store_true", help="log every stage")
     b.set_defaults(func=cmd_build)
     return parser
@@ -82,10 +104,24 @@ def build_parser() -> argparse.ArgumentParser:
 def config_from_args(args: argparse.Namespace) -> BuildConfig:
     """The :class:`BuildConfig` of parsed ``build`` arguments."""
     return BuildConfig(
-        out=args.out, images=args.images, video=args.video, every=args.every, masks=args.masks,
-        mapper=args.mapper, size=args.size, camera_model=args.camera_model, focal=args.focal,
-        max_image_size=args.max_image_size, pairs=args.pairs, threads=args.threads, category=args.category,
-        object_id=args.object_id, timeout=args.timeout, work=args.work, force=args.force, margin=args.margin,
+        out=args.out,
+        images=args.images,
+        video=args.video,
+        every=args.every,
+        masks=args.masks,
+        mapper=args.mapper,
+        size=args.size,
+        camera_model=args.camera_model,
+        focal=args.focal,
+        max_image_size=args.max_image_size,
+        pairs=args.pairs,
+        threads=args.threads,
+        category=args.category,
+        object_id=args.object_id,
+        timeout=args.timeout,
+        work=args.work,
+        force=args.force,
+        margin=args.margin,
         gates=GateConfig().override(args.gate),
     )
 

@@ -83,7 +83,7 @@ def plot_trajectory(
     near = np.all(np.abs(points) <= extent, axis=1)
     arrow = 0.12 * extent
     fig, axes = plt.subplots(1, 2, figsize=(9, 4.5), dpi=100)
-    for ax, (i, j, label) in zip(axes, [(0, 1, "top view (x, y)"), (0, 2, "side view (x, z)")]):
+    for ax, (i, j, label) in zip(axes, [(0, 1, "top view (x, y)"), (0, 2, "side view (x, z)")], strict=True):
         ax.scatter(points[near & ~object_mask, i], points[near & ~object_mask, j], s=1, c="0.7", lw=0, label="scene")
         ax.scatter(points[object_mask, i], points[object_mask, j], s=3, c="tab:orange", lw=0, label="object")
         ax.plot(centers[:, i], centers[:, j], "-", c="tab:blue", lw=0.8, alpha=0.6)

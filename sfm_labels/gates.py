@@ -43,7 +43,7 @@ class GateConfig:
     max_static_match_fraction: float = 0.5  # a pair with more static matches is a static pair
     max_static_pair_fraction: float = 0.5  # sequences with more static pairs are refused
 
-    def override(self, assignments: list[str]) -> "GateConfig":
+    def override(self, assignments: list[str]) -> GateConfig:
         """A copy with ``name=value`` assignments applied (values parsed by the field's type).
 
         Raises:
@@ -76,7 +76,13 @@ class Gate:
 
     def to_dict(self) -> dict:
         v = None if self.value is None or not math.isfinite(self.value) else round(float(self.value), 6)
-        return {"name": self.name, "value": v, "threshold": self.threshold, "passed": self.passed, "reason": self.reason}
+        return {
+            "name": self.name,
+            "value": v,
+            "threshold": self.threshold,
+            "passed": self.passed,
+            "reason": self.reason,
+        }
 
 
 def at_least(name: str, value: float, lo: float, reason: str) -> Gate:
@@ -99,8 +105,12 @@ def static_pair_fraction(motions: list[PairMotion], cfg: GateConfig) -> tuple[fl
 
 def images_gate(num_images: int, cfg: GateConfig) -> Gate:
     """Enough distinct images to reconstruct anything (checked before any SfM)."""
-    return at_least("distinct_images", num_images, cfg.min_images,
-                    f"only {num_images} distinct image(s); need at least {cfg.min_images} views from a moving camera")
+    return at_least(
+        "distinct_images",
+        num_images,
+        cfg.min_images,
+        f"only {num_images} distinct image(s); need at least {cfg.min_images} views from a moving camera",
+    )
 
 
 def motion_gate(motions: list[PairMotion], cfg: GateConfig) -> Gate:
@@ -111,7 +121,9 @@ def motion_gate(motions: list[PairMotion], cfg: GateConfig) -> Gate:
     """
     frac, n = static_pair_fraction(motions, cfg)
     return at_most(
-        "static_pair_fraction", frac, cfg.max_static_pair_fraction,
+        "static_pair_fraction",
+        frac,
+        cfg.max_static_pair_fraction,
         f"the camera did not move: in {round(frac * n)} of {n} matched image pairs most features stayed "
         f"within {cfg.static_px:g} px (static camera, or only the object moved in front of it)",
     )
@@ -170,40 +182,80 @@ def model_gates(model: SparseModel, num_images: int, cfg: GateConfig, focal_fixe
     track = float(np.mean(model.track_length)) if len(model.track_length) else 0.0
     err = model.mean_reprojection_error()
     gates = [
-        at_least("registered_images", n, cfg.min_registered,
-                  f"only {n} image(s) registered; need {cfg.min_registered}"),
-        at_least("registered_fraction", n / max(num_images, 1), cfg.min_registered_fraction,
-                  f"only {n} of {num_images} images registered"),
-        at_most("mean_reprojection_error_px", err, cfg.max_reprojection_error_px,
-                 f"mean reprojection error {err:.2f} px is too large"),
-        at_least("mean_track_length", track, cfg.min_track_length,
-                  f"3D points are seen by only {track:.2f} views on average"),
+        at_least(
+            "registered_images", n, cfg.min_registered, f"only {n} image(s) registered; need {cfg.min_registered}"
+        ),
+        at_least(
+            "registered_fraction",
+            n / max(num_images, 1),
+            cfg.min_registered_fraction,
+            f"only {n} of {num_images} images registered",
+        ),
+        at_most(
+            "mean_reprojection_error_px",
+            err,
+            cfg.max_reprojection_error_px,
+            f"mean reprojection error {err:.2f} px is too large",
+        ),
+        at_least(
+            "mean_track_length", track, cfg.min_track_length, f"3D points are seen by only {track:.2f} views on average"
+        ),
     ]
     focal_ok = focal_fixed or cfg.min_focal_ratio <= focal_ratio <= cfg.max_focal_ratio
-    gates.append(Gate(
-        "focal_ratio", focal_ratio, f"in [{cfg.min_focal_ratio:g}, {cfg.max_focal_ratio:g}]", bool(focal_ok),
-        "" if focal_ok else f"implausible focal length {cam.focal:.0f} px ({focal_ratio:.2f} x the image size)",
-    ))
+    gates.append(
+        Gate(
+            "focal_ratio",
+            focal_ratio,
+            f"in [{cfg.min_focal_ratio:g}, {cfg.max_focal_ratio:g}]",
+            bool(focal_ok),
+            "" if focal_ok else f"implausible focal length {cam.focal:.0f} px ({focal_ratio:.2f} x the image size)",
+        )
+    )
     dist_ok = disp <= cfg.max_distortion and monotonic
-    gates.append(Gate(
-        "distortion", disp, f"<= {cfg.max_distortion:g}, monotonic", bool(dist_ok),
-        "" if dist_ok else (f"implausible lens distortion: it moves the image corner by {100 * disp:.0f}% of its radius"
-                            + ("" if monotonic else " and folds the image over")),
-    ))
+    gates.append(
+        Gate(
+            "distortion",
+            disp,
+            f"<= {cfg.max_distortion:g}, monotonic",
+            bool(dist_ok),
+            ""
+            if dist_ok
+            else (
+                f"implausible lens distortion: it moves the image corner by {100 * disp:.0f}% of its radius"
+                + ("" if monotonic else " and folds the image over")
+            ),
+        )
+    )
     base = baseline_ratio(model)
-    gates.append(at_least("baseline_ratio", base, cfg.min_baseline_ratio,
-                           f"the camera barely moved: camera centres span {base:.3f} x the scene depth"))
+    gates.append(
+        at_least(
+            "baseline_ratio",
+            base,
+            cfg.min_baseline_ratio,
+            f"the camera barely moved: camera centres span {base:.3f} x the scene depth",
+        )
+    )
     rot = rotation_spread_deg(model.cam_from_world)
-    gates.append(at_least("rotation_spread_deg", rot, cfg.min_rotation_spread_deg,
-                           f"the camera barely turned: at most {rot:.1f} deg between two views"))
+    gates.append(
+        at_least(
+            "rotation_spread_deg",
+            rot,
+            cfg.min_rotation_spread_deg,
+            f"the camera barely turned: at most {rot:.1f} deg between two views",
+        )
+    )
     return gates
 
 
 def viewpoint_gate(centers: np.ndarray, target: np.ndarray, cfg: GateConfig) -> Gate:
     """Enough different viewpoints of the object (needs the object centre, so after normalization)."""
     spread = viewpoint_spread_deg(centers, target)
-    return at_least("viewpoint_spread_deg", spread, cfg.min_viewpoint_spread_deg,
-                    f"the views cover only {spread:.1f} deg around the object")
+    return at_least(
+        "viewpoint_spread_deg",
+        spread,
+        cfg.min_viewpoint_spread_deg,
+        f"the views cover only {spread:.1f} deg around the object",
+    )
 
 
 def pairs_gate(num_accepted: int, cfg: GateConfig) -> Gate:

@@ -173,10 +173,7 @@ def normalize(
     good = well_tracked(model)
     if good.sum() < 10:
         good = np.isfinite(model.point_error)
-    if masks is not None:
-        obj = good & mask_object_points(model, masks)
-    else:
-        obj = scene_object_points(model, good)
+    obj = good & mask_object_points(model, masks) if masks is not None else scene_object_points(model, good)
     if obj.sum() < 5:
         raise ValueError(f"only {int(obj.sum())} 3D points on the object: cannot locate it")
     sim = similarity_for(model, trimmed_box_centre(model.points[obj]), distance)

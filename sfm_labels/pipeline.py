@@ -26,7 +26,12 @@ from tqdm import tqdm
 
 from kpn_core.config import DEFAULT_CAMERA_DISTANCE, ModelConfig
 
-from . import export, gates as G, images as I, normalize as N, reconstruct as R, views as V
+from . import export
+from . import gates as G
+from . import images as I
+from . import normalize as N
+from . import reconstruct as R
+from . import views as V
 from .camera import CAMERA_MODELS, radial_displacement
 
 logger = logging.getLogger(__name__)
@@ -116,8 +121,9 @@ class BuildConfig:
             raise I.InputError(str(e)) from None
         if Path(self.out).exists() and not self.force:
             raise FileExistsError(f"{self.out} already exists (pass --force to replace it)")
-        if self.video is not None and self.images is not None and Path(self.images).is_dir() and any(Path(self.images).iterdir()):
-            raise I.InputError(f"--images {self.images}: with --video it receives the frames, so it must be empty or new")
+        images = None if self.images is None else Path(self.images)
+        if self.video is not None and images is not None and images.is_dir() and any(images.iterdir()):
+            raise I.InputError(f"--images {images}: with --video it receives the frames, so it must be empty or new")
 
 
 class _Timer:

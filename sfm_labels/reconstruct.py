@@ -9,6 +9,7 @@ axes, pixel centres at integers, 4x4 ``cam_from_world``).
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -47,10 +48,8 @@ def _log_reason(log: Path) -> str:
 
 def _kill(proc: subprocess.Popen) -> None:
     """Kill a worker and anything it started (it leads its own process group)."""
-    try:
+    with contextlib.suppress(ProcessLookupError):
         os.killpg(proc.pid, signal.SIGKILL)
-    except ProcessLookupError:
-        pass
     proc.wait()
 
 
@@ -269,7 +268,7 @@ def pair_motions(database: Path, static_px: float = 1.0, min_matches: int = 15) 
     finally:
         db.close()
     out = []
-    for pair_id, m in zip(pair_ids, matches):
+    for pair_id, m in zip(pair_ids, matches, strict=True):
         m = np.asarray(m)
         if len(m) < min_matches:
             continue

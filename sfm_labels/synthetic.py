@@ -15,9 +15,8 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-from pathlib import Path
-
 from dataclasses import dataclass
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -149,11 +148,12 @@ def orbit_sequence(
     Returns:
         the poses, K and the object's mesh vertices.
     """
+    import trimesh
+    from PIL import Image
+
     from kpn_core.geometry import intrinsics_from_fov
     from kpn_core.render import builtin_background_files, composite, load_background, render_views
     from kpn_core.shapes import make_instance
-    from PIL import Image
-    import trimesh
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)

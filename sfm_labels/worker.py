@@ -44,7 +44,9 @@ def match(p: dict) -> None:
         pairing = pycolmap.SequentialPairingOptions()
         pairing.overlap = p["overlap"]
         pairing.num_threads = p["threads"]
-        pycolmap.match_sequential(p["database"], matching_options=matching, pairing_options=pairing, device=pycolmap.Device.cpu)
+        pycolmap.match_sequential(
+            p["database"], matching_options=matching, pairing_options=pairing, device=pycolmap.Device.cpu
+        )
     else:
         pycolmap.match_exhaustive(p["database"], matching_options=matching, device=pycolmap.Device.cpu)
 

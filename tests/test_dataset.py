@@ -102,10 +102,9 @@ def test_bad_json_and_pairs_and_meta(tmp_path):
 
 def test_writer_is_atomic(tmp_path):
     out = tmp_path / "ds"
-    with pytest.raises(RuntimeError):
-        with DatasetWriter(out, META) as w:
-            w.write_image("images/0.png", np.zeros((16, 16, 3), np.uint8))
-            raise RuntimeError("interrupted")
+    with pytest.raises(RuntimeError), DatasetWriter(out, META) as w:
+        w.write_image("images/0.png", np.zeros((16, 16, 3), np.uint8))
+        raise RuntimeError("interrupted")
     assert not out.exists()
     assert list(tmp_path.iterdir()) == []  # the temporary directory is gone too
     write_small(out)
@@ -115,15 +114,13 @@ def test_writer_is_atomic(tmp_path):
 
 def test_writer_refuses_to_publish_invalid_dataset(tmp_path):
     out = tmp_path / "ds"
-    with pytest.raises(DatasetError, match="no views"):
-        with DatasetWriter(out, META):
-            pass
+    with pytest.raises(DatasetError, match="no views"), DatasetWriter(out, META):
+        pass
     assert not out.exists()
 
 
 def test_overwrite_replaces_only_when_complete(tmp_path):
     out = write_small(tmp_path / "ds")
-    with pytest.raises(RuntimeError):
-        with DatasetWriter(out, META, overwrite=True):
-            raise RuntimeError("interrupted")
+    with pytest.raises(RuntimeError), DatasetWriter(out, META, overwrite=True):
+        raise RuntimeError("interrupted")
     assert len(load_dataset(out).views) == 3  # the old dataset is untouched

@@ -16,7 +16,6 @@ from kpn_core.cli import main
 from kpn_core.config import DEFAULT_CAMERA_DISTANCE, DEFAULT_FOV_DEG, ModelConfig
 from kpn_core.data import PairDataset
 from kpn_core.dataset import DatasetWriter, load_dataset, view_record
-from kpn_core.train import rotation_errors_deg
 from kpn_core.eval import (
     evaluate,
     evaluate_predictions,
@@ -28,6 +27,7 @@ from kpn_core.eval import (
 from kpn_core.geometry import intrinsics_from_fov, look_at
 from kpn_core.model import KeypointNet
 from kpn_core.predict import Detector
+from kpn_core.train import rotation_errors_deg
 
 SIZE = 32
 OBJECTS, VIEWS_PER_OBJECT, LANDMARKS = 3, 4, 8
@@ -35,7 +35,9 @@ OBJECTS, VIEWS_PER_OBJECT, LANDMARKS = 3, 4, 8
 
 def small_model(seed: int = 0) -> KeypointNet:
     torch.manual_seed(seed)
-    model = KeypointNet(ModelConfig.small(image_size=SIZE, num_keypoints=6, channels=8, onet_channels=4, dilations=(1, 2, 4)))
+    model = KeypointNet(
+        ModelConfig.small(image_size=SIZE, num_keypoints=6, channels=8, onet_channels=4, dilations=(1, 2, 4))
+    )
     for m in model.modules():  # random BN statistics: varied, image-dependent keypoints
         if isinstance(m, torch.nn.BatchNorm2d):
             m.running_mean.uniform_(-0.2, 0.2)
@@ -47,7 +49,12 @@ def make_dataset(root, size: int = SIZE, seed: int = 0):
     """Random images with exact cameras and landmarks: views (0, 1) and (2, 3) of each object pair up."""
     rng = np.random.default_rng(seed)
     K = intrinsics_from_fov(DEFAULT_FOV_DEG, size, size).numpy()
-    meta = {"image_size": [size, size], "category": "test", "source": "render", "landmark_names": [f"l{i}" for i in range(LANDMARKS)]}
+    meta = {
+        "image_size": [size, size],
+        "category": "test",
+        "source": "render",
+        "landmark_names": [f"l{i}" for i in range(LANDMARKS)],
+    }
     with DatasetWriter(root, meta) as w:
         for o in range(OBJECTS):
             landmarks = rng.uniform(-1, 1, (LANDMARKS, 3))
@@ -56,7 +63,11 @@ def make_dataset(root, size: int = SIZE, seed: int = 0):
                 d = rng.normal(size=3)
                 d[2] = abs(d[2]) + 0.2  # upper hemisphere, never straight down
                 eye = DEFAULT_CAMERA_DISTANCE * d / np.linalg.norm(d)
-                T = look_at(torch.tensor(eye), torch.zeros(3, dtype=torch.float64), torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64))
+                T = look_at(
+                    torch.tensor(eye),
+                    torch.zeros(3, dtype=torch.float64),
+                    torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64),
+                )
                 vid = f"o{o}v{v}"
                 rel = w.write_image(f"images/{vid}.png", rng.integers(0, 256, (size, size, 3), dtype=np.uint8))
                 w.add_view(view_record(vid, rel, None, K, T.numpy(), f"obj{o}", landmarks))
@@ -77,7 +88,9 @@ def rendered(tmp_path_factory):
     from kpn_core.render import render_dataset
 
     root = tmp_path_factory.mktemp("render") / "cars"
-    render_dataset(root, category="car", models=2, pairs_per_model=3, size=SIZE, seed=1, backgrounds="none", progress=False)
+    render_dataset(
+        root, category="car", models=2, pairs_per_model=3, size=SIZE, seed=1, backgrounds="none", progress=False
+    )
     return load_dataset(root)
 
 
@@ -197,7 +210,22 @@ def test_evaluate_uses_the_inference_path_of_predict(dataset):
 def test_cli_eval_writes_report(rendered, model_file, tmp_path, capsys):
     dataset = rendered
     out = tmp_path / "report"
-    rc = main(["eval", "--ckpt", str(model_file), "--data", str(dataset.root), "--out", str(out), "--batch", "4", "--grid", "5", "--no-progress"])
+    rc = main(
+        [
+            "eval",
+            "--ckpt",
+            str(model_file),
+            "--data",
+            str(dataset.root),
+            "--out",
+            str(out),
+            "--batch",
+            "4",
+            "--grid",
+            "5",
+            "--no-progress",
+        ]
+    )
     assert rc == 0
     m = json.loads((out / "metrics.json").read_text())
     assert m["pairs"] == len(dataset.pairs) and m["keypoints"] == 6 and m["model"]["info"] == {"step": 7}
@@ -217,9 +245,28 @@ def test_cli_eval_writes_report(rendered, model_file, tmp_path, capsys):
     summary = capsys.readouterr().out
     assert f"{len(dataset.pairs)} pairs" in summary and "metrics.json" in summary
     # An existing report is not overwritten without --force.
-    assert main(["eval", "--ckpt", str(model_file), "--data", str(dataset.root), "--out", str(out), "--no-progress"]) == 2
+    assert (
+        main(["eval", "--ckpt", str(model_file), "--data", str(dataset.root), "--out", str(out), "--no-progress"]) == 2
+    )
     assert "--force" in capsys.readouterr().err
-    assert main(["eval", "--ckpt", str(model_file), "--data", str(dataset.root), "--out", str(out), "--no-progress", "--force", "--max-pairs", "2"]) == 0
+    assert (
+        main(
+            [
+                "eval",
+                "--ckpt",
+                str(model_file),
+                "--data",
+                str(dataset.root),
+                "--out",
+                str(out),
+                "--no-progress",
+                "--force",
+                "--max-pairs",
+                "2",
+            ]
+        )
+        == 0
+    )
     assert json.loads((out / "metrics.json").read_text())["pairs"] == 2
 
 
@@ -230,7 +277,9 @@ def test_cli_eval_defaults_equal_the_library_defaults():
     from kpn_core.cli import eval as cli_eval
     from kpn_core.eval import write_report
 
-    args = cli_eval.add_parser(argparse.ArgumentParser().add_subparsers()).parse_args(["--ckpt", "m", "--data", "d", "--out", "o"])
+    args = cli_eval.add_parser(argparse.ArgumentParser().add_subparsers()).parse_args(
+        ["--ckpt", "m", "--data", "d", "--out", "o"]
+    )
     lib = inspect.signature(evaluate).parameters
     assert (args.device, args.batch, args.precision, args.workers) == tuple(
         lib[k].default for k in ("device", "batch_size", "precision", "workers")
@@ -239,5 +288,7 @@ def test_cli_eval_defaults_equal_the_library_defaults():
 
 
 def test_cli_eval_bad_data_exit_2(model_file, tmp_path, capsys):
-    assert main(["eval", "--ckpt", str(model_file), "--data", str(tmp_path / "nope"), "--out", str(tmp_path / "r")]) == 2
+    assert (
+        main(["eval", "--ckpt", str(model_file), "--data", str(tmp_path / "nope"), "--out", str(tmp_path / "r")]) == 2
+    )
     assert "nope" in capsys.readouterr().err

@@ -25,8 +25,8 @@ from kpn_core.fast import (
     fold_batchnorm,
     keypoint_sensitivity_px,
     resolve_precision,
-    shift_coefficients,
     sample_photos,
+    shift_coefficients,
     space_to_batch,
     stand_in_model,
 )
@@ -206,4 +206,5 @@ def test_onnx_export_runs_in_onnxruntime_and_matches_eager(tmp_path):
     torch.testing.assert_close(got["flag"], ref["flag"], rtol=0, atol=0)
     # Dynamic axes: another batch size and image size run without re-export.
     odd = photos(48, PHOTOS[:1])
-    torch.testing.assert_close(session(odd)["uv"], compile_for_inference(model, "cpu", "fp32")(odd)["uv"], rtol=0, atol=1e-2)
+    reference = compile_for_inference(model, "cpu", "fp32")(odd)["uv"]
+    torch.testing.assert_close(session(odd)["uv"], reference, rtol=0, atol=1e-2)

@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from safetensors.torch import load_file
+from test_train import tiny_config, write_tiny_dataset
 
 from kpn_core.checkpoint import save_model
 from kpn_core.cli import main as kpn_main
@@ -15,7 +16,6 @@ from kpn_core.dataset import DatasetWriter, load_dataset, view_record
 from kpn_core.finetune import finetune, finetune_config
 from kpn_core.model import KeypointNet
 from kpn_core.train import train
-from test_train import tiny_config, write_tiny_dataset
 
 
 def as_sfm_labels(src: Path, out: Path) -> Path:

@@ -94,7 +94,9 @@ def test_consistency_of_a_pure_pixel_shift_in_view_b():
     p = rigid_pair(seed=2, size=64)
     shifted = p["uv_b"] + torch.tensor([1.0, 0.0], dtype=D)
     both = consistency_loss(p["uv_a"], p["z_a"], shifted, p["z_b"], p["K"], p["K"], p["T_b_a"], (64, 64))
-    a_to_b, b_to_a = consistency_oracle(p["uv_a"], p["z_a"], shifted, p["z_b"], p["K"], p["T_b_a"], 64, per_direction=True)
+    a_to_b, b_to_a = consistency_oracle(
+        p["uv_a"], p["z_a"], shifted, p["z_b"], p["K"], p["T_b_a"], 64, per_direction=True
+    )
     assert a_to_b == pytest.approx((1 / 32) ** 2, rel=1e-9)
     assert b_to_a > 0
     assert float(both) == pytest.approx((1 / 32) ** 2 + b_to_a, rel=1e-9)
@@ -213,7 +215,9 @@ def test_angle_loss_gradient_is_finite_at_zero_and_at_the_clamp():
 
 def test_gradcheck_pose_and_angle_in_float64():
     p = rigid_pair(seed=8, batch=2, n=5)
-    a = (p["pa"] + 0.05 * torch.randn(p["pa"].shape, generator=torch.Generator().manual_seed(0), dtype=D)).requires_grad_()
+    a = (
+        p["pa"] + 0.05 * torch.randn(p["pa"].shape, generator=torch.Generator().manual_seed(0), dtype=D)
+    ).requires_grad_()
     b = p["pb"].clone().requires_grad_()
     R = p["T_b_a"][:, :3, :3]
     assert torch.autograd.gradcheck(lambda a, b: pose_loss(a, b, R, 0.0), (a, b))
@@ -363,9 +367,15 @@ def fake_outputs(p: dict, size: int = 64, n_onet: bool = True):
 def test_total_loss_is_the_weighted_sum_of_its_parts():
     p = rigid_pair(seed=11, batch=2, n=5)
     out_a, out_b = fake_outputs(p)
-    batch = {"K_a": p["K"], "K_b": p["K"], "T_b_a": p["T_b_a"], "mask_a": torch.ones(2, 64, 64, dtype=D),
-             "mask_b": torch.ones(2, 64, 64, dtype=D), "onet_uv_a": torch.full((2, 2, 2), 40.0, dtype=D),
-             "onet_uv_b": torch.full((2, 2, 2), 24.0, dtype=D)}
+    batch = {
+        "K_a": p["K"],
+        "K_b": p["K"],
+        "T_b_a": p["T_b_a"],
+        "mask_a": torch.ones(2, 64, 64, dtype=D),
+        "mask_b": torch.ones(2, 64, 64, dtype=D),
+        "onet_uv_a": torch.full((2, 2, 2), 40.0, dtype=D),
+        "onet_uv_b": torch.full((2, 2, 2), 24.0, dtype=D),
+    }
     cfg = LossConfig(pose_noise=0.0)
     total, parts = total_loss(out_a, out_b, batch, cfg)
     assert set(parts) == {"pose", "consistency", "separation", "silhouette", "variance", "orientation"}
@@ -375,7 +385,13 @@ def test_total_loss_is_the_weighted_sum_of_its_parts():
     assert float(parts["orientation"]) == pytest.approx(2 * (8 / 32) ** 2, rel=1e-12)
     # paper weights by default
     assert (cfg.pose, cfg.consistency, cfg.separation, cfg.silhouette, cfg.orientation, cfg.variance) == (
-        0.2, 1.0, 1.0, 1.0, 1.0, 0.5)
+        0.2,
+        1.0,
+        1.0,
+        1.0,
+        1.0,
+        0.5,
+    )
     _, parts = total_loss(out_a, out_b, batch, cfg, orientation=False)
     assert "orientation" not in parts
 
@@ -416,9 +432,12 @@ def test_unsupervised_objective_recovers_the_pose_when_optimised_over_free_keypo
     before = errors()
     for step in range(150):
         pa, pb = unproject(uv_a, z_a, K), unproject(uv_b, z_b, K)
-        loss = (0.2 * pose_loss(pa, pb, R, 0.1, torch.Generator().manual_seed(step))
-                + consistency_loss(uv_a, z_a, uv_b, z_b, K, K, T_b_a, (size, size))
-                + separation_loss(pa, 0.05) + separation_loss(pb, 0.05))
+        loss = (
+            0.2 * pose_loss(pa, pb, R, 0.1, torch.Generator().manual_seed(step))
+            + consistency_loss(uv_a, z_a, uv_b, z_b, K, K, T_b_a, (size, size))
+            + separation_loss(pa, 0.05)
+            + separation_loss(pb, 0.05)
+        )
         opt.zero_grad()
         loss.backward()
         opt.step()

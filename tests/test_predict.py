@@ -31,7 +31,9 @@ SIZE = 32
 
 def small_model(seed: int = 0) -> KeypointNet:
     torch.manual_seed(seed)
-    model = KeypointNet(ModelConfig.small(image_size=SIZE, num_keypoints=6, channels=8, onet_channels=4, dilations=(1, 2, 4)))
+    model = KeypointNet(
+        ModelConfig.small(image_size=SIZE, num_keypoints=6, channels=8, onet_channels=4, dilations=(1, 2, 4))
+    )
     # Random BN statistics so the untrained net gives varied, image-dependent keypoints.
     for m in model.modules():
         if isinstance(m, torch.nn.BatchNorm2d):
@@ -84,13 +86,20 @@ def test_K_map_agrees_with_uv_map():
     X = torch.from_numpy(rng.uniform([-1, -1, 5], [1, 1, 9], (15, 3)))
     uv_in = project(X, torch.from_numpy(K_in)).numpy()
     K_net = input_to_model_K(K_in, crop, SIZE)
-    np.testing.assert_allclose(project(X, torch.from_numpy(K_net)).numpy(), input_to_model_uv(uv_in, crop, SIZE), atol=1e-9)
+    np.testing.assert_allclose(
+        project(X, torch.from_numpy(K_net)).numpy(), input_to_model_uv(uv_in, crop, SIZE), atol=1e-9
+    )
     np.testing.assert_allclose(model_to_input_K(K_net, crop, SIZE), K_in, atol=1e-12)
 
 
 @pytest.mark.parametrize(
     "shape, crop",
-    [((128, 160), (40, 20, 64, 64)), ((64, 96), (16, 0, 64, 64)), ((48, 40), (-3, 2, 16, 16)), ((100, 100), (10, 30, 64, 32))],
+    [
+        ((128, 160), (40, 20, 64, 64)),
+        ((64, 96), (16, 0, 64, 64)),
+        ((48, 40), (-3, 2, 16, 16)),
+        ((100, 100), (10, 30, 64, 32)),
+    ],
 )
 def test_crop_and_resize_follows_the_uv_map(shape, crop):
     """A blob's centroid in the resized crop maps back to its input position (area and bilinear resize)."""
@@ -125,7 +134,9 @@ def test_cli_predict_defaults_equal_the_library_defaults():
 
     args = cli_predict.add_parser(argparse.ArgumentParser().add_subparsers()).parse_args(["--ckpt", "m", "x.png"])
     lib = inspect.signature(Detector.from_checkpoint).parameters
-    assert (args.device, args.precision, args.batch) == tuple(lib[k].default for k in ("device", "precision", "batch_size"))
+    assert (args.device, args.precision, args.batch) == tuple(
+        lib[k].default for k in ("device", "precision", "batch_size")
+    )
 
 
 def test_centre_square_crop():
@@ -144,7 +155,9 @@ def test_prediction_shapes_and_points_consistent_with_K(detector):
         n = detector.num_keypoints
         assert p.uv.shape == (n, 2) and p.z.shape == (n,) and p.points_cam.shape == (n, 3)
         assert p.flag in (0, 1) and p.intrinsics_source == source and p.crop == (15, 0, 60, 60)
-        np.testing.assert_allclose(project(torch.from_numpy(p.points_cam), torch.from_numpy(p.K)).numpy(), p.uv, atol=1e-9)
+        np.testing.assert_allclose(
+            project(torch.from_numpy(p.points_cam), torch.from_numpy(p.K)).numpy(), p.uv, atol=1e-9
+        )
         np.testing.assert_allclose(p.points_cam[:, 2], p.z)
         np.testing.assert_allclose(p.uv, model_to_input_uv(p.uv_model, p.crop, SIZE))
         json.dumps(p.to_dict())
@@ -197,7 +210,7 @@ def test_batched_equals_single(detector):
     imgs = [random_image(40, 50, seed=s) for s in range(3)] + [random_image(70, 33, seed=9)]
     batch = detector(imgs, crop=[None, (0, 0, 40, 40), None, None])
     singles = [detector(imgs[0]), detector(imgs[1], crop=(0, 0, 40, 40)), detector(imgs[2]), detector(imgs[3])]
-    for b, s in zip(batch, singles):
+    for b, s in zip(batch, singles, strict=True):
         np.testing.assert_allclose(b.uv, s.uv, atol=1e-4)
         np.testing.assert_allclose(b.z, s.z, rtol=1e-5)
 
@@ -288,7 +301,20 @@ def test_cli_predict_writes_json_and_overlays(model_file, tmp_path, capsys):
         cv2.imwrite(str(p), random_image(h, w, seed=i))
         paths.append(str(p))
     out = tmp_path / "pred.json"
-    rc = main(["predict", "--ckpt", str(model_file.with_suffix("")), *paths, "--json", str(out), "--overlay", str(tmp_path / "ov"), "--fx", "80"])
+    rc = main(
+        [
+            "predict",
+            "--ckpt",
+            str(model_file.with_suffix("")),
+            *paths,
+            "--json",
+            str(out),
+            "--overlay",
+            str(tmp_path / "ov"),
+            "--fx",
+            "80",
+        ]
+    )
     assert rc == 0
     doc = json.loads(out.read_text())
     assert [d["image"] for d in doc["predictions"]] == paths
@@ -296,7 +322,9 @@ def test_cli_predict_writes_json_and_overlays(model_file, tmp_path, capsys):
     assert len(first["uv"]) == 6 and first["intrinsics_source"] == "given"
     assert first["K"] == [[80.0, 0.0, 29.5], [0.0, 80.0, 19.5], [0.0, 0.0, 1.0]]
     # The file output equals the library's answer.
-    ref = Detector.from_checkpoint(model_file)(cv2.cvtColor(cv2.imread(paths[0]), cv2.COLOR_BGR2RGB), K=np.array(first["K"]))
+    ref = Detector.from_checkpoint(model_file)(
+        cv2.cvtColor(cv2.imread(paths[0]), cv2.COLOR_BGR2RGB), K=np.array(first["K"])
+    )
     np.testing.assert_allclose(first["uv"], ref.uv, atol=1e-4)
     for i in range(2):
         assert cv2.imread(str(tmp_path / "ov" / f"img{i}_keypoints.png")).shape[:2] == ((40, 60), (64, 64))[i]
@@ -331,7 +359,7 @@ def test_fast_paths_agree_with_the_reference(precision):
     imgs = [random_image(48, 64, seed=s) for s in range(3)]
     ref = Detector(model)(imgs)
     fast = Detector(model, precision=precision)(imgs)
-    for r, f in zip(ref, fast):
+    for r, f in zip(ref, fast, strict=True):
         np.testing.assert_allclose(f.uv, r.uv, atol=0.5 * 48 / SIZE)
         assert f.flag == r.flag
 
@@ -340,10 +368,18 @@ def test_scaled_prediction_keeps_pixels_and_projection(tmp_path):
     """Prediction.scaled (model units -> metres) multiplies 3D only; projection still gives uv."""
     from kpn_core.predict import Prediction
 
-    pred = Prediction(uv=np.array([[10.0, 20.0], [30.5, 4.0]]), z=np.array([7.0, 6.5]),
-                      points_cam=np.zeros((2, 3)), flag=1, K=np.array([[90.0, 0, 31.5], [0, 90.0, 31.5], [0, 0, 1]]),
-                      intrinsics_source="given", crop=(0, 0, 64, 64), depth_scale=1.0, image_size=(64, 64),
-                      uv_model=np.zeros((2, 2)))
+    pred = Prediction(
+        uv=np.array([[10.0, 20.0], [30.5, 4.0]]),
+        z=np.array([7.0, 6.5]),
+        points_cam=np.zeros((2, 3)),
+        flag=1,
+        K=np.array([[90.0, 0, 31.5], [0, 90.0, 31.5], [0, 0, 1]]),
+        intrinsics_source="given",
+        crop=(0, 0, 64, 64),
+        depth_scale=1.0,
+        image_size=(64, 64),
+        uv_model=np.zeros((2, 2)),
+    )
     Kinv = np.linalg.inv(pred.K)
     pred.points_cam = (Kinv @ np.c_[pred.uv, np.ones(2)].T).T * pred.z[:, None]
     m = pred.scaled(0.15)  # a 30 cm toy car

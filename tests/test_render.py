@@ -17,18 +17,25 @@ import numpy as np
 import pytest
 import torch
 import trimesh
+from render_fixtures import render_tiny, tiny_car_dataset  # noqa: F401  (fixture)
 from scipy.spatial.transform import Rotation
 
 from kpn_core import render as R
-from kpn_core.cli import build_parser, main as kpn_main
+from kpn_core.cli import build_parser
+from kpn_core.cli import main as kpn_main
 from kpn_core.cli.render import config_from_args
 from kpn_core.data import PairDataset, read_mask, read_rgb
 from kpn_core.dataset import load_dataset
 from kpn_core.geometry import relative_pose
 from kpn_core.shapes import (
-    CATEGORIES, Instance, LANDMARK_NAMES, SHAPENET_TO_CANONICAL, discover_mesh_files, load_mesh_file, make_instance,
+    CATEGORIES,
+    LANDMARK_NAMES,
+    SHAPENET_TO_CANONICAL,
+    Instance,
+    discover_mesh_files,
+    load_mesh_file,
+    make_instance,
 )
-from render_fixtures import render_tiny, tiny_car_dataset  # noqa: F401  (fixture)
 
 # ----------------------------------------------------------------------------- oracles
 
@@ -140,7 +147,7 @@ def test_instances_are_canonical_and_vary(category):
 
 
 def _named(inst):
-    return dict(zip(inst.landmark_names, inst.landmarks))
+    return dict(zip(inst.landmark_names, inst.landmarks, strict=True))
 
 
 @pytest.mark.parametrize("seed", range(5))
@@ -286,7 +293,7 @@ def test_non_square_images_keep_the_camera_model():
     cams = R.sample_cameras(np.random.default_rng(0), 3, R.RenderConfig())
     view = R.render_views(inst, cams, K, (480, 640))
     assert view.rgb.shape == (3, 480, 640, 3)
-    for mask, T in zip(view.mask, cams):
+    for mask, T in zip(view.mask, cams, strict=True):
         uv = project_cv(inst.mesh.vertices, T, K)
         vs, us = np.nonzero(mask)
         np.testing.assert_allclose([us.min(), us.max(), vs.min(), vs.max()],
@@ -327,7 +334,7 @@ def test_visible_landmarks_project_inside_the_silhouette(category_dataset):
         visible = t > 1 - 0.01  # nothing between the camera and the landmark (t = 1 at the landmark)
         uv = project_cv(view.landmarks, view.cam_from_world, view.K)
         mask = cv2.dilate(read_mask(view.mask).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
-        for (u, v), vis in zip(uv, visible):
+        for (u, v), vis in zip(uv, visible, strict=True):
             if vis and 0 <= round(u) < mask.shape[1] and 0 <= round(v) < mask.shape[0]:
                 assert mask[round(v), round(u)], (view.id, u, v)
         stored = np.array(view.extra["landmarks_visible"])
@@ -418,7 +425,8 @@ def test_another_seed_gives_disjoint_instances(tmp_path):
     for i in range(2):
         m0, m1 = R.procedural_instance("car", 0, i).mesh, R.procedural_instance("car", 1, i).mesh
         assert m0.vertices.shape != m1.vertices.shape or np.abs(m0.vertices - m1.vertices).max() > 0.01
-    assert not any(np.allclose(a.cam_from_world, b.cam_from_world) for a in d0.views.values() for b in d1.views.values())
+    pairs = ((a, b) for a in d0.views.values() for b in d1.views.values())
+    assert not any(np.allclose(a.cam_from_world, b.cam_from_world) for a, b in pairs)
 
 
 def test_interrupted_run_leaves_nothing(tmp_path, monkeypatch):
@@ -469,6 +477,7 @@ def test_killed_worker_leaves_nothing(tmp_path):
 
 def _grandchild(pid: int) -> int | None:
     """A process two levels below ``pid``: render workers are children of the fork server."""
+
     def children(p):
         try:
             return [int(c) for c in Path(f"/proc/{p}/task/{p}/children").read_text().split()]
@@ -488,8 +497,17 @@ def test_meshes_dir_renders_good_files_and_names_bad_ones(tmp_path, caplog):
     (meshes / "bad.obj").write_text("this is not a mesh\n")
     (meshes / "empty.off").write_text("OFF\n0 0 0\n")
     caplog.set_level("WARNING", logger="kpn_core")
-    data = load_dataset(render_tiny(tmp_path / "out", category="chair", models=None, pairs_per_model=1, size=32,
-                                    meshes=str(meshes), backgrounds="none"))
+    data = load_dataset(
+        render_tiny(
+            tmp_path / "out",
+            category="chair",
+            models=None,
+            pairs_per_model=1,
+            size=32,
+            meshes=str(meshes),
+            backgrounds="none",
+        )
+    )
     assert data.objects() == ["good"] and data.meta["landmark_names"] == []
     assert all(v.landmarks is None for v in data.views.values())
     assert data.meta["generator"]["skipped_meshes"] == 2
@@ -515,8 +533,19 @@ def test_shapenet_tree_ids_and_split(tmp_path):
     test = {r for r in rel if R.split_of(r, 0.25) == "test"}
     train = {r for r in rel if R.split_of(r, 0.25) == "train"}
     assert test and train and not test & train and test | train == set(rel)
-    data = load_dataset(render_tiny(tmp_path / "out", category="car", models=None, pairs_per_model=1, size=32,
-                                    meshes=str(root), split="test", test_fraction=0.25, backgrounds="none"))
+    data = load_dataset(
+        render_tiny(
+            tmp_path / "out",
+            category="car",
+            models=None,
+            pairs_per_model=1,
+            size=32,
+            meshes=str(root),
+            split="test",
+            test_fraction=0.25,
+            backgrounds="none",
+        )
+    )
     assert sorted(data.objects()) == sorted(r.split("/")[0] for r in test)  # ids are ShapeNet model ids
 
 
@@ -526,8 +555,10 @@ def test_backgrounds_fill_only_outside_the_mask(tmp_path):
     colour = (10, 200, 30)
     cv2.imwrite(str(photo_dir / "green.jpg"), np.full((80, 120, 3), colour[::-1], np.uint8))  # BGR on disk
     kw = dict(models=1, pairs_per_model=2, size=64, seed=2)
-    runs = {bg: load_dataset(render_tiny(tmp_path / bg.replace("/", "_"), backgrounds=bg, **kw))
-            for bg in ("none", "builtin", str(photo_dir))}
+    runs = {
+        bg: load_dataset(render_tiny(tmp_path / bg.replace("/", "_"), backgrounds=bg, **kw))
+        for bg in ("none", "builtin", str(photo_dir))
+    }
     ids = list(runs["none"].views)
     kernel = np.ones((3, 3), np.uint8)
     for vid in ids:
@@ -561,8 +592,25 @@ def test_bad_settings_fail_with_one_clear_error(tmp_path):
 def test_cli_end_to_end(tmp_path, capsys):
     assert "render" in build_parser().format_help()
     out = tmp_path / "cli"
-    args = ["render", "--category", "plane", "--out", str(out), "--models", "2", "--pairs-per-model", "1",
-            "--size", "32", "--seed", "4", "--backgrounds", "none", "--preview", "--no-progress"]
+    args = [
+        "render",
+        "--category",
+        "plane",
+        "--out",
+        str(out),
+        "--models",
+        "2",
+        "--pairs-per-model",
+        "1",
+        "--size",
+        "32",
+        "--seed",
+        "4",
+        "--backgrounds",
+        "none",
+        "--preview",
+        "--no-progress",
+    ]
     assert kpn_main(args) == 0
     data = load_dataset(out)
     assert data.meta["category"] == "plane" and len(data.views) == 4 and (out / "preview.png").is_file()

@@ -95,7 +95,10 @@ def test_make_test_image_round_trips(encoding, bigendian):
         (dict(height=0), "zero-sized image"),
         (dict(width=0, step=0), "zero-sized image"),
         (dict(step=20), "step 20 is shorter than a row"),
-        (dict(data=array.array("B", bytes(5 * 21 - 1))), "data has 104 bytes, expected step \\* height = 21 \\* 5 = 105"),
+        (
+            dict(data=array.array("B", bytes(5 * 21 - 1))),
+            "data has 104 bytes, expected step \\* height = 21 \\* 5 = 105",
+        ),
         (dict(data=array.array("B")), "data has 0 bytes"),
         (dict(height=6), "expected step \\* height = 21 \\* 6"),
     ],
@@ -214,10 +217,23 @@ def test_keypoints_pointcloud2_layout_and_round_trip():
     assert msg.is_bigendian is False and msg.is_dense is True
     layout = [(f.name, f.offset, f.datatype, f.count) for f in msg.fields]
     F, U = PointField.FLOAT32, PointField.UINT32
-    assert layout == [("x", 0, F, 1), ("y", 4, F, 1), ("z", 8, F, 1), ("u", 12, F, 1), ("v", 16, F, 1), ("id", 20, U, 1)]
+    assert layout == [
+        ("x", 0, F, 1),
+        ("y", 4, F, 1),
+        ("z", 8, F, 1),
+        ("u", 12, F, 1),
+        ("v", 16, F, 1),
+        ("id", 20, U, 1),
+    ]
     # Parse the bytes with an independently written numpy dtype.
-    oracle = np.dtype({"names": ["x", "y", "z", "u", "v", "id"], "formats": ["<f4"] * 5 + ["<u4"],
-                       "offsets": [0, 4, 8, 12, 16, 20], "itemsize": 24})
+    oracle = np.dtype(
+        {
+            "names": ["x", "y", "z", "u", "v", "id"],
+            "formats": ["<f4"] * 5 + ["<u4"],
+            "offsets": [0, 4, 8, 12, 16, 20],
+            "itemsize": 24,
+        }
+    )
     rec = np.frombuffer(bytes(msg.data), dtype=oracle)
     np.testing.assert_array_equal(np.stack([rec["x"], rec["y"], rec["z"]], 1), pts.astype(np.float32))
     np.testing.assert_array_equal(np.stack([rec["u"], rec["v"]], 1), uv.astype(np.float32))
@@ -245,8 +261,10 @@ def test_pointcloud2_to_structured_big_endian_and_row_padding():
             data += np.array(b[r, c], ">i2").tobytes() + b"\x00" * 6 + np.array(a[r, c], ">f8").tobytes() + b"\x00\x00"
         data += b"\x7f" * (60 - 3 * 18)
     msg = PointCloud2(height=2, width=3, point_step=18, row_step=60, is_bigendian=True)
-    msg.fields = [PointField(name="b", offset=0, datatype=PointField.INT16, count=1),
-                  PointField(name="a", offset=8, datatype=PointField.FLOAT64, count=1)]
+    msg.fields = [
+        PointField(name="b", offset=0, datatype=PointField.INT16, count=1),
+        PointField(name="a", offset=8, datatype=PointField.FLOAT64, count=1),
+    ]
     msg.data = array.array("B", bytes(data))
     rec = cv.pointcloud2_to_structured(msg)
     np.testing.assert_array_equal(rec["a"], a.ravel())
@@ -279,8 +297,9 @@ def test_rotation_matrix_to_quaternion_matches_scipy_everywhere():
         np.testing.assert_allclose(Rotation.from_quat(q).as_matrix(), r.as_matrix(), atol=1e-9)
 
 
-@pytest.mark.parametrize("R, match", [(np.diag([1.0, 1.0, -1.0]), "det = -1"), (2 * np.eye(3), "not a rotation"),
-                                      (np.eye(2), "finite 3x3")])
+@pytest.mark.parametrize(
+    "R, match", [(np.diag([1.0, 1.0, -1.0]), "det = -1"), (2 * np.eye(3), "not a rotation"), (np.eye(2), "finite 3x3")]
+)
 def test_rotation_matrix_to_quaternion_rejects_non_rotations(R, match):
     with pytest.raises(ValueError, match=match):
         cv.rotation_matrix_to_quaternion(R)
@@ -320,7 +339,9 @@ def test_markers_delete_all_first_then_coloured_spheres():
     for m in spheres:
         assert m.header.frame_id == "cam" and m.action == Marker.ADD
         np.testing.assert_allclose([m.color.r, m.color.g, m.color.b], colors[m.id], atol=1e-7)
-        assert m.color.a == 1.0 and 0 <= min(m.color.r, m.color.g, m.color.b) <= max(m.color.r, m.color.g, m.color.b) <= 1
+        assert (
+            m.color.a == 1.0 and 0 <= min(m.color.r, m.color.g, m.color.b) <= max(m.color.r, m.color.g, m.color.b) <= 1
+        )
         np.testing.assert_allclose([m.pose.position.x, m.pose.position.y, m.pose.position.z], pts[m.id])
         assert m.scale.x == pytest.approx(0.03 * 7.0)
     labels = [m for m in arr.markers if m.type == Marker.TEXT_VIEW_FACING]

@@ -101,8 +101,12 @@ def pip_prefix(tmp_path_factory) -> Path:
     wheel = next((tmp / "wheel").glob("kpn-*.whl"))
     prefix = tmp / "prefix"
     # --ignore-installed: never touch the kpn installed in this interpreter's environment.
-    subprocess.run(pip + ["install", "--no-deps", "--ignore-installed", "--no-compile", "--prefix", str(prefix), str(wheel)],
-                   check=True, capture_output=True, cwd=tmp)
+    subprocess.run(
+        pip + ["install", "--no-deps", "--ignore-installed", "--no-compile", "--prefix", str(prefix), str(wheel)],
+        check=True,
+        capture_output=True,
+        cwd=tmp,
+    )
     return prefix
 
 
@@ -120,7 +124,15 @@ def test_pip_install_places_the_executable_where_ros2_run_looks(pip_prefix):
     assert package_xml.get("format") == "3" and package_xml.findtext("name") == "kpn_ros"
     assert package_xml.find("export/build_type").text == "ament_python"
     deps = {e.text for e in package_xml.iter("exec_depend")}
-    assert {"rclpy", "sensor_msgs", "geometry_msgs", "visualization_msgs", "diagnostic_msgs", "std_srvs", "std_msgs"} <= deps
+    assert {
+        "rclpy",
+        "sensor_msgs",
+        "geometry_msgs",
+        "visualization_msgs",
+        "diagnostic_msgs",
+        "std_srvs",
+        "std_msgs",
+    } <= deps
 
 
 @pytest.mark.parametrize("case", ["missing", "corrupt"])
@@ -129,8 +141,13 @@ def test_wrong_model_ends_the_node_with_one_error_line(pip_prefix, tmp_path, cas
     model = tmp_path / "model.safetensors"
     if case == "corrupt":
         model.write_bytes(b"this is not a safetensors file")
-    proc = subprocess.run([exe, "--ros-args", "-p", f"model:={model}"], env=prefix_env(pip_prefix),
-                          capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(
+        [exe, "--ros-args", "-p", f"model:={model}"],
+        env=prefix_env(pip_prefix),
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     lines = (proc.stdout + proc.stderr).strip().splitlines()
     assert proc.returncode == 2
     assert len(lines) == 1 and "[ERROR]" in lines[0] and str(model) in lines[0], lines
@@ -143,7 +160,9 @@ def test_wrong_model_ends_the_node_with_one_error_line(pip_prefix, tmp_path, cas
 def model_path(tmp_path_factory) -> Path:
     """A randomly initialised small model (outputs are untrained but real)."""
     torch.manual_seed(0)
-    return save_model(tmp_path_factory.mktemp("model") / "small", KeypointNet(ModelConfig.small(num_keypoints=NUM_KEYPOINTS)))
+    return save_model(
+        tmp_path_factory.mktemp("model") / "small", KeypointNet(ModelConfig.small(num_keypoints=NUM_KEYPOINTS))
+    )
 
 
 class Client:
@@ -200,7 +219,9 @@ def start_node(pip_prefix: Path, ros_args: list[str], log: Path) -> subprocess.P
     """The node as ros2 run starts it; its output goes to ``log`` (a pipe nobody reads could fill)."""
     exe = ros2run_executable("kpn_ros", "keypoint_node", str(pip_prefix))
     with open(log, "w") as f:
-        proc = subprocess.Popen([exe, "--ros-args", *ros_args], env=prefix_env(pip_prefix), stdout=f, stderr=subprocess.STDOUT)
+        proc = subprocess.Popen(
+            [exe, "--ros-args", *ros_args], env=prefix_env(pip_prefix), stdout=f, stderr=subprocess.STDOUT
+        )
     proc.log_path = log
     return proc
 
@@ -227,14 +248,40 @@ def nodes(pip_prefix, model_path, dds_env, tmp_path_factory):
     logs = tmp_path_factory.mktemp("logs")
     # Reliable input here, so that every frame of a test arrives (best effort may lose a
     # fragmented image under load); the remapped node keeps the best-effort default.
-    default = start_node(pip_prefix, ["-p", f"model:={model_path}", "-p", "use_compressed:=true",
-                                      "-p", "diagnostics_period:=0.5", "-p", "image_qos.reliability:=reliable"],
-                         logs / "default.log")
+    default = start_node(
+        pip_prefix,
+        [
+            "-p",
+            f"model:={model_path}",
+            "-p",
+            "use_compressed:=true",
+            "-p",
+            "diagnostics_period:=0.5",
+            "-p",
+            "image_qos.reliability:=reliable",
+        ],
+        logs / "default.log",
+    )
     params = model_path.parent / "params.yaml"  # a parameter file, as launch files pass them
-    params.write_text(f"/**:\n  ros__parameters:\n    model: {model_path}\n    reference: first\n    image_qos:\n      depth: 2\n")
-    remapped = start_node(pip_prefix, ["-r", "__node:=kpn_remapped", "-r", "image:=/cam/image_raw",
-                                       "-r", "keypoints:=/cam/kp", "-r", "relative_pose:=/cam/pose",
-                                       "--params-file", str(params)], logs / "remapped.log")
+    params.write_text(
+        f"/**:\n  ros__parameters:\n    model: {model_path}\n    reference: first\n    image_qos:\n      depth: 2\n"
+    )
+    remapped = start_node(
+        pip_prefix,
+        [
+            "-r",
+            "__node:=kpn_remapped",
+            "-r",
+            "image:=/cam/image_raw",
+            "-r",
+            "keypoints:=/cam/kp",
+            "-r",
+            "relative_pose:=/cam/pose",
+            "--params-file",
+            str(params),
+        ],
+        logs / "remapped.log",
+    )
     procs = {"default": default, "remapped": remapped}
     yield procs
     for p in procs.values():
@@ -259,20 +306,25 @@ def connect(client: Client, proc: subprocess.Popen, publisher, outputs: list[str
     node has matched our subscription yet, so warm-up frames are sent until every
     output has arrived once.
     """
+
     def alive():
         if proc.poll() is not None:
             raise AssertionError(f"node exited with {proc.returncode}: {node_output(proc)}")
         return True
 
     def discovered():
-        return alive() and publisher.get_subscription_count() > 0 and all(client.node.count_publishers(t) > 0 for t in outputs)
+        return (
+            alive()
+            and publisher.get_subscription_count() > 0
+            and all(client.node.count_publishers(t) > 0 for t in outputs)
+        )
 
     client.wait_for(discovered, timeout, f"the node's topics {outputs}")
     received = [client.received[t] for t in outputs]
     start = [len(r) for r in received]
     deadline = time.monotonic() + 15
     k = 0
-    while not all(len(r) > n for r, n in zip(received, start)):
+    while not all(len(r) > n for r, n in zip(received, start, strict=True)):
         assert alive() and time.monotonic() < deadline, f"no warm-up output on {outputs}"
         publisher.publish(image(9000 + k))
         k += 1
@@ -317,10 +369,19 @@ def test_keypoints_pose_markers_and_debug_image_for_each_frame(client, nodes):
     sent = [image(1, "bgr8", padding=4), image(2, "rgb8"), image(3, "mono16", padding=2), image(4, "bgra8")]
     for msg in sent:
         pub.publish(msg)
-        client.wait_for(lambda: cv.header_key(msg.header) in by_stamp(kps), 10, f"keypoints of frame {msg.header.stamp}")
+        client.wait_for(
+            lambda msg=msg: cv.header_key(msg.header) in by_stamp(kps), 10, f"keypoints of frame {msg.header.stamp}"
+        )
     keys = {cv.header_key(m.header) for m in sent}
-    client.wait_for(lambda: keys <= set(by_stamp(poses)) and keys <= set(by_stamp(debug))
-                    and keys <= {cv.header_key(a.markers[0].header) for a in markers}, 10, "every output of every frame")
+    client.wait_for(
+        lambda: (
+            keys <= set(by_stamp(poses))
+            and keys <= set(by_stamp(debug))
+            and keys <= {cv.header_key(a.markers[0].header) for a in markers}
+        ),
+        10,
+        "every output of every frame",
+    )
     kp, pose, dbg = by_stamp(kps), by_stamp(poses), by_stamp(debug)
     for msg in sent:
         key = cv.header_key(msg.header)
@@ -364,8 +425,17 @@ def test_malformed_messages_are_dropped_and_the_next_good_frame_processed(client
     connect(client, nodes["default"], pub, ["/keypoints", "/diagnostics"])
     client.wait_for(lambda: cpub.get_subscription_count() > 0, 10, "image/compressed subscription")
     bad = []
-    for i, change in enumerate([dict(encoding="yuv422"), dict(encoding="16UC1"), dict(step=10), dict(height=0),
-                                dict(width=0), dict(data=image(0).data[:-7]), dict(data=image(0).data[:0])]):
+    for i, change in enumerate(
+        [
+            dict(encoding="yuv422"),
+            dict(encoding="16UC1"),
+            dict(step=10),
+            dict(height=0),
+            dict(width=0),
+            dict(data=image(0).data[:-7]),
+            dict(data=image(0).data[:0]),
+        ]
+    ):
         msg = image(100 + i)
         for k, v in change.items():
             setattr(msg, k, v)
@@ -386,14 +456,19 @@ def test_malformed_messages_are_dropped_and_the_next_good_frame_processed(client
     check_keypoints(by_stamp(kps)[cv.header_key(good.header)], 128, 96)
     assert not any(cv.header_key(m.header) in by_stamp(kps) for m in bad)
     assert nodes["default"].poll() is None  # still alive
+
     # Diagnostics count the rejections (the newest-frame slot may have replaced some
     # bad frames before they were decoded: those count as dropped).
     def counted():
         if not diags:
             return False
         v = {k: int(x) for k, x in cv.diagnostic_values(diags[-1]).items() if k.startswith(("rejected_", "frames_"))}
-        return (v.get("rejected_camera_info", 0) >= 1 and v.get("rejected_image", 0) + v["frames_dropped"] >= len(bad)
-                and v.get("rejected_compressed", 0) >= 1)
+        return (
+            v.get("rejected_camera_info", 0) >= 1
+            and v.get("rejected_image", 0) + v["frames_dropped"] >= len(bad)
+            and v.get("rejected_compressed", 0) >= 1
+        )
+
     try:
         client.wait_for(counted, 5, "rejections in /diagnostics")
     finally:
@@ -412,7 +487,7 @@ def test_reset_reference_service(client, nodes):
     frames = [image(500), image(501)]
     for msg in frames:
         pub.publish(msg)
-        client.wait_for(lambda: cv.header_key(msg.header) in by_stamp(poses), 10, "relative_pose")
+        client.wait_for(lambda msg=msg: cv.header_key(msg.header) in by_stamp(poses), 10, "relative_pose")
     p0, p1 = (by_stamp(poses)[cv.header_key(m.header)].pose for m in frames)
     # The frame after a reset is the reference: exactly the identity, zero covariance.
     assert np.all(np.asarray(p0.covariance) == 0) and p0.pose.orientation.w == 1.0
@@ -428,14 +503,20 @@ def call(client: Client, srv_type, name: str, request):
 
 
 def test_parameters_have_descriptors_and_are_validated_at_runtime(client, nodes):
-    described = call(client, DescribeParameters, "/keypoint_node/describe_parameters",
-                     DescribeParameters.Request(names=["model", "reference", "image_qos.depth"])).descriptors
+    described = call(
+        client,
+        DescribeParameters,
+        "/keypoint_node/describe_parameters",
+        DescribeParameters.Request(names=["model", "reference", "image_qos.depth"]),
+    ).descriptors
     assert [d.read_only for d in described] == [True, False, True]
     assert "previous" in described[1].additional_constraints and described[0].description
 
     def set_string(name, value):
         p = Parameter(name=name, value=ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=value))
-        return call(client, SetParameters, "/keypoint_node/set_parameters", SetParameters.Request(parameters=[p])).results[0]
+        return call(
+            client, SetParameters, "/keypoint_node/set_parameters", SetParameters.Request(parameters=[p])
+        ).results[0]
 
     bad = set_string("reference", "sideways")
     assert not bad.successful and "previous or first" in bad.reason
@@ -474,7 +555,9 @@ def orbit_camera(azimuth_deg: float, elevation_deg: float, distance: float) -> n
 
     az, el = np.radians(azimuth_deg), np.radians(elevation_deg)
     eye = distance * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
-    return look_at(torch.tensor(eye), torch.zeros(3, dtype=torch.float64), torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)).numpy()
+    return look_at(
+        torch.tensor(eye), torch.zeros(3, dtype=torch.float64), torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
+    ).numpy()
 
 
 def test_relative_pose_of_a_known_motion_with_the_shipped_model(client, pip_prefix, dds_env, tmp_path):
@@ -495,8 +578,20 @@ def test_relative_pose_of_a_known_motion_with_the_shipped_model(client, pip_pref
     rgb = render_views(procedural_instance(category, seed=987654, index=0), cams, K, size)[0]  # (2, S, S, 3)
     T_true = relative_pose(torch.from_numpy(cams[0]), torch.from_numpy(cams[1])).numpy()  # points_b = T points_a
 
-    proc = start_node(pip_prefix, ["-r", "__node:=kpn_trained", "-r", "image:=/trained/image",
-                                   "-r", "camera_info:=/trained/camera_info", "-r", "relative_pose:=/trained/pose"], tmp_path / "trained.log")
+    proc = start_node(
+        pip_prefix,
+        [
+            "-r",
+            "__node:=kpn_trained",
+            "-r",
+            "image:=/trained/image",
+            "-r",
+            "camera_info:=/trained/camera_info",
+            "-r",
+            "relative_pose:=/trained/pose",
+        ],
+        tmp_path / "trained.log",
+    )
     try:
         pub = client.node.create_publisher(Image, "/trained/image", 10)
         info_pub = client.node.create_publisher(CameraInfo, "/trained/camera_info", 10)
@@ -514,7 +609,9 @@ def test_relative_pose_of_a_known_motion_with_the_shipped_model(client, pip_pref
 
         R = Rotation.from_quat([p.orientation.x, p.orientation.y, p.orientation.z, p.orientation.w]).as_matrix()
         err = np.degrees(rotation_distance(torch.from_numpy(R), torch.from_numpy(T_true[:3, :3])).item())
-        motion = np.degrees(rotation_distance(torch.eye(3, dtype=torch.float64), torch.from_numpy(T_true[:3, :3])).item())
+        motion = np.degrees(
+            rotation_distance(torch.eye(3, dtype=torch.float64), torch.from_numpy(T_true[:3, :3])).item()
+        )
         assert err < 15.0, f"relative_pose rotation is {err:.1f} deg off a {motion:.1f} deg motion"
     finally:
         stop_node(proc)

@@ -14,7 +14,6 @@ from kpn_ros import config
 from kpn_ros.pipeline import LatestSlot, ReferenceTracker
 from kpn_ros.stats import FrameStats
 
-
 # ----------------------------------------------------------------------------- parameters
 
 
@@ -49,7 +48,11 @@ def test_node_config_defaults_equal_declared_defaults(tmp_path):
         ("diagnostics_period", 0.0, "parameter diagnostics_period"),
         ("camera_info_matrix", "r", "parameter camera_info_matrix"),
         ("object_size", -0.5, "parameter object_size: must be >= 0 metres"),
-        ("model", "/definitely/not/here.safetensors", "parameter model: /definitely/not/here.safetensors: no such file"),
+        (
+            "model",
+            "/definitely/not/here.safetensors",
+            "parameter model: /definitely/not/here.safetensors: no such file",
+        ),
     ],
 )
 def test_parse_config_names_the_bad_parameter(tmp_path, name, value, match):
@@ -106,9 +109,18 @@ def test_latest_slot_wakes_a_waiting_taker_and_close_releases_it():
 
 def prediction(points: np.ndarray) -> Prediction:
     n = len(points)
-    return Prediction(uv=np.zeros((n, 2)), z=points[:, 2], points_cam=points, flag=0, K=np.eye(3),
-                      intrinsics_source="given", crop=(0, 0, 1, 1), depth_scale=1.0, image_size=(1, 1),
-                      uv_model=np.zeros((n, 2)))
+    return Prediction(
+        uv=np.zeros((n, 2)),
+        z=points[:, 2],
+        points_cam=points,
+        flag=0,
+        K=np.eye(3),
+        intrinsics_source="given",
+        crop=(0, 0, 1, 1),
+        depth_scale=1.0,
+        image_size=(1, 1),
+        uv_model=np.zeros((n, 2)),
+    )
 
 
 def rigid(rotvec, t) -> np.ndarray:

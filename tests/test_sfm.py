@@ -214,7 +214,8 @@ def test_relative_pose_errors_ignore_similarity_and_count_missing():
     est = {f"v{k}": est_T[k] for k in range(3)}  # v3 missing
     rot, trans = evaluate.relative_pose_errors(est, truth)
     assert len(rot) == 6
-    missing = [i for i, (a, b) in enumerate([(a, b) for a in sorted(truth) for b in sorted(truth) if a < b]) if "v3" in (a, b)]
+    all_pairs = [(a, b) for a in sorted(truth) for b in sorted(truth) if a < b]
+    missing = [i for i, (a, b) in enumerate(all_pairs) if "v3" in (a, b)]
     assert np.all(rot[missing] == 180) and np.all(trans[missing] == 180)
     keep = np.setdiff1d(np.arange(6), missing)
     assert np.all(rot[keep] < 1e-5) and np.all(trans[keep] < 1e-5)
@@ -328,7 +329,9 @@ def test_stage_images_needs_a_mask_per_image(tmp_path):
     src, masks = tmp_path / "in", tmp_path / "masks"
     src.mkdir(), masks.mkdir()
     for n in ("a", "b"):
-        cv2.imwrite(str(src / f"{n}.png"), np.random.default_rng(0).integers(0, 255, (40, 40, 3), dtype=np.uint8) + (n == "b"))
+        cv2.imwrite(
+            str(src / f"{n}.png"), np.random.default_rng(0).integers(0, 255, (40, 40, 3), dtype=np.uint8) + (n == "b")
+        )
     cv2.imwrite(str(masks / "a_mask.png"), np.full((40, 40), 255, np.uint8))
     with pytest.raises(images.InputError, match="no mask for image 'b'"):
         images.stage_images(src, tmp_path / "staged", masks_dir=masks)
@@ -361,9 +364,16 @@ def test_stage_video_every_nth_frame(orbit_video, tmp_path):
 
 def test_colmap_failure_and_timeout_are_reported_not_fatal(colmap_seq, tmp_path):
     root, _ = colmap_seq
-    params = {"database": str(tmp_path / "db.db"), "image_dir": str(root / "images"), "image_names": [],
-              "camera_model": "SIMPLE_RADIAL", "threads": 1, "max_image_size": 640, "max_num_features": 500,
-              "camera_params": "1,2"}  # wrong number of parameters: COLMAP's check fails in the child
+    params = {
+        "database": str(tmp_path / "db.db"),
+        "image_dir": str(root / "images"),
+        "image_names": [],
+        "camera_model": "SIMPLE_RADIAL",
+        "threads": 1,
+        "max_image_size": 640,
+        "max_num_features": 500,
+        "camera_params": "1,2",
+    }  # wrong number of parameters: COLMAP's check fails in the child
     with pytest.raises(reconstruct.ReconstructionError, match="features failed.*Invalid camera parameters"):
         reconstruct.run_stage("features", params, tmp_path)
     params["camera_params"] = ""
@@ -373,8 +383,20 @@ def test_colmap_failure_and_timeout_are_reported_not_fatal(colmap_seq, tmp_path)
 
 def test_cli_reports_a_colmap_timeout_with_status_4_and_keeps_the_logs(colmap_seq, tmp_path, capsys):
     root, _ = colmap_seq
-    rc, line = run_cli(["build", "--images", root / "images", "--out", tmp_path / "out", "--timeout", "0.01",
-                        "--work", tmp_path / "work"], capsys)
+    rc, line = run_cli(
+        [
+            "build",
+            "--images",
+            root / "images",
+            "--out",
+            tmp_path / "out",
+            "--timeout",
+            "0.01",
+            "--work",
+            tmp_path / "work",
+        ],
+        capsys,
+    )
     assert rc == 4 and "COLMAP features did not finish within 0.01 s" in line
     assert not (tmp_path / "out").exists() and (tmp_path / "work" / "features.log").is_file()
 
@@ -428,11 +450,15 @@ def test_refuses_static_camera(orbit_seq, tmp_path, capsys):
     for k in range(5):  # one viewpoint, sensor noise only
         cv2.imwrite(str(src / f"s{k}.png"), np.clip(img + rng.normal(0, 3, img.shape), 0, 255).astype(np.uint8))
     report = tmp_path / "report.json"
-    rc, line = run_cli(["build", "--images", src, "--out", tmp_path / "out", "--threads", "2", "--report", report], capsys)
+    rc, line = run_cli(
+        ["build", "--images", src, "--out", tmp_path / "out", "--threads", "2", "--report", report], capsys
+    )
     assert rc == 3 and "the camera did not move" in line
     assert not (tmp_path / "out").exists()
     rep = json.loads(report.read_text())
-    assert rep["status"] == "refused" and any(g["name"] == "static_pair_fraction" and not g["passed"] for g in rep["gates"])
+    assert rep["status"] == "refused" and any(
+        g["name"] == "static_pair_fraction" and not g["passed"] for g in rep["gates"]
+    )
 
 
 def test_refuses_object_turning_in_front_of_a_static_camera(tmp_path, capsys):
@@ -486,13 +512,32 @@ def test_accuracy_rendered_orbit_with_masks(orbit_built):
 def test_video_input_with_the_global_mapper(orbit_video, orbit_seq, tmp_path, capsys):
     _, truth = orbit_seq
     out = tmp_path / "ds"
-    rc, line = run_cli(["build", "--video", orbit_video, "--every", "1", "--out", out, "--mapper", "global",
-                        "--threads", "2", "--size", "64", "--pairs", "3"], capsys)
+    rc, line = run_cli(
+        [
+            "build",
+            "--video",
+            orbit_video,
+            "--every",
+            "1",
+            "--out",
+            out,
+            "--mapper",
+            "global",
+            "--threads",
+            "2",
+            "--size",
+            "64",
+            "--pairs",
+            "3",
+        ],
+        capsys,
+    )
     assert rc == 0, line
     ds = load_dataset(out)
     assert all(v.extra["source_video"] == "clip.avi" for v in ds.views.values())
-    assert all(abs(int(ds.views[a].extra["source_image"]) - int(ds.views[b].extra["source_image"])) <= 3
-               for a, b in ds.pairs)
+    assert all(
+        abs(int(ds.views[a].extra["source_image"]) - int(ds.views[b].extra["source_image"])) <= 3 for a, b in ds.pairs
+    )
     # video frame k is the orbit's frame_{k:03d}.png
     est = {f"frame_{v.extra['source_image']:03d}.png": v.cam_from_world for v in ds.views.values()}
     figures = evaluate.summarize(*evaluate.relative_pose_errors(est, truth.poses))

@@ -40,12 +40,18 @@ def tiny_config(**kw) -> TrainConfig:
     return TrainConfig(**base)
 
 
-def write_tiny_dataset(out: Path, landmarks: int = 4, objects: int = 3, views: int = 4, size: int = 16, seed: int = 0) -> Path:
+def write_tiny_dataset(
+    out: Path, landmarks: int = 4, objects: int = 3, views: int = 4, size: int = 16, seed: int = 0
+) -> Path:
     """A real kpn dataset with noise images: enough for the mechanics, not for learning."""
     rng = np.random.default_rng(seed)
     K = intrinsics_from_fov(20.0, size, size).numpy()
-    meta = {"image_size": [size, size], "category": "test", "source": "render",
-            "landmark_names": [f"l{i}" for i in range(landmarks)]}
+    meta = {
+        "image_size": [size, size],
+        "category": "test",
+        "source": "render",
+        "landmark_names": [f"l{i}" for i in range(landmarks)],
+    }
     with DatasetWriter(out, meta) as w:
         for o in range(objects):
             lm = rng.uniform(-1, 1, (landmarks, 3)) if landmarks else None
@@ -54,11 +60,14 @@ def write_tiny_dataset(out: Path, landmarks: int = 4, objects: int = 3, views: i
                 d = rng.normal(size=3)
                 d[2] = abs(d[2]) + 0.2
                 d /= np.linalg.norm(d)
-                T = look_at(torch.tensor(7.0 * d), torch.zeros(3, dtype=torch.float64),
-                            torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)).numpy()
+                T = look_at(
+                    torch.tensor(7.0 * d),
+                    torch.zeros(3, dtype=torch.float64),
+                    torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64),
+                ).numpy()
                 vid = f"o{o}v{v}"
                 mask = np.zeros((size, size), np.uint8)
-                mask[size // 4: 3 * size // 4, size // 4: 3 * size // 4] = 255
+                mask[size // 4 : 3 * size // 4, size // 4 : 3 * size // 4] = 255
                 w.write_image(f"images/{vid}.png", rng.integers(0, 255, (size, size, 3), dtype=np.uint8))
                 w.write_image(f"masks/{vid}.png", mask)
                 w.add_view(view_record(vid, f"images/{vid}.png", f"masks/{vid}.png", K, T, f"o{o}", lm))
@@ -101,7 +110,7 @@ def test_resume_continues_exactly(tiny, tmp_path):
         assert torch.equal(a[k], b[k]), k
     sa = torch.load(tmp_path / "straight" / "state.pt", weights_only=True)
     sb = torch.load(tmp_path / "killed" / "state.pt", weights_only=True)
-    for group_a, group_b in zip(sa["optimizer"]["state"].values(), sb["optimizer"]["state"].values()):
+    for group_a, group_b in zip(sa["optimizer"]["state"].values(), sb["optimizer"]["state"].values(), strict=True):
         for k in group_a:
             assert torch.equal(group_a[k], group_b[k])
     # and the weights did move
@@ -136,7 +145,10 @@ def test_resume_refuses_other_settings_and_fresh_runs_refuse_existing_ones(tiny,
     with pytest.raises(FileNotFoundError, match="config.json"):
         train(cfg, tiny, tmp_path / "nothing", resume=True, progress=False, threads=1)
     # more steps is a legitimate change
-    assert train(dataclasses.replace(cfg, steps=4), tiny, tmp_path / "run", resume=True, progress=False, threads=1).step == 4
+    assert (
+        train(dataclasses.replace(cfg, steps=4), tiny, tmp_path / "run", resume=True, progress=False, threads=1).step
+        == 4
+    )
 
 
 def test_sampler_is_deterministic_sharded_and_resumable():
@@ -158,10 +170,16 @@ def test_sampler_is_deterministic_sharded_and_resumable():
 
 @pytest.mark.parametrize(
     "change, culprit",
-    [({"onet_mode": "both"}, "onet_mode"), ({"onet_mode": "pretrained"}, "onet_checkpoint"),
-     ({"precision": "fp16"}, "precision"), ({"steps": 0}, "steps"), ({"lr": -1.0}, "lr"),
-     ({"flag_switch_fraction": 1.5}, "flag_switch_fraction"), ({"num_workers": -1}, "num_workers"),
-     ({"model": dataclasses.replace(TINY_MODEL, num_keypoints=2)}, "num_keypoints")],
+    [
+        ({"onet_mode": "both"}, "onet_mode"),
+        ({"onet_mode": "pretrained"}, "onet_checkpoint"),
+        ({"precision": "fp16"}, "precision"),
+        ({"steps": 0}, "steps"),
+        ({"lr": -1.0}, "lr"),
+        ({"flag_switch_fraction": 1.5}, "flag_switch_fraction"),
+        ({"num_workers": -1}, "num_workers"),
+        ({"model": dataclasses.replace(TINY_MODEL, num_keypoints=2)}, "num_keypoints"),
+    ],
 )
 def test_validate_config_names_the_bad_setting(change, culprit):
     with pytest.raises(ValueError, match=culprit):
@@ -185,10 +203,43 @@ def test_flag_schedule_and_precision():
 def test_ddp_two_processes_on_cpu(tiny, tmp_path):
     """torchrun with 2 gloo processes: one run, rank 0 writes, both shards train."""
     run = tmp_path / "ddp"
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", "-m", "kpn_core.cli",
-           "train", "--data", str(tiny), "--out", str(run), "--size", "16", "--channels", "4", "--onet-channels", "4",
-           "--dilations", "1,2", "--keypoints", "4", "--steps", "6", "--batch", "2", "--workers", "0",
-           "--log-every", "2", "--device", "cpu", "--no-progress", "--precision", "fp32"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--standalone",
+        "--nproc_per_node=2",
+        "-m",
+        "kpn_core.cli",
+        "train",
+        "--data",
+        str(tiny),
+        "--out",
+        str(run),
+        "--size",
+        "16",
+        "--channels",
+        "4",
+        "--onet-channels",
+        "4",
+        "--dilations",
+        "1,2",
+        "--keypoints",
+        "4",
+        "--steps",
+        "6",
+        "--batch",
+        "2",
+        "--workers",
+        "0",
+        "--log-every",
+        "2",
+        "--device",
+        "cpu",
+        "--no-progress",
+        "--precision",
+        "fp32",
+    ]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=240, env=env)
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -238,7 +289,9 @@ def test_cli_defaults_equal_library_defaults():
     assert resolve_config(parse()) == TrainConfig()
     assert resolve_config(parse("--preset", "small")) == preset("small")
     # every config field has a flag (or is derived from another one)
-    parser_flags = {s for a in build_parser()._subparsers._group_actions[0].choices["train"]._actions for s in a.option_strings}
+    parser_flags = {
+        s for a in build_parser()._subparsers._group_actions[0].choices["train"]._actions for s in a.option_strings
+    }
     for section, cls in (("", TrainConfig), ("model", ModelConfig), ("loss", LossConfig)):
         for f in dataclasses.fields(cls):
             if f.name in ("model", "loss") and section == "" or (section, f.name) in DERIVED:
@@ -250,9 +303,30 @@ def test_cli_defaults_equal_library_defaults():
 def test_cli_layers_preset_config_file_and_flags(tmp_path):
     cfg_file = tmp_path / "c.json"
     cfg_file.write_text(json.dumps({"lr": 0.002, "model": {"channels": 8}, "loss": {"pose": 0.5}}))
-    cfg = resolve_config(parse("--preset", "small", "--config", str(cfg_file), "--channels", "12", "--keypoints", "6",
-                               "--noise", "0.2", "--onet-mode", "none", "--supervised", "--dilations", "1,2,4",
-                               "--no-channels-last", "--workers", "0", "--batch", "3"))
+    cfg = resolve_config(
+        parse(
+            "--preset",
+            "small",
+            "--config",
+            str(cfg_file),
+            "--channels",
+            "12",
+            "--keypoints",
+            "6",
+            "--noise",
+            "0.2",
+            "--onet-mode",
+            "none",
+            "--supervised",
+            "--dilations",
+            "1,2,4",
+            "--no-channels-last",
+            "--workers",
+            "0",
+            "--batch",
+            "3",
+        )
+    )
     assert cfg.lr == 0.002 and cfg.loss.pose == 0.5  # from the file
     assert cfg.model.channels == 12 and cfg.model.num_keypoints == 6 and cfg.loss.pose_noise == 0.2  # flags win
     assert cfg.model.image_size == 64 and cfg.steps == preset("small").steps  # from the preset
@@ -272,7 +346,9 @@ def test_cli_errors_name_the_culprit(tiny, tmp_path, capsys):
     bare = write_tiny_dataset(tmp_path / "bare", landmarks=0)
     assert kpn_main(["train", "--data", str(bare), "--out", str(tmp_path / "r"), "--supervised"]) == 2
     assert "has no landmarks" in capsys.readouterr().err
-    assert kpn_main(["train", "--data", str(tiny), "--out", str(tmp_path / "r"), "--supervised", "--keypoints", "5"]) == 2
+    assert (
+        kpn_main(["train", "--data", str(tiny), "--out", str(tmp_path / "r"), "--supervised", "--keypoints", "5"]) == 2
+    )
     assert "4 landmarks" in capsys.readouterr().err
     assert kpn_main(["train", "--data", str(tiny), "--out", str(tmp_path / "r"), "--onet-mode", "pretrained"]) == 2
     assert "onet_checkpoint" in capsys.readouterr().err
@@ -280,13 +356,42 @@ def test_cli_errors_name_the_culprit(tiny, tmp_path, capsys):
 
 
 def test_cli_trains_and_resumes(tiny, tmp_path, capsys):
-    args = ["train", "--data", str(tiny), "--out", str(tmp_path / "r"), "--size", "16", "--channels", "4",
-            "--onet-channels", "4", "--dilations", "1,2", "--keypoints", "4", "--batch", "2", "--steps", "4",
-            "--workers", "0", "--no-progress", "--device", "cpu", "--threads", "1"]
+    args = [
+        "train",
+        "--data",
+        str(tiny),
+        "--out",
+        str(tmp_path / "r"),
+        "--size",
+        "16",
+        "--channels",
+        "4",
+        "--onet-channels",
+        "4",
+        "--dilations",
+        "1,2",
+        "--keypoints",
+        "4",
+        "--batch",
+        "2",
+        "--steps",
+        "4",
+        "--workers",
+        "0",
+        "--no-progress",
+        "--device",
+        "cpu",
+        "--threads",
+        "1",
+    ]
     assert kpn_main(args + ["--until-step", "2"]) == 0
     assert "(step 2)" in capsys.readouterr().out
-    assert kpn_main(["train", "--data", str(tiny), "--out", str(tmp_path / "r"), "--resume", "--no-progress",
-                     "--threads", "1"]) == 0
+    assert (
+        kpn_main(
+            ["train", "--data", str(tiny), "--out", str(tmp_path / "r"), "--resume", "--no-progress", "--threads", "1"]
+        )
+        == 0
+    )
     assert "(step 4)" in capsys.readouterr().out
 
 
@@ -325,8 +430,15 @@ def test_training_lowers_the_held_out_rotation_error(cars, tmp_path):
     cfg = dataclasses.replace(
         preset("small"),
         model=ModelConfig.small(image_size=32, channels=16, onet_channels=8, bn_momentum=0.01),
-        loss=LossConfig(pose=1.0), flag_switch_fraction=1.0,
-        steps=1000, seed=0, num_workers=0, val_every=200, val_pairs=200, log_every=100, checkpoint_every=1000,
+        loss=LossConfig(pose=1.0),
+        flag_switch_fraction=1.0,
+        steps=1000,
+        seed=0,
+        num_workers=0,
+        val_every=200,
+        val_pairs=200,
+        log_every=100,
+        checkpoint_every=1000,
     )
     result = train(cfg, train_dir, tmp_path / "run", val_dir=test_dir, progress=False, threads=1)
     history = {v["step"]: v for v in result.val_history}

@@ -25,11 +25,14 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         "--precision",
         default="fp32",
         choices=PRECISIONS,
-        help="inference path (kpn_core.fast): fp32 is the exact reference, auto the fastest for the device (default: fp32)",
+        help="inference path (kpn_core.fast): fp32 is the exact reference, auto the fastest for the device "
+        "(default: fp32)",
     )
     p.add_argument("--batch", type=int, default=32, help="views per network call (default: 32)")
     p.add_argument("--workers", type=int, default=2, help="image-loading processes (default: 2)")
-    p.add_argument("--grid", type=int, default=32, metavar="N", help="views in keypoints_grid.png (0: none; default: 32)")
+    p.add_argument(
+        "--grid", type=int, default=32, metavar="N", help="views in keypoints_grid.png (0: none; default: 32)"
+    )
     p.add_argument("--max-pairs", type=int, help="evaluate only the first pairs of pairs.jsonl")
     p.add_argument("--force", action="store_true", help="overwrite an existing report")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")

@@ -16,10 +16,18 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         "is frozen (SfM scenes have no canonical object frame, so no orientation targets). The run directory is "
         "a normal training run: `kpn eval`, `kpn predict` and --resume work on it.",
     )
-    p.add_argument("--real", required=True, type=Path, metavar="DATA", help="dataset of real labelled pairs (sfm-labels build --out)")
+    p.add_argument(
+        "--real",
+        required=True,
+        type=Path,
+        metavar="DATA",
+        help="dataset of real labelled pairs (sfm-labels build --out)",
+    )
     p.add_argument("--ckpt", required=True, help="render-trained model: RUN/model, RUN/model.safetensors or RUN")
     p.add_argument("--out", required=True, type=Path, help="run directory for the fine-tuned model")
-    p.add_argument("--val", type=Path, default=None, help="held-out real pairs: validation figure (step 0 = the base model)")
+    p.add_argument(
+        "--val", type=Path, default=None, help="held-out real pairs: validation figure (step 0 = the base model)"
+    )
     p.add_argument("--steps", type=int, default=DEFAULT_STEPS, help="optimisation steps (default: %(default)s)")
     p.add_argument("--lr", type=float, default=DEFAULT_LR, help="Adam learning rate (default: %(default)s)")
     p.add_argument("--batch", type=int, default=None, help="pairs per step (default: the base model's)")
@@ -39,8 +47,17 @@ def run(args: argparse.Namespace) -> int:
     model = resolve_model_path(args.ckpt)
     overrides = {k: v for k, v in (("batch_size", args.batch), ("num_workers", args.workers)) if v is not None}
     cfg = finetune_config(model, steps=args.steps, lr=args.lr, **overrides)
-    result = finetune(model, args.real, args.out, val_dir=args.val, cfg=cfg, device=args.device,
-                      resume=args.resume, progress=not args.no_progress, threads=args.threads)
+    result = finetune(
+        model,
+        args.real,
+        args.out,
+        val_dir=args.val,
+        cfg=cfg,
+        device=args.device,
+        resume=args.resume,
+        progress=not args.no_progress,
+        threads=args.threads,
+    )
     line = f"{result.model_path} (step {result.step})"
     if result.val_history:
         first, last = result.val_history[0], result.val_history[-1]

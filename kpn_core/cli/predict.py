@@ -29,7 +29,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("images", nargs="+", metavar="IMAGE", help="image files (PNG, JPEG, ...)")
     p.add_argument("--ckpt", required=True, help="model file: RUN/model, RUN/model.safetensors or RUN")
     p.add_argument("--json", metavar="OUT", help="write all predictions to this JSON file ('-' for stdout)")
-    p.add_argument("--overlay", metavar="DIR", help="write each image with its keypoints drawn to DIR/<name>_keypoints.png")
+    p.add_argument(
+        "--overlay", metavar="DIR", help="write each image with its keypoints drawn to DIR/<name>_keypoints.png"
+    )
     p.add_argument("--device", default="cpu", help="torch device (default: cpu)")
     p.add_argument(
         "--precision",
@@ -39,8 +41,16 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         "reference), fp32 the exact eager reference (default: auto)",
     )
     p.add_argument("--batch", type=int, default=16, help="images per network call (default: 16)")
-    p.add_argument("--crop", type=int, nargs=4, metavar=("X0", "Y0", "W", "H"), help="crop box in input pixels, for every image (default: centred square)")
-    cam = p.add_argument_group("intrinsics of the input images (default: the model's training camera, scaled to the crop)")
+    p.add_argument(
+        "--crop",
+        type=int,
+        nargs=4,
+        metavar=("X0", "Y0", "W", "H"),
+        help="crop box in input pixels, for every image (default: centred square)",
+    )
+    cam = p.add_argument_group(
+        "intrinsics of the input images (default: the model's training camera, scaled to the crop)"
+    )
     cam.add_argument("--K", metavar="FILE", help="3x3 intrinsics: a JSON matrix or a text file with 9 numbers")
     cam.add_argument("--fx", type=float, help="focal length in pixels")
     cam.add_argument("--fy", type=float, help="vertical focal length (default: fx)")
@@ -109,7 +119,7 @@ def run(args) -> int:
         doc = {
             "model": str(model_path),
             "num_keypoints": det.num_keypoints,
-            "predictions": [{"image": str(p), **pred.to_dict()} for p, pred in zip(args.images, preds)],
+            "predictions": [{"image": str(p), **pred.to_dict()} for p, pred in zip(args.images, preds, strict=True)],
         }
         text = json.dumps(doc, indent=1) + "\n"
         if args.json == "-":
@@ -117,11 +127,14 @@ def run(args) -> int:
         else:
             atomic_write(Path(args.json), lambda tmp: tmp.write_text(text))
     if args.overlay:
-        for img, pred, name in zip(images, preds, _overlay_names(args.images)):
+        for img, pred, name in zip(images, preds, _overlay_names(args.images), strict=True):
             save_png(Path(args.overlay) / name, draw_points(img, pred.uv, labels=True))
     if args.json != "-":
-        for p, pred in zip(args.images, preds):
-            print(f"{p}: flag {pred.flag}, {pred.num_keypoints} keypoints, mean depth {pred.z.mean():.3f} ({pred.intrinsics_source} intrinsics)")
+        for p, pred in zip(args.images, preds, strict=True):
+            print(
+                f"{p}: flag {pred.flag}, {pred.num_keypoints} keypoints, mean depth {pred.z.mean():.3f} "
+                f"({pred.intrinsics_source} intrinsics)"
+            )
         if args.json:
             print(f"wrote {args.json}")
         if args.overlay:

@@ -34,24 +34,66 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     d = _DEFAULTS
     p.add_argument("--category", required=True, choices=CATEGORIES, help="object category")
     p.add_argument("--out", required=True, help="dataset directory to create")
-    p.add_argument("--models", type=int, default=d.models,
-                   help="number of object instances (default: 100 procedural; with --meshes: every file, or the first MODELS)")
-    p.add_argument("--pairs-per-model", type=int, default=d.pairs_per_model, help="view pairs per instance (default: %(default)s)")
+    p.add_argument(
+        "--models",
+        type=int,
+        default=d.models,
+        help="number of object instances (default: 100 procedural; with --meshes: every file, or the first MODELS)",
+    )
+    p.add_argument(
+        "--pairs-per-model", type=int, default=d.pairs_per_model, help="view pairs per instance (default: %(default)s)"
+    )
     p.add_argument("--size", type=int, default=d.size, help="image side in pixels (default: %(default)s)")
-    p.add_argument("--seed", type=int, default=d.seed, help="random seed; another seed gives other instances (default: %(default)s)")
-    p.add_argument("--meshes", metavar="DIR", default=d.meshes,
-                   help="render the mesh files under DIR (OBJ/GLB/PLY/OFF/STL, ShapeNet layout) instead of procedural shapes")
-    p.add_argument("--split", choices=("all", "train", "test"), default=d.split,
-                   help=f"with --meshes: all files, or a stable hash split with test = {round(d.test_fraction * 100)}%% (default: %(default)s)")
-    p.add_argument("--backgrounds", metavar="DIR|builtin|none", default=d.backgrounds,
-                   help="photos behind the object: builtin (scikit-image's), a directory of images, or none (black) (default: %(default)s)")
-    p.add_argument("--fov-deg", type=float, default=d.fov_deg, help="horizontal field of view in degrees (default: %(default)s)")
-    p.add_argument("--distance", type=float, default=d.distance, help="camera distance, object units (longest side 2) (default: %(default)s)")
-    p.add_argument("--jitter", type=float, default=d.jitter, help="camera shift after aiming, paper units (default: %(default)s)")
-    p.add_argument("--elevation-deg", type=float, nargs=2, metavar=("MIN", "MAX"), default=list(d.elevation_deg),
-                   help="camera elevation range in degrees (default: %(default)s = upper hemisphere)")
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=d.seed,
+        help="random seed; another seed gives other instances (default: %(default)s)",
+    )
+    p.add_argument(
+        "--meshes",
+        metavar="DIR",
+        default=d.meshes,
+        help="render the mesh files under DIR (OBJ/GLB/PLY/OFF/STL, ShapeNet layout) instead of procedural shapes",
+    )
+    p.add_argument(
+        "--split",
+        choices=("all", "train", "test"),
+        default=d.split,
+        help=f"with --meshes: all files, or a stable hash split with test = {round(d.test_fraction * 100)}%% "
+        "(default: %(default)s)",
+    )
+    p.add_argument(
+        "--backgrounds",
+        metavar="DIR|builtin|none",
+        default=d.backgrounds,
+        help="photos behind the object: builtin (scikit-image's), a directory of images, or none (black) "
+        "(default: %(default)s)",
+    )
+    p.add_argument(
+        "--fov-deg", type=float, default=d.fov_deg, help="horizontal field of view in degrees (default: %(default)s)"
+    )
+    p.add_argument(
+        "--distance",
+        type=float,
+        default=d.distance,
+        help="camera distance, object units (longest side 2) (default: %(default)s)",
+    )
+    p.add_argument(
+        "--jitter", type=float, default=d.jitter, help="camera shift after aiming, paper units (default: %(default)s)"
+    )
+    p.add_argument(
+        "--elevation-deg",
+        type=float,
+        nargs=2,
+        metavar=("MIN", "MAX"),
+        default=list(d.elevation_deg),
+        help="camera elevation range in degrees (default: %(default)s = upper hemisphere)",
+    )
     p.add_argument("--workers", type=int, default=d.workers, help="render processes (default: %(default)s)")
-    p.add_argument("--preview", action="store_true", help="also write OUT/preview.png: sample views with landmarks drawn")
+    p.add_argument(
+        "--preview", action="store_true", help="also write OUT/preview.png: sample views with landmarks drawn"
+    )
     p.add_argument("--force", action="store_true", help="replace OUT if it exists (once the new dataset is complete)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)

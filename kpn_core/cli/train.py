@@ -37,7 +37,10 @@ CHOICES = {("", "onet_mode"): ("joint", "pretrained", "none"), ("", "precision")
 HELP = {
     ("", "steps"): "optimisation steps",
     ("", "batch_size"): "pairs per step and process",
-    ("", "onet_mode"): "orientation network: joint (trained alongside), pretrained (frozen, from --onet-checkpoint) or none",
+    (
+        "",
+        "onet_mode",
+    ): "orientation network: joint (trained alongside), pretrained (frozen, from --onet-checkpoint) or none",
     ("", "onet_checkpoint"): "model file whose O-Net is loaded and frozen (--onet-mode pretrained)",
     ("", "init_checkpoint"): "model file whose weights the run starts from (fine-tuning; same network shape)",
     ("", "flag_switch_fraction"): "joint O-Net: fraction of steps fed the true orientation flag",
@@ -118,12 +121,21 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, type=Path, help="run directory (model, state, logs)")
     p.add_argument("--val", type=Path, default=None, help="held-out dataset for the validation figure")
     p.add_argument("--config", type=Path, default=None, help="JSON file with TrainConfig fields (as RUN/config.json)")
-    p.add_argument("--preset", choices=("paper", "small"), default=None, help="starting configuration (default: paper, the dataclass defaults)")
+    p.add_argument(
+        "--preset",
+        choices=("paper", "small"),
+        default=None,
+        help="starting configuration (default: paper, the dataclass defaults)",
+    )
     p.add_argument("--resume", action="store_true", help="continue the run in --out exactly where it stopped")
     p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
     p.add_argument("--until-step", type=int, default=None, help="stop after this step with a checkpoint (resume later)")
-    p.add_argument("--threads", type=int, default=None,
-                   help="CPU threads per process (default: PyTorch's, one per core; 1 is faster on a busy machine)")
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="CPU threads per process (default: PyTorch's, one per core; 1 is faster on a busy machine)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--show-config", action="store_true", help="print the resolved configuration as JSON and exit")
 
@@ -234,8 +246,15 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(to_dict(cfg), indent=2))
         return 0
     result = train(
-        cfg, args.data, args.out, val_dir=args.val, resume=args.resume, device=args.device,
-        until_step=args.until_step, progress=not args.no_progress, threads=args.threads,
+        cfg,
+        args.data,
+        args.out,
+        val_dir=args.val,
+        resume=args.resume,
+        device=args.device,
+        until_step=args.until_step,
+        progress=not args.no_progress,
+        threads=args.threads,
     )
     if int(os.environ.get("RANK", "0")) != 0:  # torchrun: one summary line, from rank 0
         return 0
