@@ -2,14 +2,13 @@
 
 A model file loads without executing pickled code and needs nothing else:
 ``load_model(path)`` rebuilds the network from the ModelConfig stored inside it.
-Writes are atomic (temporary file + ``os.replace``), so a killed run never leaves a
+Writes are atomic (kpn_core.files.atomic_write), so a killed run never leaves a
 truncated model that looks valid.
 """
 from __future__ import annotations
 
 import json
 import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -18,7 +17,7 @@ from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
 
 from .config import ModelConfig, from_dict, to_dict
-from .dataset import umask_mode
+from .files import atomic_write
 from .model import KeypointNet
 
 MODEL_SUFFIX = ".safetensors"
@@ -35,23 +34,6 @@ def resolve_model_path(path: str | os.PathLike) -> Path:
         if candidate.is_file():
             return candidate
     raise CheckpointError(f"{path}: no model file there (expected a {MODEL_SUFFIX} file or a run directory)")
-
-
-def atomic_write(path: Path, write) -> None:
-    """Call ``write(tmp_path)`` and move the result to ``path`` atomically.
-
-    The file gets the usual permissions (0666 less the umask), not mkstemp's 0600.
-    """
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        write(Path(tmp))
-        os.chmod(tmp, umask_mode())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def save_model(path: str | os.PathLike, model: KeypointNet, info: dict[str, Any] | None = None) -> Path:

@@ -26,6 +26,8 @@ from typing import Any
 
 import numpy as np
 
+from .files import umask_mode
+
 FORMAT_NAME = "kpn-dataset"
 FORMAT_VERSION = 1
 SOURCES = ("render", "sfm")
@@ -268,14 +270,6 @@ def view_record(
         rec["landmarks"] = _finite_list(landmarks)
     rec.update(extra)
     return rec
-
-
-def umask_mode(base: int = 0o666) -> int:
-    """``base`` with the process umask applied: what a plain ``open``/``mkdir`` would create
-    (mkstemp and mkdtemp use 0600/0700 instead)."""
-    mask = os.umask(0)
-    os.umask(mask)
-    return base & ~mask
 
 
 class DatasetWriter:

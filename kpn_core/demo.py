@@ -17,12 +17,12 @@ Prints where its pictures and numbers went.
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import sys
 import time
 from pathlib import Path
 
+from .files import write_json
 from .render import RenderConfig, render_dataset
 from .shapes import LANDMARK_NAMES
 
@@ -101,7 +101,7 @@ def predict_step(out: Path, data: Path, model_path: Path = SHIPPED_MODEL, count:
         for v, img, p in zip(views, images, preds, strict=True)
     ]
     json_path = folder / "predictions.json"
-    json_path.write_text(json.dumps({v.id: p.to_dict() for v, p in zip(views, preds, strict=True)}, indent=1) + "\n")
+    write_json(json_path, {v.id: p.to_dict() for v, p in zip(views, preds, strict=True)})
     return {"images": len(views), "json": str(json_path), "overlays": overlays}
 
 
@@ -119,7 +119,7 @@ def main(argv: list[str] | None = None) -> int:
         summary["predict"] = predict_step(out, data)
     else:
         logger.warning("no shipped model at %s: skipping evaluation and prediction", SHIPPED_MODEL)
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    write_json(out / "summary.json", summary)
     r = summary["render"]
     print(
         f"\nrendered {r['views']} views ({r['pairs']} pairs) of {DEMO_RENDER.models} procedural "

@@ -46,11 +46,11 @@ from torch.utils.data import DataLoader
 from torch.utils.data import Dataset as TorchDataset
 from tqdm import tqdm
 
-from .checkpoint import atomic_write
 from .config import to_dict
 from .data import load_view
 from .dataset import Dataset, load_dataset
 from .fast import InferenceFn, compile_for_inference
+from .files import write_bytes, write_text
 from .geometry import (
     invert_rigid,
     orientation_flag,
@@ -428,11 +428,11 @@ def write_report(result: EvalResult, out_dir: str | os.PathLike, grid: int = 32)
     out.mkdir(parents=True, exist_ok=True)
     paths = {"metrics": out / "metrics.json", "pairs": out / "pairs.csv", "histogram": out / "errors_hist.png"}
     text = json.dumps(result.metrics, indent=2, allow_nan=False) + "\n"
-    atomic_write(paths["metrics"], lambda tmp: tmp.write_text(text))
-    atomic_write(paths["pairs"], lambda tmp: tmp.write_text(_pairs_csv(result)))
+    write_text(paths["metrics"], text)
+    write_text(paths["pairs"], _pairs_csv(result))
     title = f"{result.metrics['pairs']} pairs of {Path(result.dataset.root).name}"
     png = error_histogram_png(result.errors_deg, title)
-    atomic_write(paths["histogram"], lambda tmp: tmp.write_bytes(png))
+    write_bytes(paths["histogram"], png)
     if grid > 0:
         from .viz import save_png
 

@@ -19,8 +19,8 @@ from pathlib import Path
 import torch
 from torch import Tensor, nn
 
-from .checkpoint import atomic_write
 from .fast import FastKeypointNet
+from .files import write_bytes
 from .model import KeypointNet
 
 logger = logging.getLogger(__name__)
@@ -103,7 +103,7 @@ def export_onnx(
     """
     path = Path(path)
     data = export_onnx_bytes(model, image_size, opset)
-    atomic_write(path, lambda tmp: tmp.write_bytes(data))
+    write_bytes(path, data)
     result: dict = {"path": str(path)}
     if verify:
         size = image_size or model.cfg.image_size

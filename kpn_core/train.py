@@ -38,9 +38,10 @@ import torch.distributed as dist
 from torch import Tensor, nn
 from torch.utils.data import DataLoader, Sampler
 
-from .checkpoint import atomic_write, load_model, save_model
+from .checkpoint import load_model, save_model
 from .config import ModelConfig, TrainConfig, from_dict, to_dict
 from .data import PairDataset
+from .files import atomic_write, write_text
 from .geometry import procrustes, rotation_distance, unproject
 from .losses import supervised_loss, total_loss
 from .model import KeypointNet
@@ -668,7 +669,7 @@ def _train(
     if ddp.is_main:
         run.mkdir(parents=True, exist_ok=True)
         if state is None:
-            atomic_write(run / CONFIG_FILE, lambda tmp: tmp.write_text(json.dumps(to_dict(cfg), indent=2) + "\n"))
+            write_text(run / CONFIG_FILE, json.dumps(to_dict(cfg), indent=2) + "\n")
         columns = [
             "step",
             "epoch",

@@ -12,6 +12,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from .files import atomic_write
+
 
 def keypoint_colors(n: int) -> np.ndarray:
     """(n, 3) uint8 RGB colours, evenly spaced in hue, the same for a given n."""
@@ -76,10 +78,10 @@ def contact_sheet(images: list[np.ndarray], columns: int = 8, pad: int = 2, scal
 
 def save_png(path: str | os.PathLike, rgb: np.ndarray) -> Path:
     """Write an RGB uint8 image as PNG (atomically), creating the folder."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    if not cv2.imwrite(str(tmp), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)):
-        raise OSError(f"could not write {path}")
-    os.replace(tmp, path)
-    return path
+    bgr = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
+
+    def write(tmp: Path) -> None:
+        if not cv2.imwrite(str(tmp), bgr):
+            raise OSError(f"could not write {path}")
+
+    return atomic_write(path, write)

@@ -18,8 +18,9 @@ import argparse
 import os
 import shutil
 import sys
-import tempfile
 from pathlib import Path
+
+from kpn_core.files import atomic_write
 
 PACKAGE = "kpn_ros"
 EXECUTABLE = "keypoint_node"
@@ -39,7 +40,7 @@ def ament_files(prefix: str | os.PathLike) -> dict[Path, Path]:
 def install_ament_index(prefix: str | os.PathLike = sys.prefix) -> list[Path]:
     """Write the ament marker, package.xml and the ros2run executable into ``prefix``.
 
-    Each file is copied to a temporary name and renamed, so a concurrent
+    Each file is copied to a unique temporary name and renamed, so a concurrent
     ``ros2 run`` never sees a half-written script.
 
     Returns:
@@ -55,17 +56,8 @@ def install_ament_index(prefix: str | os.PathLike = sys.prefix) -> list[Path]:
         )
     written = []
     for dest, src in ament_files(prefix).items():
-        dest.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{dest.name}.", dir=dest.parent)
-        os.close(fd)
-        try:
-            shutil.copyfile(src, tmp)
-            os.chmod(tmp, 0o755 if dest.name == EXECUTABLE else 0o644)
-            os.replace(tmp, dest)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
-        written.append(dest)
+        mode = 0o755 if dest.name == EXECUTABLE else 0o644
+        written.append(atomic_write(dest, lambda tmp, src=src: shutil.copyfile(src, tmp), mode=mode))
     return written
 
 

@@ -1,12 +1,13 @@
 """Output stage: pair selection, the kpn dataset, report.json and the trajectory picture."""
 from __future__ import annotations
 
-import json
 import os
 from itertools import combinations
 from pathlib import Path
 
 import numpy as np
+
+from kpn_core import files
 
 
 def parse_pairs(spec: str) -> str | int:
@@ -38,13 +39,8 @@ def select_pairs(names: list[str], mode: str | int) -> list[tuple[str, str]]:
 
 
 def write_json(path: str | os.PathLike, data: dict) -> Path:
-    """Write JSON atomically (temporary file, then rename)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(data, indent=2, default=_json_default) + "\n")
-    os.replace(tmp, path)
-    return path
+    """Write JSON atomically (kpn_core.files), numpy scalars and arrays as numbers and lists."""
+    return files.write_json(path, data, default=_json_default)
 
 
 def _json_default(o):

@@ -12,9 +12,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ..checkpoint import atomic_write, resolve_model_path
+from ..checkpoint import resolve_model_path
 from ..data import read_rgb
 from ..fast import PRECISIONS
+from ..files import write_text
 from ..predict import Detector
 from ..viz import draw_points, save_png
 
@@ -125,7 +126,7 @@ def run(args) -> int:
         if args.json == "-":
             sys.stdout.write(text)
         else:
-            atomic_write(Path(args.json), lambda tmp: tmp.write_text(text))
+            write_text(args.json, text)
     if args.overlay:
         for img, pred, name in zip(images, preds, _overlay_names(args.images), strict=True):
             save_png(Path(args.overlay) / name, draw_points(img, pred.uv, labels=True))
