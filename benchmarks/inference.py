@@ -10,7 +10,7 @@ a hint of the unloaded figure when other processes compete for the cores).
     .venv/bin/python benchmarks/inference.py --sweep --onnx   # + 96 px, small net; + ONNX Runtime
     .venv/bin/python benchmarks/inference.py --model RUN/model.safetensors --device cuda
 
-Without ``--model`` the network is :func:`kpn_core.fast.stand_in_model` (random weights,
+Without ``--model`` the network is :func:`kpn_core.testing.stand_in_model` (random weights,
 BatchNorm calibrated on photographs, peaky matched-filter heads): timing does not
 depend on the weights, and keypoint differences are measured on photographs where
 its maps are both peaky and multi-modal. Timed frames are the peaky photograph
@@ -41,23 +41,19 @@ from torch import nn
 
 from kpn_core.checkpoint import load_model
 from kpn_core.config import ModelConfig
-from kpn_core.fast import (
-    DEFAULT_TILE,
-    FastKeypointNet,
-    compile_for_inference,
-    cpu_flags,
-    resolve_precision,
-    sample_photos,
-    stand_in_model,
-)
+from kpn_core.fast import compile_for_inference, resolve_precision
+from kpn_core.fused import DEFAULT_TILE, FastKeypointNet
+from kpn_core.hardware import cpu_flags
 from kpn_core.model import KeypointNet
+from kpn_core.photos import sample_photos
+from kpn_core.testing import stand_in_model
 
 AMX_BF16_FLOP_PER_CYCLE = 1024
 AVX512_FP32_FLOP_PER_CYCLE = 64  # two 16-lane FMA units
 
 
 def photos(size: int) -> torch.Tensor:
-    """(8, 3, size, size): :func:`kpn_core.fast.sample_photos` (smooth random fields without scikit-image)."""
+    """(8, 3, size, size): :func:`kpn_core.photos.sample_photos` (smooth random fields without scikit-image)."""
     return sample_photos(size)
 
 

@@ -39,6 +39,7 @@ from std_msgs.msg import Header
 
 from kpn_ros import conversions as cv
 from kpn_ros.config import DEFAULT_PRECISION, PRECISIONS, SHIPPED_MODEL
+from kpn_ros.testing import make_test_image
 
 
 def test_frame(width: int, height: int) -> np.ndarray:
@@ -156,7 +157,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     pub = client.create_publisher(Image, "image", qos)
     frame = test_frame(width, height)
-    template = cv.make_test_image(frame, args.encoding, Header(frame_id="camera_optical_frame"))
+    template = make_test_image(frame, args.encoding, Header(frame_id="camera_optical_frame"))
 
     def publish() -> None:
         now = time.time()

@@ -35,9 +35,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from inference import cpu_info, photos, run_facts  # noqa: E402  (sibling benchmark script)
 
 from kpn_core.config import DEFAULT_CAMERA_DISTANCE, DEFAULT_FOV_DEG, ModelConfig, TrainConfig  # noqa: E402
+from kpn_core.data import to_device  # noqa: E402
 from kpn_core.geometry import intrinsics_from_fov, look_at, orientation_points, project, relative_pose, transform_points  # noqa: E402
 from kpn_core.model import KeypointNet  # noqa: E402
-from kpn_core.train import to_device, train_step  # noqa: E402
+from kpn_core.train import train_step  # noqa: E402
 
 
 def synthetic_batch(pairs: int, size: int, seed: int = 0) -> dict[str, torch.Tensor]:

@@ -6,9 +6,10 @@ The one entry point for using a trained model::
     detector = Detector.from_checkpoint("model.safetensors")
     prediction = detector(rgb_image, K=K)      # uv, z, points_cam, flag
 
-Modules, one per concept: geometry, dataset (the on-disk format), data (torch
-loading), shapes and render (synthetic data), model, losses, train, eval, predict,
-fast (inference paths), checkpoint, config, viz.
+Modules, one per concept (README.md has the map): geometry, dataset (the on-disk
+format), data (torch loading); shapes, renderer, photos, render (synthetic data);
+config, model, losses, train, run_files, distributed, finetune; metrics, eval,
+report; predict, fast, fused, export, hardware; checkpoint, files, viz; testing.
 """
 __version__ = "0.1.0"
 __all__ = ["Detector", "Prediction"]

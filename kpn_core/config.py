@@ -109,3 +109,59 @@ def from_dict(cls: type, data: dict) -> Any:
             value = tuple(int(d) for d in value)
         kwargs[key] = value
     return cls(**kwargs)
+
+
+# ----------------------------------------------------------------------------- training runs
+
+ONET_MODES = ("joint", "pretrained", "none")
+TRAIN_PRECISIONS = ("auto", "fp32", "bf16")  # autocast of a run (inference has kpn_core.fast.PRECISIONS)
+
+
+def preset(name: str) -> TrainConfig:
+    """Named starting points: ``paper`` (the authors' setup) and ``small`` (a CPU run).
+
+    ``small`` is the small network at 64 px with batch 8 and 3000 steps. Its batch
+    norm averages over about 100 steps (momentum 0.01) instead of the paper's 1000:
+    a short run would otherwise evaluate with running statistics that have not yet
+    moved from their initial values.
+    """
+    if name == "paper":
+        return TrainConfig()
+    if name == "small":
+        return TrainConfig(
+            model=ModelConfig.small(bn_momentum=0.01),
+            steps=3000,
+            batch_size=8,
+            log_every=25,
+            checkpoint_every=250,
+            val_every=250,
+            val_pairs=128,
+            flag_switch_fraction=0.3,
+        )
+    raise ValueError(f"unknown preset {name!r}; choose 'paper' or 'small'")
+
+
+def validate_config(cfg: TrainConfig) -> None:
+    """Raise ValueError naming the first inconsistent setting."""
+    if cfg.onet_mode not in ONET_MODES:
+        raise ValueError(f"onet_mode must be one of {list(ONET_MODES)}, got {cfg.onet_mode!r}")
+    if cfg.onet_mode == "pretrained" and not cfg.onet_checkpoint:
+        raise ValueError("onet_mode 'pretrained' needs onet_checkpoint (a model file whose O-Net is loaded and frozen)")
+    if cfg.precision not in TRAIN_PRECISIONS:
+        raise ValueError(f"precision must be one of {list(TRAIN_PRECISIONS)}, got {cfg.precision!r}")
+    for name in ("steps", "batch_size", "log_every", "checkpoint_every", "val_every", "val_pairs"):
+        if getattr(cfg, name) < 1:
+            raise ValueError(f"{name} must be at least 1, got {getattr(cfg, name)}")
+    if not (cfg.lr > 0 and cfg.grad_clip > 0):
+        raise ValueError(f"lr and grad_clip must be positive, got lr={cfg.lr}, grad_clip={cfg.grad_clip}")
+    if not 0.0 <= cfg.flag_switch_fraction <= 1.0:
+        raise ValueError(f"flag_switch_fraction must be in [0, 1], got {cfg.flag_switch_fraction}")
+    if cfg.num_workers < 0:
+        raise ValueError(f"num_workers must be >= 0, got {cfg.num_workers}")
+    if not cfg.supervised and cfg.model.num_keypoints < 3:
+        raise ValueError(f"the pose loss needs at least 3 keypoints, got num_keypoints={cfg.model.num_keypoints}")
+
+
+def model_config_for(cfg: TrainConfig) -> ModelConfig:
+    """The network of a run: the O-Net exists unless ``onet_mode`` is ``none``."""
+    return dataclasses.replace(cfg.model, use_onet=cfg.onet_mode != "none")

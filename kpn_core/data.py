@@ -6,12 +6,14 @@ format (kpn_core.dataset), so a real view is used exactly like a rendered one.
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator
 
 import cv2
 import numpy as np
 import torch
 from torch import Tensor
 from torch.utils.data import Dataset as TorchDataset
+from torch.utils.data import Sampler
 
 from .dataset import Dataset, View, load_dataset
 from .geometry import orientation_points, project, relative_pose, scale_intrinsics, transform_points
@@ -104,3 +106,51 @@ class PairDataset(TorchDataset):
         )  # in float64, then stored as float32
         item["T_b_a"] = T_b_a.float()
         return item
+
+
+def to_device(batch: dict[str, Tensor], device: torch.device, channels_last: bool) -> dict[str, Tensor]:
+    """Move a batch to ``device``; images in NHWC memory order when asked."""
+    out = {}
+    for k, v in batch.items():
+        v = v.to(device, non_blocking=True)
+        if channels_last and v.ndim == 4:
+            v = v.contiguous(memory_format=torch.channels_last)
+        out[k] = v
+    return out
+
+
+class PairBatchSampler(Sampler[list[int]]):
+    """Endless, deterministic batches of pair indices for one process.
+
+    Epoch e is a permutation of all pairs drawn from ``seed + e``; process ``rank``
+    of ``world_size`` takes every world_size-th index of it, and the tail that does
+    not fill a batch on every process is dropped, so all processes take the same
+    number of steps per epoch. Step s is batch ``s % per_epoch`` of epoch
+    ``s // per_epoch``: starting at ``start_step`` reproduces a resumed run exactly.
+    """
+
+    def __init__(
+        self, num_pairs: int, batch_size: int, seed: int, rank: int = 0, world_size: int = 1, start_step: int = 0
+    ):
+        self.per_epoch = num_pairs // (batch_size * world_size)
+        if self.per_epoch == 0:
+            raise ValueError(
+                f"the dataset has {num_pairs} pairs, fewer than one batch ({batch_size}) per process x {world_size}"
+            )
+        self.num_pairs, self.batch_size, self.seed = num_pairs, batch_size, seed
+        self.rank, self.world_size, self.start_step = rank, world_size, start_step
+
+    def epoch_batches(self, epoch: int) -> list[list[int]]:
+        """This process's batches of one epoch."""
+        g = torch.Generator().manual_seed(self.seed + epoch)
+        perm = torch.randperm(self.num_pairs, generator=g).tolist()
+        mine = perm[self.rank :: self.world_size]
+        B = self.batch_size
+        return [mine[i * B : (i + 1) * B] for i in range(self.per_epoch)]
+
+    def __iter__(self) -> Iterator[list[int]]:
+        epoch, position = divmod(self.start_step, self.per_epoch)
+        while True:
+            batches = self.epoch_batches(epoch)
+            yield from batches[position:]
+            epoch, position = epoch + 1, 0

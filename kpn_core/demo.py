@@ -65,7 +65,8 @@ def eval_step(out: Path, data: Path, model_path: Path = SHIPPED_MODEL) -> dict:
         the headline figures and the paths of metrics.json and the pictures.
     """
     from .checkpoint import load_model
-    from .eval import evaluate, write_report
+    from .eval import evaluate
+    from .report import write_report
 
     model, info = load_model(model_path)
     result = evaluate(model, data, info=info, precision="auto", progress=True, workers=0)

@@ -1,6 +1,6 @@
 """ONNX export of the inference graph, and an ONNX Runtime inference path.
 
-The exported graph is :class:`kpn_core.fast.FastKeypointNet` in float32 with plain
+The exported graph is :class:`kpn_core.fused.FastKeypointNet` in float32 with plain
 operators (BatchNorm folded, heads merged, no oneDNN fusion, no polyphase tiling, no
 low-precision guards): images (B, 3, H, W) float32 in [0, 1] -> ``uv`` (B, N, 2)
 pixels, ``z`` (B, N), ``flag`` (B,) float 0/1; B, H and W are dynamic axes.
@@ -19,8 +19,8 @@ from pathlib import Path
 import torch
 from torch import Tensor, nn
 
-from .fast import FastKeypointNet
 from .files import write_bytes
+from .fused import FastKeypointNet
 from .model import KeypointNet
 
 logger = logging.getLogger(__name__)

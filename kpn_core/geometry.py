@@ -10,16 +10,52 @@ Conventions (the only ones in the project, see docs/conventions.md):
   points into a camera frame.
 * Rotation angles are in radians unless a name ends in ``_deg``.
 
-Every function broadcasts over leading batch dimensions ``*``.
+Every function broadcasts over leading batch dimensions ``*`` and takes torch tensors
+or numpy arrays: given numpy arrays, it computes in float64 and returns numpy arrays
+(``_numpy_io``), so numpy code (rendering, SfM, ROS messages) uses these functions
+instead of copies. The Procrustes fit and the geodesic angle are written here rather
+than taken from a library (roma, pytorch3d): measured on this project, they are faster
+and more accurate near 0 and 180 degrees.
 """
+
 from __future__ import annotations
 
+import functools
 import math
+from collections.abc import Callable
+from typing import TypeVar
 
+import numpy as np
 import torch
 from torch import Tensor
 
+F = TypeVar("F", bound=Callable)
 
+
+def _numpy_io(fn: F) -> F:
+    """Let ``fn`` take numpy arrays: they become float64 tensors, and the result a numpy array.
+
+    Calls without numpy arguments go straight to ``fn`` (tensors in, tensors out).
+    """
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        if not any(isinstance(a, np.ndarray) for a in (*args, *kwargs.values())):
+            return fn(*args, **kwargs)
+
+        def to_torch(a):
+            if not isinstance(a, np.ndarray):
+                return a
+            a = np.ascontiguousarray(a, dtype=np.float64)  # torch takes no negative strides
+            return torch.from_numpy(a if a.flags.writeable else a.copy())  # and warns on read-only memory
+
+        out = fn(*map(to_torch, args), **{k: to_torch(v) for k, v in kwargs.items()})
+        return out.numpy()
+
+    return wrapper  # type: ignore[return-value]
+
+
+@_numpy_io
 def transform_points(T_b_a: Tensor, points_a: Tensor) -> Tensor:
     """Apply a rigid (or any affine) transform to points.
 
@@ -34,6 +70,7 @@ def transform_points(T_b_a: Tensor, points_a: Tensor) -> Tensor:
     return points_a @ R.transpose(-1, -2) + t.unsqueeze(-2)
 
 
+@_numpy_io
 def invert_rigid(T_b_a: Tensor) -> Tensor:
     """Invert a rigid transform exactly using R^T (no general matrix inverse).
 
@@ -52,6 +89,7 @@ def invert_rigid(T_b_a: Tensor) -> Tensor:
     return out
 
 
+@_numpy_io
 def relative_pose(cam_from_world_a: Tensor, cam_from_world_b: Tensor) -> Tensor:
     """Transform taking points from camera a's frame to camera b's frame.
 
@@ -67,6 +105,7 @@ def relative_pose(cam_from_world_a: Tensor, cam_from_world_b: Tensor) -> Tensor:
     return cam_from_world_b @ invert_rigid(cam_from_world_a)
 
 
+@_numpy_io
 def project(points_cam: Tensor, K: Tensor, eps: float = 1e-6) -> Tensor:
     """Pinhole projection of camera-frame points to pixels (no distortion).
 
@@ -87,6 +126,7 @@ def project(points_cam: Tensor, K: Tensor, eps: float = 1e-6) -> Tensor:
     return torch.stack([u, v], dim=-1)
 
 
+@_numpy_io
 def unproject(uv: Tensor, depth: Tensor, K: Tensor) -> Tensor:
     """Lift pixels with depth (z, not ray length) to camera-frame points.
 
@@ -104,6 +144,7 @@ def unproject(uv: Tensor, depth: Tensor, K: Tensor) -> Tensor:
     return torch.stack([x * depth, y * depth, depth], dim=-1)
 
 
+@_numpy_io
 def rotation_angle(R: Tensor) -> Tensor:
     """Geodesic angle of rotation matrices, stable for all angles in [0, pi].
 
@@ -123,6 +164,7 @@ def rotation_angle(R: Tensor) -> Tensor:
     return torch.atan2(sin, cos)
 
 
+@_numpy_io
 def rotation_distance(R_a: Tensor, R_b: Tensor) -> Tensor:
     """Angle of the rotation taking R_a to R_b: ``rotation_angle(R_a^T R_b)``.
 
@@ -134,6 +176,32 @@ def rotation_distance(R_a: Tensor, R_b: Tensor) -> Tensor:
     return rotation_angle(R_a.transpose(-1, -2) @ R_b)
 
 
+@_numpy_io
+def vector_angle(a: Tensor, b: Tensor) -> Tensor:
+    """Angle between vectors, ``atan2(|a x b|, a . b)``: accurate near 0 and pi, where ``acos`` is not.
+
+    Args:
+        a, b: (*, 3); zero vectors give angle 0.
+    Returns:
+        (*,) radians in [0, pi].
+    """
+    return torch.atan2(torch.linalg.vector_norm(torch.linalg.cross(a, b), dim=-1), (a * b).sum(-1))
+
+
+@_numpy_io
+def camera_centers(cam_from_world: Tensor) -> Tensor:
+    """World position of each camera, ``-R^T t``.
+
+    Args:
+        cam_from_world: (*, 4, 4).
+    Returns:
+        (*, 3).
+    """
+    R, t = cam_from_world[..., :3, :3], cam_from_world[..., :3, 3:]
+    return -(R.transpose(-1, -2) @ t).squeeze(-1)
+
+
+@_numpy_io
 def look_at(eye: Tensor, target: Tensor, up: Tensor) -> Tensor:
     """cam_from_world of an OpenCV camera at ``eye`` looking at ``target``.
 
@@ -185,6 +253,7 @@ def intrinsics_from_fov(fov_deg: float, width: int, height: int) -> Tensor:
     )
 
 
+@_numpy_io
 def scale_intrinsics(K: Tensor, sx: float, sy: float) -> Tensor:
     """Intrinsics of an image resized by factors (sx, sy) (new size = old * s).
 
@@ -199,6 +268,7 @@ def scale_intrinsics(K: Tensor, sx: float, sy: float) -> Tensor:
     return torch.tensor(S, dtype=K.dtype, device=K.device) @ K
 
 
+@_numpy_io
 def crop_intrinsics(K: Tensor, x0: float, y0: float) -> Tensor:
     """Intrinsics of the crop whose top-left pixel is (x0, y0) in the original image.
 
@@ -222,6 +292,7 @@ def orientation_points(dtype=torch.float32, device=None) -> Tensor:
     return torch.tensor([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]], dtype=dtype, device=device)
 
 
+@_numpy_io
 def orientation_flag(cam_from_object: Tensor, K: Tensor) -> Tensor:
     """The paper's orientation flag: 1 where the object's front projects right of its back.
 
@@ -239,6 +310,7 @@ def orientation_flag(cam_from_object: Tensor, K: Tensor) -> Tensor:
     return (uv[..., 0, 0] > uv[..., 1, 0]).to(cam_from_object.dtype)
 
 
+@_numpy_io
 def procrustes(points_a: Tensor, points_b: Tensor, weights: Tensor | None = None) -> Tensor:
     """Least-squares rigid transform aligning two corresponding point sets (Kabsch/Umeyama).
 

@@ -142,3 +142,21 @@ class KeypointNet(nn.Module):
         out.update(self.keypoints(image, flag))
         out["flag"] = flag
         return out
+
+
+def forward_pair(model: nn.Module, batch: dict[str, Tensor], true_flag: bool) -> tuple[dict, dict]:
+    """Run both views of a batch through the network in one call.
+
+    One forward of 2B images (rather than two of B) halves the kernel launches and
+    keeps DistributedDataParallel to one forward per backward. Outputs are cast to
+    float32 so that the losses never see autocast's bf16.
+
+    Returns:
+        (out_a, out_b): KeypointNet output dicts with batch size B each.
+    """
+    images = torch.cat([batch["image_a"], batch["image_b"]])
+    flag = torch.cat([batch["flag_a"], batch["flag_b"]]) if true_flag else None
+    out = model(images, flag)
+    B = batch["image_a"].shape[0]
+    out = {k: v.float() for k, v in out.items()}
+    return {k: v[:B] for k, v in out.items()}, {k: v[B:] for k, v in out.items()}

@@ -4,7 +4,7 @@
     det = Detector.from_checkpoint("runs/cars/model", device="cpu")
     pred = det(rgb)                    # (H, W, 3) uint8 RGB, any size
     pred.uv, pred.z, pred.points_cam   # (N, 2) input pixels, (N,), (N, 3) camera frame
-    T_b_a, rms = relative_pose(det(rgb_a), det(rgb_b))
+    T_b_a, rms = kpn_core.pose.pose_from_keypoints(det(rgb_a), det(rgb_b))
 
 **Crop policy.** The network sees an S x S image (S = the model's ``image_size``). An
 input image is cut to a crop box ``(x0, y0, w, h)`` in input pixels (integers; the
@@ -47,7 +47,6 @@ from .config import DEFAULT_FOV_DEG
 from .data import read_rgb
 from .fast import compile_for_inference
 from .geometry import crop_intrinsics, intrinsics_from_fov, scale_intrinsics, unproject
-from .geometry import procrustes as _procrustes
 from .model import KeypointNet
 
 log = logging.getLogger(__name__)
@@ -116,15 +115,13 @@ def input_to_model_uv(uv_input: np.ndarray, crop: Crop, size: int) -> np.ndarray
 def input_to_model_K(K_input: np.ndarray, crop: Crop, size: int) -> np.ndarray:
     """Intrinsics of the network input, given those of the input image. (3, 3) float64."""
     x0, y0, w, h = crop
-    K = crop_intrinsics(torch.as_tensor(K_input, dtype=torch.float64), x0, y0)
-    return scale_intrinsics(K, size / w, size / h).numpy()
+    return scale_intrinsics(crop_intrinsics(np.asarray(K_input), x0, y0), size / w, size / h)
 
 
 def model_to_input_K(K_model: np.ndarray, crop: Crop, size: int) -> np.ndarray:
     """Inverse of :func:`input_to_model_K`: intrinsics of the input image. (3, 3) float64."""
     x0, y0, w, h = crop
-    K = scale_intrinsics(torch.as_tensor(K_model, dtype=torch.float64), w / size, h / size)
-    return crop_intrinsics(K, -x0, -y0).numpy()
+    return crop_intrinsics(scale_intrinsics(np.asarray(K_model), w / size, h / size), -x0, -y0)
 
 
 def crop_and_resize(image: np.ndarray, crop: Crop, size: int) -> np.ndarray:
@@ -299,7 +296,13 @@ class Detector:
         return self([read_rgb(p) for p in paths], K=K, crop=crop)
 
     def predict_batch(self, images: list[np.ndarray], Ks: list, crops: list) -> list[Prediction]:
-        """Predict a list of images, ``batch_size`` network inputs at a time."""
+        """Predict a list of images, ``batch_size`` network inputs at a time.
+
+        ``Ks`` and ``crops`` hold one entry (or None) per image.
+        """
+        for name, values in (("Ks", Ks), ("crops", crops)):
+            if len(values) != len(images):
+                raise ValueError(f"{name}: got {len(values)} values for {len(images)} images")
         if not images:
             return []
         prepared = []
@@ -328,7 +331,7 @@ class Detector:
         depth_scale = _mean_focal(K_net) / _mean_focal(self.K_model)
         z = z_net * depth_scale
         uv = model_to_input_uv(uv_model, box, self.size)
-        pts = unproject(torch.from_numpy(uv), torch.from_numpy(z), torch.from_numpy(K_in)).numpy()
+        pts = unproject(uv, z, K_in)
         return Prediction(
             uv, z, pts, int(round(float(flag))), K_in, source, box, float(depth_scale), tuple(hw), uv_model
         )
@@ -367,62 +370,5 @@ def default_model_intrinsics(size: int, info: dict | None = None) -> np.ndarray:
     return intrinsics_from_fov(fov, size, size).numpy()
 
 
-# ----------------------------------------------------------------------------- relative pose
 
 
-def relative_pose(pred_a: Prediction, pred_b: Prediction) -> tuple[np.ndarray, float]:
-    """Rigid transform between two views from their keypoints (Procrustes, paper Sec. 4).
-
-    Args:
-        pred_a, pred_b: predictions of the same object in views a and b.
-    Returns:
-        (T_b_a (4, 4) float64 with ``points_b ~ T_b_a points_a``, residual RMS: the root
-        mean squared 3D distance ``||R a_i + t - b_i||`` after alignment, object units).
-    """
-    a, b = np.asarray(pred_a.points_cam, np.float64), np.asarray(pred_b.points_cam, np.float64)
-    if a.shape != b.shape or a.ndim != 2 or a.shape[1] != 3:
-        raise ValueError(f"relative_pose needs two (N, 3) point sets of one model, got {a.shape} and {b.shape}")
-    T = _procrustes(torch.from_numpy(a), torch.from_numpy(b)).numpy()
-    r = a @ T[:3, :3].T + T[:3, 3] - b
-    return T, float(np.sqrt(np.mean(np.sum(r**2, axis=1))))
-
-
-def pose_covariance(points_a: np.ndarray, T_b_a: np.ndarray, residual_rms: float) -> np.ndarray:
-    """First-order covariance of a Procrustes pose from its alignment residual.
-
-    Model: ``b_i = R a_i + t + e_i`` with isotropic noise ``e_i ~ N(0, sigma^2 I)``.
-    Perturb the estimate as ``R = exp([dtheta]_x) R_hat`` (rotation vector in frame b)
-    and ``t = t_hat + dt``; the residual Jacobian of point i is
-    ``J_i = [I, -[p_i]_x]`` with ``p_i = R_hat a_i`` (columns: dt, dtheta), and
-
-        Cov = sigma^2 (sum_i J_i^T J_i)^-1,   sigma^2 = N rms^2 / (N - 2)
-
-    where ``N rms^2 = sum_i ||r_i||^2`` spread over 3N coordinates minus 6 pose
-    parameters (the unbiased estimate 3N rms^2 / (3N - 6) per coordinate). Noise
-    in both point sets is folded into the one ``sigma``. A pseudo-inverse keeps
-    collinear sets finite (their unobservable rotation gets no information).
-
-    Args:
-        points_a: (N, 3) points of view a, N >= 3.
-        T_b_a: (4, 4) the estimate.
-        residual_rms: from :func:`relative_pose`.
-    Returns:
-        (6, 6) covariance ordered (tx, ty, tz, rx, ry, rz) as ROS PoseWithCovariance,
-        translation in object units, rotation in radians.
-    """
-    a = np.asarray(points_a, np.float64)
-    n = len(a)
-    if n < 3:
-        raise ValueError(f"pose_covariance needs at least 3 points, got {n}")
-    sigma2 = 3 * n * residual_rms**2 / (3 * n - 6)
-    p = a @ np.asarray(T_b_a, np.float64)[:3, :3].T  # (N, 3) rotated points, frame b
-    H = np.zeros((6, 6))
-    for q in p:
-        J = np.hstack([np.eye(3), -_skew(q)])  # d r_i / d (dt, dtheta)
-        H += J.T @ J
-    return sigma2 * np.linalg.pinv(H)
-
-
-def _skew(v: np.ndarray) -> np.ndarray:
-    x, y, z = v
-    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])

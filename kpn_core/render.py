@@ -23,6 +23,10 @@ Determinism: every instance draws its shape, cameras and background crops from i
 own ``SeedSequence([seed, index])``, so a dataset depends on the seed only (not on
 the number of workers), and object ids contain the seed, so another seed gives a
 disjoint set of procedural instances (a held-out test set is one more command).
+
+The pyrender renderer is kpn_core.renderer and the background photos kpn_core.photos;
+this module (about 500 lines) is the dataset generator itself: its config, the camera
+model, the per-instance jobs that worker processes run, and the preview sheet.
 """
 from __future__ import annotations
 
@@ -32,8 +36,6 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "egl")  # headless; must precede any 
 
 import collections
 import concurrent.futures
-import contextlib
-import functools
 import logging
 import math
 import multiprocessing
@@ -41,13 +43,15 @@ import zlib
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import NamedTuple
 
 import cv2
 import numpy as np
 
 from . import config as kpn_config
 from .dataset import DatasetWriter, view_record
+from .geometry import intrinsics_from_fov, look_at, project, transform_points
+from .photos import background_files, composite, load_background, random_crop
+from .renderer import Renderer, landmark_visibility
 from .shapes import (
     CATEGORIES,
     LANDMARK_NAMES,
@@ -59,22 +63,6 @@ from .shapes import (
 )
 
 logger = logging.getLogger(__name__)
-
-# The colour photographs among scikit-image's bundled data (the rest are grey,
-# synthetic charts or logos). They install with the package, so the default
-# backgrounds need no download.
-BUILTIN_BACKGROUNDS = (
-    "astronaut.png",
-    "chelsea.png",
-    "coffee.png",
-    "hubble_deep_field.jpg",
-    "ihc.png",
-    "motorcycle_left.png",
-    "motorcycle_right.png",
-    "retina.jpg",
-    "rocket.jpg",
-)
-IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".webp", ".tif", ".tiff")
 # Half-width of the paper's view at the object (distance 30, 5-degree field of view):
 # its jitter of 0.2 is relative to this, and ours is rescaled to the same fraction.
 PAPER_HALF_WIDTH = 30.0 * math.tan(math.radians(2.5))
@@ -166,8 +154,6 @@ class RenderConfig:
 
 def intrinsics(cfg: RenderConfig) -> np.ndarray:
     """(3, 3) float64 K of the stored images (pixel-centre convention, centred)."""
-    from .geometry import intrinsics_from_fov
-
     return intrinsics_from_fov(cfg.fov_deg, cfg.size, cfg.size).numpy()
 
 
@@ -187,318 +173,16 @@ def sample_cameras(rng: np.random.Generator, n: int, cfg: RenderConfig) -> np.nd
     Returns:
         (n, 4, 4) float64 cam_from_world (OpenCV axes).
     """
-    import torch
-
-    from .geometry import look_at
-
     lo, hi = (math.radians(min(e, MAX_ELEVATION_DEG)) for e in cfg.elevation_deg)
     elev = np.arcsin(rng.uniform(math.sin(lo), math.sin(hi), n))
     azim = rng.uniform(0.0, 2 * math.pi, n)
     eye = cfg.distance * np.stack([np.cos(elev) * np.cos(azim), np.cos(elev) * np.sin(azim), np.sin(elev)], -1)
     shift = rng.uniform(-1.0, 1.0, (n, 3)) * jitter_scale(cfg)
-    T = look_at(
-        torch.from_numpy(eye),
-        torch.zeros(n, 3, dtype=torch.float64),
-        torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64).expand(n, 3),
-    ).numpy()
-    R = T[:, :3, :3]
-    T[:, :3, 3] = -np.einsum("nij,nj->ni", R, eye + shift)  # move the centre, keep the aim
+    up = np.broadcast_to([0.0, 0.0, 1.0], (n, 3))
+    # the orientation looking from eye at the origin, the centre moved by shift
+    T = look_at(eye, np.zeros((n, 3)), up)
+    T[:, :3, 3] = -np.einsum("nij,nj->ni", T[:, :3, :3], eye + shift)
     return T
-
-
-def gl_camera_pose(cam_from_world: np.ndarray) -> np.ndarray:
-    """pyrender/OpenGL camera node pose (world_from_cam, camera looking down -z, y up).
-
-    Args:
-        cam_from_world: (4, 4) OpenCV extrinsics.
-    Returns:
-        (4, 4) world_from_cam_gl = inv(cam_from_world) @ diag(1, -1, -1, 1).
-    """
-    R, t = cam_from_world[:3, :3], cam_from_world[:3, 3]
-    pose = np.eye(4)
-    pose[:3, :3] = R.T @ np.diag([1.0, -1.0, -1.0])
-    pose[:3, 3] = -R.T @ t
-    return pose
-
-
-# ----------------------------------------------------------------------------- renderer
-
-
-def _light_pose(direction: np.ndarray) -> np.ndarray:
-    """Pose of a pyrender directional light shining along ``direction`` (its -z axis)."""
-    z = -direction / np.linalg.norm(direction)
-    helper = np.array([1.0, 0, 0]) if abs(z[0]) < 0.9 else np.array([0, 1.0, 0])
-    x = np.cross(helper, z)
-    x /= np.linalg.norm(x)
-    pose = np.eye(4)
-    pose[:3, :3] = np.stack([x, np.cross(z, x), z], -1)
-    return pose
-
-
-def pyrender_mesh(mesh):
-    """A pyrender Mesh of a trimesh, flat-shaded, with its texture or colours.
-
-    Vertices are duplicated per face with the face normal (flat shading: robust to
-    files with missing or inconsistent normals); one-sided only for our own closed,
-    outward-oriented procedural meshes, double-sided for files.
-    """
-    import pyrender
-    import trimesh
-
-    tri = mesh.vertices[mesh.faces].reshape(-1, 3)
-    normals = np.repeat(mesh.face_normals, 3, axis=0)
-    visual = mesh.visual
-    image = None
-    if (
-        isinstance(visual, trimesh.visual.TextureVisuals)
-        and visual.uv is not None
-        and len(visual.uv) == len(mesh.vertices)
-    ):
-        mat = visual.material
-        image = getattr(mat, "image", None) or getattr(mat, "baseColorTexture", None)
-    procedural = mesh.metadata.get("kpn_procedural", False)
-    if image is not None:
-        tex = pyrender.Texture(source=np.asarray(image.convert("RGB")), source_channels="RGB")
-        material = pyrender.MetallicRoughnessMaterial(
-            baseColorTexture=tex, metallicFactor=0.0, roughnessFactor=0.7, doubleSided=not procedural
-        )
-        prim = pyrender.Primitive(
-            positions=tri, normals=normals, texcoord_0=visual.uv[mesh.faces].reshape(-1, 2), material=material
-        )
-    else:
-        colors = None
-        with contextlib.suppress(Exception):  # visuals trimesh cannot turn into colours: render grey
-            colors = np.repeat(np.asarray(visual.face_colors)[:, :3], 3, axis=0).astype(np.float32) / 255.0
-        material = pyrender.MetallicRoughnessMaterial(
-            baseColorFactor=[1.0, 1.0, 1.0, 1.0] if colors is not None else [0.6, 0.6, 0.6, 1.0],
-            metallicFactor=0.0,
-            roughnessFactor=0.7,
-            doubleSided=True,
-        )
-        prim = pyrender.Primitive(positions=tri, normals=normals, color_0=colors, material=material)
-    return pyrender.Mesh(primitives=[prim])
-
-
-class Rendering(NamedTuple):
-    """One rendered view (or a stack of them, with a leading V axis).
-
-    pyrender draws into a 4x multisampled buffer: colour and alpha are averaged over
-    the 4 samples of a pixel (anti-aliased edges), depth is copied from one sample.
-
-    Attributes:
-        rgb: (H, W, 3) uint8 object colour premultiplied by coverage (black where empty).
-        alpha: (H, W) uint8 coverage of the pixel by the object, 0-255.
-        depth: (H, W) float32 camera-frame z, 0 where empty; sampled at MSAA sample 0,
-            which sits at DEPTH_SAMPLE_OFFSET from the pixel centre.
-    """
-
-    rgb: np.ndarray
-    alpha: np.ndarray
-    depth: np.ndarray
-
-    @property
-    def mask(self) -> np.ndarray:
-        """(H, W) bool silhouette: pixels at least half covered (their centre, for straight edges)."""
-        return self.alpha >= 128
-
-
-# Where the depth value of a pixel is measured, in pixels (du, dv) from its centre:
-# sample 0 of the standard 4x MSAA pattern (measured on Mesa llvmpipe; tests check it).
-DEPTH_SAMPLE_OFFSET = (-0.125, 0.375)
-
-
-class Renderer:
-    """An offscreen EGL renderer of one instance at a time (one per process).
-
-    Usage::
-
-        r = Renderer(128, K)                # or Renderer((480, 640), K): (H, W)
-        r.set_instance(instance, rng)   # lights drawn from rng
-        view = r.render(cam_from_world)   # a Rendering
-    """
-
-    def __init__(
-        self, size: int | tuple[int, int], K: np.ndarray, distance: float = kpn_config.DEFAULT_CAMERA_DISTANCE
-    ):
-        """
-        Args:
-            size: image side, or (H, W) for non-square images.
-            K: (3, 3) intrinsics in pixels of that image (OpenCV pixel-centre convention).
-            distance: typical camera distance; sets the near/far planes around the object.
-        """
-        import pyrender
-
-        self.height, self.width = (size, size) if isinstance(size, int) else (int(size[0]), int(size[1]))
-        self.K = np.asarray(K, dtype=np.float64)
-        # pyrender's intrinsics put pixel *edges* at integers (OpenGL window
-        # coordinates); ours put pixel centres there, hence the half-pixel shift.
-        fx, fy, cx, cy = self.K[0, 0], self.K[1, 1], self.K[0, 2] + 0.5, self.K[1, 2] + 0.5
-        self.camera = pyrender.IntrinsicsCamera(fx, fy, cx, cy, znear=max(0.05, distance - 2.5), zfar=distance + 3.0)
-        self._flags = pyrender.RenderFlags.RGBA
-        self._renderer = pyrender.OffscreenRenderer(self.width, self.height)
-        self._scene = None
-        self._cam_node = None
-
-    def set_instance(self, instance: Instance, rng: np.random.Generator) -> None:
-        """Build the scene of ``instance`` with lights drawn from ``rng``."""
-        import pyrender
-
-        scene = pyrender.Scene(bg_color=[0.0, 0.0, 0.0, 0.0], ambient_light=np.full(3, rng.uniform(0.25, 0.4)))
-        scene.add(pyrender_mesh(instance.mesh))
-        az, el = rng.uniform(0, 2 * math.pi), math.radians(rng.uniform(35, 75))
-        key = -np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
-        scene.add(pyrender.DirectionalLight(intensity=rng.uniform(2.5, 3.5)), pose=_light_pose(key))
-        scene.add(
-            pyrender.DirectionalLight(intensity=rng.uniform(1.0, 1.8)), pose=_light_pose(np.array([0.0, 0.0, -1.0]))
-        )
-        self._cam_node = scene.add(self.camera, pose=np.eye(4))
-        self._scene = scene
-
-    def render(self, cam_from_world: np.ndarray) -> Rendering:
-        """Render the current instance seen by the OpenCV camera ``cam_from_world`` (4, 4)."""
-        if self._scene is None:
-            raise RuntimeError("Renderer.render called before set_instance")
-        self._scene.set_pose(self._cam_node, gl_camera_pose(cam_from_world))
-        rgba, depth = self._renderer.render(self._scene, flags=self._flags)
-        return Rendering(rgba[..., :3], rgba[..., 3], depth)
-
-    def close(self) -> None:
-        self._renderer.delete()
-
-
-def render_views(
-    instance: Instance, cams: np.ndarray, K: np.ndarray, size: int | tuple[int, int], seed: int = 0
-) -> Rendering:
-    """Render an instance from several cameras (for tests and tools).
-
-    Args:
-        instance: what to render.
-        cams: (V, 4, 4) cam_from_world.
-        K: (3, 3) intrinsics of the image.
-        size: image side, or (H, W).
-        seed: draws the lights.
-    Returns:
-        a :class:`Rendering` of stacked arrays with a leading V axis.
-    """
-    r = Renderer(size, K, float(np.median(np.linalg.norm(cams[:, :3, 3], axis=-1))))
-    try:
-        r.set_instance(instance, np.random.default_rng(seed))
-        out = [r.render(T) for T in cams]
-    finally:
-        r.close()
-    return Rendering(*(np.stack(x) for x in zip(*out, strict=True)))
-
-
-# ----------------------------------------------------------------------------- backgrounds
-
-
-def builtin_background_files() -> list[Path]:
-    """Paths of the builtin background photos (scikit-image's data directory)."""
-    import skimage
-
-    root = Path(skimage.__file__).parent / "data"
-    files = [root / name for name in BUILTIN_BACKGROUNDS if (root / name).is_file()]
-    if not files:
-        raise FileNotFoundError(f"no builtin background photos found in {root} (is scikit-image installed?)")
-    return files
-
-
-def background_files(spec: str) -> list[Path]:
-    """Background image files of ``builtin``, ``none`` (empty list) or a directory."""
-    if spec == "none":
-        return []
-    if spec == "builtin":
-        return builtin_background_files()
-    root = Path(spec)
-    if not root.is_dir():
-        raise FileNotFoundError(f"--backgrounds {spec}: not a directory (or 'builtin' / 'none')")
-    files = sorted(p for p in root.rglob("*") if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
-    if not files:
-        raise ValueError(f"--backgrounds {spec}: no images ({', '.join(IMAGE_SUFFIXES)}) found")
-    return files
-
-
-@functools.lru_cache(maxsize=64)
-def load_background(path: Path, size: int) -> np.ndarray | None:
-    """(H, W, 3) uint8 RGB photo with its short side scaled down to ``2 * size``; None if unreadable.
-
-    Scaling once on load keeps every later crop-and-resize cheap; crops then span
-    between 2/3 and 2 output sizes of the photo, a mild zoom range.
-    """
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if img is None or min(img.shape[:2]) < 16:
-        logger.warning("skipping unreadable background %s", path)
-        return None
-    s = 2 * size / min(img.shape[:2])
-    if s < 1:
-        img = cv2.resize(img, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-
-
-def random_crop(rng: np.random.Generator, photo: np.ndarray, size: int) -> np.ndarray:
-    """A random square crop (a third to all of the short side), flipped at random, resized to size x size."""
-    h, w = photo.shape[:2]
-    side = int(rng.uniform(1 / 3, 1.0) * min(h, w))
-    y0, x0 = int(rng.integers(0, h - side + 1)), int(rng.integers(0, w - side + 1))
-    crop = photo[y0 : y0 + side, x0 : x0 + side]
-    if rng.uniform() < 0.5:
-        crop = crop[:, ::-1]
-    interp = cv2.INTER_AREA if side > 2 * size else cv2.INTER_LINEAR
-    return cv2.resize(np.ascontiguousarray(crop), (size, size), interpolation=interp)
-
-
-def composite(rgb: np.ndarray, alpha: np.ndarray, background: np.ndarray | None) -> np.ndarray:
-    """Put the object over a background: ``rgb + (1 - alpha) * background``.
-
-    Args:
-        rgb: (H, W, 3) uint8 object colour premultiplied by coverage (as rendered).
-        alpha: (H, W) uint8 coverage.
-        background: (H, W, 3) uint8, or None for black.
-    Returns:
-        (H, W, 3) uint8; anti-aliased edges blend into the photo instead of a dark fringe.
-    """
-    if background is None:
-        return rgb
-    a3 = cv2.merge([alpha, alpha, alpha])
-    # cv2 arithmetic saturates and rounds in C: bg - bg * a / 255 + rgb, no float images
-    return cv2.add(rgb, cv2.subtract(background, cv2.multiply(background, a3, scale=1.0 / 255.0)))
-
-
-# ----------------------------------------------------------------------------- landmarks
-
-
-def landmark_visibility(
-    landmarks: np.ndarray, cam_from_world: np.ndarray, K: np.ndarray, depth: np.ndarray, tol: float = 0.04
-) -> np.ndarray:
-    """Which landmarks are seen: in the image and not hidden behind the rendered surface.
-
-    A landmark counts as visible when some rendered depth in its 3x3 pixel
-    neighbourhood lies within ``tol`` (object units) of its own depth; the
-    neighbourhood tolerates landmarks on silhouette edges and corners.
-
-    Args:
-        landmarks: (L, 3) object frame.
-        cam_from_world: (4, 4).
-        K: (3, 3).
-        depth: (H, W) rendered z, 0 = background.
-    Returns:
-        (L,) bool.
-    """
-    p = landmarks @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
-    z = p[:, 2]
-    uv = (p @ K.T)[:, :2] / np.maximum(z, 1e-9)[:, None]
-    h, w = depth.shape
-    c, r = np.round(uv).astype(np.int64).T  # (L,) pixel of each landmark
-    inside = (z > 0) & (c >= 0) & (c < w) & (r >= 0) & (r < h)
-    padded = np.pad(depth, 1)  # zeros = background around the border
-    offsets = np.array([(dr, dc) for dr in (0, 1, 2) for dc in (0, 1, 2)])
-    rows = np.clip(r, 0, h - 1)[:, None] + offsets[:, 0]
-    cols = np.clip(c, 0, w - 1)[:, None] + offsets[:, 1]
-    win = padded[rows, cols]  # (L, 9) rendered depths around each landmark
-    on = win > 0
-    near = np.where(on, np.abs(win - z[:, None]) < tol, False).any(1)
-    in_front = np.where(on, z[:, None] < win, True).all(1)  # nearer than every surface around it
-    return inside & on.any(1) & (near | in_front)
 
 
 # ----------------------------------------------------------------------------- jobs
@@ -531,6 +215,10 @@ def _init_worker(cfg: RenderConfig, K: np.ndarray, root: str, backgrounds: list[
         import signal
 
         signal.signal(signal.SIGINT, signal.SIG_IGN)
+        # the geometry of a view is a few 4x4 products: one thread, the pool uses the cores
+        import torch
+
+        torch.set_num_threads(1)
     # Mesa's software rasterizer (llvmpipe, used when there is no GPU) otherwise starts
     # one thread per core in every worker; rasterizing a small image in the calling
     # thread is faster than synchronizing them, and workers already use the cores.
@@ -663,7 +351,7 @@ def _run_jobs(cfg: RenderConfig, root: Path, backgrounds: list[Path], jobs: Iter
     EGL context or torch threads) and each opens its own EGL context. A worker that
     dies makes the pool raise BrokenProcessPool instead of hanging.
     """
-    K = intrinsics(cfg)  # here, so workers never import torch (kpn_core.geometry)
+    K = intrinsics(cfg)
     if cfg.workers == 1:
         _init_worker(cfg, K, str(root), backgrounds)
         try:
@@ -717,8 +405,7 @@ def preview_sheet(root: str | os.PathLike, records: list[dict], columns: int = 8
             img = cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
         if rec.get("landmarks") is not None:
             T, K = np.asarray(rec["cam_from_world"]), np.asarray(rec["K"])
-            p = np.asarray(rec["landmarks"]) @ T[:3, :3].T + T[:3, 3]
-            uv = (p @ K.T)[:, :2] / p[:, 2:3]
+            uv = project(transform_points(T, np.asarray(rec["landmarks"])), K)
             uv = (uv + 0.5) * scale - 0.5  # pixel-centre convention survives the upscale
             vis = rec.get("landmarks_visible")
             img = draw_points(img, uv, visible=None if vis is None else np.array(vis))

@@ -14,6 +14,9 @@ detector can match, which matters to anyone running SfM on these renders.
 
 Mesh files (``load_mesh_file`` / ``discover_mesh_files``) are any trimesh-loadable
 OBJ/GLB/GLTF/PLY/OFF/STL; they have no landmarks.
+
+One module of about 550 lines on purpose: the three generators share the part
+builders and the texture atlas, and read best next to them.
 """
 from __future__ import annotations
 

@@ -19,130 +19,47 @@ benchmark and anyone building their own loop.
 """
 from __future__ import annotations
 
-import csv
-import dataclasses
 import json
 import logging
 import math
 import os
-import random
 import time
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
-import numpy as np
 import torch
 import torch.distributed as dist
 from torch import Tensor, nn
-from torch.utils.data import DataLoader, Sampler
+from torch.utils.data import DataLoader
 
 from .checkpoint import load_model, save_model
-from .config import ModelConfig, TrainConfig, from_dict, to_dict
-from .data import PairDataset
-from .files import atomic_write, write_text
-from .geometry import procrustes, rotation_distance, unproject
+from .config import TrainConfig, model_config_for, preset, to_dict, validate_config
+from .data import PairBatchSampler, PairDataset, to_device
+from .distributed import Dist, init_distributed
+from .files import write_text
+from .hardware import autocast_dtype, resolve_device
 from .losses import supervised_loss, total_loss
-from .model import KeypointNet
+from .metrics import rotation_errors_deg, summarize_errors
+from .model import KeypointNet, forward_pair
+from .run_files import (
+    CONFIG_FILE,
+    LOG_FILE,
+    MODEL_FILE,
+    STATE_FILE,
+    CsvLog,
+    check_resumable,
+    load_run_state,
+    read_run_config,
+    save_run_state,
+    set_rng_state,
+    tensorboard_writer,
+)
 
 log = logging.getLogger(__name__)
 
-ONET_MODES = ("joint", "pretrained", "none")
-PRECISIONS = ("auto", "fp32", "bf16")
-# Fields that may differ between a run and its resumption: they do not change the maths.
-RESUMABLE_CHANGES = frozenset({"steps", "num_workers", "log_every", "checkpoint_every", "val_every", "val_pairs"})
-
-MODEL_FILE = "model.safetensors"
-STATE_FILE = "state.pt"
-CONFIG_FILE = "config.json"
-LOG_FILE = "log.csv"
 
 
-# ----------------------------------------------------------------------------- configuration
 
-
-def preset(name: str) -> TrainConfig:
-    """Named starting points: ``paper`` (the authors' setup) and ``small`` (a CPU run).
-
-    ``small`` is the small network at 64 px with batch 8 and 3000 steps. Its batch
-    norm averages over about 100 steps (momentum 0.01) instead of the paper's 1000:
-    a short run would otherwise evaluate with running statistics that have not yet
-    moved from their initial values.
-    """
-    if name == "paper":
-        return TrainConfig()
-    if name == "small":
-        return TrainConfig(
-            model=ModelConfig.small(bn_momentum=0.01),
-            steps=3000,
-            batch_size=8,
-            log_every=25,
-            checkpoint_every=250,
-            val_every=250,
-            val_pairs=128,
-            flag_switch_fraction=0.3,
-        )
-    raise ValueError(f"unknown preset {name!r}; choose 'paper' or 'small'")
-
-
-def validate_config(cfg: TrainConfig) -> None:
-    """Raise ValueError naming the first inconsistent setting."""
-    if cfg.onet_mode not in ONET_MODES:
-        raise ValueError(f"onet_mode must be one of {list(ONET_MODES)}, got {cfg.onet_mode!r}")
-    if cfg.onet_mode == "pretrained" and not cfg.onet_checkpoint:
-        raise ValueError("onet_mode 'pretrained' needs onet_checkpoint (a model file whose O-Net is loaded and frozen)")
-    if cfg.precision not in PRECISIONS:
-        raise ValueError(f"precision must be one of {list(PRECISIONS)}, got {cfg.precision!r}")
-    for name in ("steps", "batch_size", "log_every", "checkpoint_every", "val_every", "val_pairs"):
-        if getattr(cfg, name) < 1:
-            raise ValueError(f"{name} must be at least 1, got {getattr(cfg, name)}")
-    if not (cfg.lr > 0 and cfg.grad_clip > 0):
-        raise ValueError(f"lr and grad_clip must be positive, got lr={cfg.lr}, grad_clip={cfg.grad_clip}")
-    if not 0.0 <= cfg.flag_switch_fraction <= 1.0:
-        raise ValueError(f"flag_switch_fraction must be in [0, 1], got {cfg.flag_switch_fraction}")
-    if cfg.num_workers < 0:
-        raise ValueError(f"num_workers must be >= 0, got {cfg.num_workers}")
-    if not cfg.supervised and cfg.model.num_keypoints < 3:
-        raise ValueError(f"the pose loss needs at least 3 keypoints, got num_keypoints={cfg.model.num_keypoints}")
-
-
-def model_config_for(cfg: TrainConfig) -> ModelConfig:
-    """The network of a run: the O-Net exists unless ``onet_mode`` is ``none``."""
-    return dataclasses.replace(cfg.model, use_onet=cfg.onet_mode != "none")
-
-
-def resolve_device(device: str | torch.device = "auto") -> torch.device:
-    """``auto`` picks CUDA when available; asking for CUDA without one is an error."""
-    if str(device) == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    dev = torch.device(device)
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError("device 'cuda' requested, but PyTorch sees no CUDA GPU (use --device cpu)")
-    return dev
-
-
-def autocast_dtype(precision: str, device: torch.device) -> torch.dtype | None:
-    """The autocast dtype for a precision setting, or None for plain float32.
-
-    ``auto`` uses bfloat16 where the hardware computes it natively: CUDA GPUs with
-    bf16 support, and CPUs whose oneDNN has bf16 kernels (AVX512-BF16 / AMX), where
-    it is several times faster (docs/training.md). Elsewhere it is float32.
-    """
-    if precision == "fp32":
-        return None
-    if precision == "bf16":
-        return torch.bfloat16
-    if device.type == "cuda":
-        return torch.bfloat16 if torch.cuda.is_bf16_supported() else None
-    try:
-        native = torch.ops.mkldnn._is_mkldnn_bf16_supported()
-    except (AttributeError, RuntimeError):  # a build without oneDNN
-        native = False
-    return torch.bfloat16 if native else None
-
-
-# ----------------------------------------------------------------------------- model and O-Net
 
 
 def load_pretrained_onet(model: KeypointNet, path: str | os.PathLike) -> None:
@@ -196,25 +113,6 @@ def uses_true_flag(step: int, cfg: TrainConfig) -> bool:
     return cfg.onet_mode == "joint" and step < round(cfg.flag_switch_fraction * cfg.steps)
 
 
-# ----------------------------------------------------------------------------- one step
-
-
-def forward_pair(model: nn.Module, batch: dict[str, Tensor], true_flag: bool) -> tuple[dict, dict]:
-    """Run both views of a batch through the network in one call.
-
-    One forward of 2B images (rather than two of B) halves the kernel launches and
-    keeps DistributedDataParallel to one forward per backward. Outputs are cast to
-    float32 so that the losses never see autocast's bf16.
-
-    Returns:
-        (out_a, out_b): KeypointNet output dicts with batch size B each.
-    """
-    images = torch.cat([batch["image_a"], batch["image_b"]])
-    flag = torch.cat([batch["flag_a"], batch["flag_b"]]) if true_flag else None
-    out = model(images, flag)
-    B = batch["image_a"].shape[0]
-    out = {k: v.float() for k, v in out.items()}
-    return {k: v[:B] for k, v in out.items()}, {k: v[B:] for k, v in out.items()}
 
 
 def pair_loss(
@@ -268,247 +166,14 @@ def train_step(
     return {"loss": total.detach(), **{k: v.detach() for k, v in parts.items()}, "grad_norm": grad_norm.detach()}
 
 
-def to_device(batch: dict[str, Tensor], device: torch.device, channels_last: bool) -> dict[str, Tensor]:
-    """Move a batch to ``device``; images in NHWC memory order when asked."""
-    out = {}
-    for k, v in batch.items():
-        v = v.to(device, non_blocking=True)
-        if channels_last and v.ndim == 4:
-            v = v.contiguous(memory_format=torch.channels_last)
-        out[k] = v
-    return out
 
 
-# ----------------------------------------------------------------------------- data order
 
 
-class PairBatchSampler(Sampler[list[int]]):
-    """Endless, deterministic batches of pair indices for one process.
-
-    Epoch e is a permutation of all pairs drawn from ``seed + e``; process ``rank``
-    of ``world_size`` takes every world_size-th index of it, and the tail that does
-    not fill a batch on every process is dropped, so all processes take the same
-    number of steps per epoch. Step s is batch ``s % per_epoch`` of epoch
-    ``s // per_epoch``: starting at ``start_step`` reproduces a resumed run exactly.
-    """
-
-    def __init__(
-        self, num_pairs: int, batch_size: int, seed: int, rank: int = 0, world_size: int = 1, start_step: int = 0
-    ):
-        self.per_epoch = num_pairs // (batch_size * world_size)
-        if self.per_epoch == 0:
-            raise ValueError(
-                f"the dataset has {num_pairs} pairs, fewer than one batch ({batch_size}) per process x {world_size}"
-            )
-        self.num_pairs, self.batch_size, self.seed = num_pairs, batch_size, seed
-        self.rank, self.world_size, self.start_step = rank, world_size, start_step
-
-    def epoch_batches(self, epoch: int) -> list[list[int]]:
-        """This process's batches of one epoch."""
-        g = torch.Generator().manual_seed(self.seed + epoch)
-        perm = torch.randperm(self.num_pairs, generator=g).tolist()
-        mine = perm[self.rank :: self.world_size]
-        B = self.batch_size
-        return [mine[i * B : (i + 1) * B] for i in range(self.per_epoch)]
-
-    def __iter__(self) -> Iterator[list[int]]:
-        epoch, position = divmod(self.start_step, self.per_epoch)
-        while True:
-            batches = self.epoch_batches(epoch)
-            yield from batches[position:]
-            epoch, position = epoch + 1, 0
 
 
-# ----------------------------------------------------------------------------- validation
 
 
-@torch.no_grad()
-def rotation_errors_deg(
-    model: KeypointNet, data: PairDataset, device: torch.device, max_pairs: int | None = None, batch_size: int = 16
-) -> Tensor:
-    """Relative-rotation error of the predicted keypoints on pairs of a dataset.
-
-    The network runs in eval mode as at inference: the flag comes from its O-Net
-    (constant without one). Each pair's rotation is the Procrustes fit of the two
-    3D keypoint sets, without pose noise; the error is its geodesic distance to the
-    true relative rotation.
-
-    Args:
-        model: the network (unwrapped, not DDP).
-        data: pairs to evaluate; ``max_pairs`` evenly spaced ones when given.
-    Returns:
-        (P,) errors in degrees, float64.
-    """
-    was_training = model.training
-    model.eval()
-    n = len(data)
-    idx = (
-        list(range(n))
-        if max_pairs is None or max_pairs >= n
-        else torch.linspace(0, n - 1, max_pairs).round().long().tolist()
-    )
-    errors = []
-    loader = DataLoader(torch.utils.data.Subset(data, idx), batch_size=batch_size, shuffle=False)
-    for batch in loader:
-        batch = to_device(batch, device, channels_last=False)
-        out_a, out_b = forward_pair(model, batch, true_flag=False)
-        p_a = unproject(out_a["uv"], out_a["z"], batch["K_a"]).double()
-        p_b = unproject(out_b["uv"], out_b["z"], batch["K_b"]).double()
-        R_hat = procrustes(p_a, p_b)[:, :3, :3]
-        errors.append(torch.rad2deg(rotation_distance(R_hat, batch["T_b_a"][:, :3, :3].double())).cpu())
-    model.train(was_training)
-    return torch.cat(errors)
-
-
-def summarize_errors(errors_deg: Tensor) -> dict[str, float]:
-    """``{"pairs", "mean_deg", "median_deg"}`` of a set of rotation errors."""
-    return {
-        "pairs": int(errors_deg.numel()),
-        "mean_deg": float(errors_deg.mean()),
-        "median_deg": float(errors_deg.median()),
-    }
-
-
-# ----------------------------------------------------------------------------- distributed
-
-
-@dataclass(frozen=True)
-class Dist:
-    """Where this process sits in a torchrun job (world_size 1 without one)."""
-
-    rank: int = 0
-    world_size: int = 1
-    local_rank: int = 0
-
-    @property
-    def is_main(self) -> bool:
-        return self.rank == 0
-
-
-def init_distributed(device: torch.device) -> tuple[Dist, bool]:
-    """Join the torchrun process group when WORLD_SIZE > 1 (NCCL on CUDA, gloo on CPU).
-
-    Returns:
-        (dist info, whether this call created the group and so must destroy it).
-    """
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    if world <= 1:
-        return Dist(), False
-    info = Dist(int(os.environ["RANK"]), world, int(os.environ.get("LOCAL_RANK", "0")))
-    if dist.is_initialized():
-        return info, False
-    if device.type == "cuda":
-        torch.cuda.set_device(info.local_rank)
-    dist.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
-    return info, True
-
-
-# ----------------------------------------------------------------------------- run files
-
-
-def _rng_state() -> dict[str, Any]:
-    """Global RNG states, in types that ``torch.load(weights_only=True)`` accepts."""
-    np_state = np.random.get_state(legacy=False)
-    return {
-        "torch": torch.get_rng_state(),
-        "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
-        "numpy": {
-            **np_state,
-            "state": {"key": np_state["state"]["key"].tolist(), "pos": int(np_state["state"]["pos"])},
-        },
-        "python": random.getstate(),
-    }
-
-
-def _set_rng_state(state: dict[str, Any]) -> None:
-    torch.set_rng_state(state["torch"])
-    if state["cuda"] and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
-    np_state = dict(state["numpy"])
-    np_state["state"] = {"key": np.asarray(np_state["state"]["key"], dtype=np.uint32), "pos": np_state["state"]["pos"]}
-    np.random.set_state(np_state)
-    py = state["python"]
-    random.setstate((py[0], tuple(py[1]), py[2]))
-
-
-def save_run_state(
-    run: Path, model: KeypointNet, optimizer: torch.optim.Optimizer, step: int, extra: dict[str, Any]
-) -> None:
-    """Write RUN/state.pt atomically: everything :func:`train` needs to resume at ``step``."""
-    state = {
-        "step": step,
-        "model": {k: v.detach().cpu() for k, v in model.state_dict().items()},
-        "optimizer": optimizer.state_dict(),
-        "rng": _rng_state(),
-        **extra,
-    }
-    atomic_write(run / STATE_FILE, lambda tmp: torch.save(state, tmp))
-
-
-def load_run_state(run: Path) -> dict[str, Any]:
-    """Read RUN/state.pt without executing pickled code."""
-    path = run / STATE_FILE
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no training state to resume from")
-    try:
-        return torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # unpickling errors come in many types; all mean "not a state file"
-        raise ValueError(f"{path}: not a readable training state ({str(e).splitlines()[0]})") from None
-
-
-def read_run_config(run: str | os.PathLike) -> TrainConfig:
-    """The TrainConfig stored in RUN/config.json."""
-    path = Path(run) / CONFIG_FILE
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no run configuration (is {run} a training run?)")
-    return from_dict(TrainConfig, json.loads(path.read_text()))
-
-
-def _check_resumable(saved: TrainConfig, cfg: TrainConfig, run: Path) -> None:
-    a, b = to_dict(saved), to_dict(cfg)
-    changed = sorted(k for k in a if a[k] != b[k] and k not in RESUMABLE_CHANGES)
-    if changed:
-        raise ValueError(
-            f"{run}: cannot resume with a different {', '.join(changed)} "
-            f"(only {', '.join(sorted(RESUMABLE_CHANGES))} may change)"
-        )
-
-
-class CsvLog:
-    """RUN/log.csv, one row per logged step; columns fixed by the first row."""
-
-    def __init__(self, path: Path, columns: list[str], keep_until_step: int | None):
-        self.path, self.columns = path, columns
-        rows: list[dict] = []
-        if keep_until_step is not None and path.is_file():
-            # A run killed after its last checkpoint may have logged later steps; they are redone.
-            with path.open(newline="") as f:
-                rows = [r for r in csv.DictReader(f) if int(r["step"]) <= keep_until_step]
-
-        def write(tmp: Path) -> None:
-            with tmp.open("w", newline="") as f:
-                w = csv.DictWriter(f, fieldnames=columns, extrasaction="ignore")
-                w.writeheader()
-                w.writerows(rows)
-
-        atomic_write(path, write)
-
-    def append(self, row: dict[str, Any]) -> None:
-        with self.path.open("a", newline="") as f:
-            csv.DictWriter(f, fieldnames=self.columns, extrasaction="ignore").writerow(
-                {k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()}
-            )
-
-
-def _tensorboard(run: Path):
-    try:
-        from torch.utils.tensorboard import SummaryWriter
-    except ImportError:  # tensorboard is optional; log.csv has the same numbers
-        return None
-    return SummaryWriter(str(run / "tb"))
-
-
-# ----------------------------------------------------------------------------- the loop
 
 
 @dataclass
@@ -611,7 +276,7 @@ def _train(
 
     # ---- run directory
     if resume:
-        _check_resumable(read_run_config(run), cfg, run)
+        check_resumable(read_run_config(run), cfg, run)
         state = load_run_state(run)
         if state["world_size"] != ddp.world_size:
             raise ValueError(
@@ -644,7 +309,7 @@ def _train(
         model.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
         start_step, elapsed0, val_history = state["step"], state["elapsed_s"], list(state["val_history"])
-        _set_rng_state(state["rng"])
+        set_rng_state(state["rng"])
         log.info("resuming %s at step %d", run, start_step)
     net: nn.Module = model
     if ddp.world_size > 1:
@@ -683,7 +348,7 @@ def _train(
             "val_mean_deg",
         ]
         csv_log = CsvLog(run / LOG_FILE, columns, keep_until_step=start_step if state is not None else None)
-        tb = _tensorboard(run)
+        tb = tensorboard_writer(run)
         log.info(
             "training %s: %d pairs, %d steps of %d x %d process(es), %s, autocast %s",
             run,
@@ -789,16 +454,13 @@ def _train(
 
 
 __all__ = [
-    "preset",
-    "validate_config",
     "train",
     "train_step",
-    "forward_pair",
     "pair_loss",
     "uses_true_flag",
-    "rotation_errors_deg",
-    "summarize_errors",
-    "PairBatchSampler",
     "TrainResult",
+    # where they live now, re-exported for existing callers
+    "preset",
+    "validate_config",
     "read_run_config",
 ]

@@ -29,6 +29,7 @@ from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2, Poi
 from std_msgs.msg import ColorRGBA, Header
 from visualization_msgs.msg import Marker, MarkerArray
 
+from kpn_core.geometry import crop_intrinsics, scale_intrinsics
 from kpn_core.viz import keypoint_colors
 
 # encoding -> (channels, bytes per channel, index of R, G, B in the pixel; None for mono)
@@ -152,16 +153,11 @@ def camera_info_to_K(msg: CameraInfo, matrix: str = "k") -> np.ndarray:
         raise ValueError(f"CameraInfo {name}[0] == 0: the camera is not calibrated")
     if not np.all(np.isfinite(K)) or K[0, 0] < 0 or K[1, 1] <= 0 or not np.allclose(K[2], [0.0, 0.0, 1.0]):
         raise ValueError(f"CameraInfo {name} is not a pinhole matrix with fx, fy > 0: {K.ravel().tolist()}")
-    K = K.copy()
     roi = msg.roi
     if roi.width > 0 and roi.height > 0:
-        K[0, 2] -= roi.x_offset
-        K[1, 2] -= roi.y_offset
+        K = crop_intrinsics(K, float(roi.x_offset), float(roi.y_offset))
     bx, by = max(int(msg.binning_x), 1), max(int(msg.binning_y), 1)
-    if bx > 1 or by > 1:
-        S = np.array([[1.0 / bx, 0.0, 0.5 / bx - 0.5], [0.0, 1.0 / by, 0.5 / by - 0.5], [0.0, 0.0, 1.0]])
-        K = S @ K
-    return K
+    return scale_intrinsics(K, 1.0 / bx, 1.0 / by) if bx > 1 or by > 1 else K.copy()
 
 
 def camera_info_size(msg: CameraInfo) -> tuple[int, int]:
@@ -457,36 +453,3 @@ def diagnostic_values(msg: DiagnosticArray) -> dict[str, str]:
 def header_key(header: Header) -> tuple[int, int, str]:
     """(sec, nanosec, frame_id): matches an output to the input it came from."""
     return int(header.stamp.sec), int(header.stamp.nanosec), str(header.frame_id)
-
-
-def make_test_image(rgb: np.ndarray, encoding: str, header: Header, padding: int = 0, bigendian: bool = False) -> Image:
-    """Pack RGB uint8 into any supported encoding, with ``padding`` bytes per row.
-
-    The inverse of :func:`image_to_rgb` (up to the grey conversion: mono encodings
-    take the rounded mean of R, G, B; mono16 stores ``grey * 257`` so ``>> 8``
-    returns ``grey``). Used by the tests and the benchmark to publish what cameras
-    publish.
-
-    Args:
-        rgb: (H, W, 3) uint8.
-    """
-    rgb = np.asarray(rgb)
-    if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
-        raise ValueError(f"make_test_image needs (H, W, 3) uint8, got {rgb.dtype} {rgb.shape}")
-    if encoding not in IMAGE_ENCODINGS:
-        raise ValueError(f"unsupported image encoding {encoding!r}")
-    channels, nbytes, rgb_index = IMAGE_ENCODINGS[encoding]
-    H, W = rgb.shape[:2]
-    if rgb_index is None:
-        grey = np.round(rgb.astype(np.float64).mean(axis=2)).astype(np.uint8)
-        pix = grey[..., None] if nbytes == 1 else (grey.astype(np.uint16) * 257)[..., None]
-    else:
-        pix = np.full((H, W, channels), 255, np.uint8)
-        pix[..., list(rgb_index)] = rgb
-    dtype = np.dtype(np.uint8) if nbytes == 1 else np.dtype(">u2" if bigendian else "<u2")
-    rows = np.ascontiguousarray(pix.astype(dtype)).view(np.uint8).reshape(H, W * channels * nbytes)
-    rows = np.concatenate([rows, np.full((H, padding), 0xAB, np.uint8)], axis=1)
-    msg = Image(header=header, height=H, width=W, encoding=encoding, is_bigendian=bool(bigendian and nbytes > 1))
-    msg.step = rows.shape[1]
-    msg.data = _uint8_payload(rows)
-    return msg

@@ -14,7 +14,8 @@ from typing import Generic, TypeVar
 
 import numpy as np
 
-from kpn_core.predict import Prediction, pose_covariance, relative_pose
+from kpn_core.pose import pose_covariance, pose_from_keypoints
+from kpn_core.predict import Prediction
 
 T = TypeVar("T")
 
@@ -91,7 +92,7 @@ class ReferenceTracker:
         Returns:
             (T_cur_ref (4, 4) float64 with ``points_cur ~ T_cur_ref @ points_ref``,
             covariance (6, 6) over (tx, ty, tz, rx, ry, rz) from the alignment
-            residual, see kpn_core.predict.pose_covariance).
+            residual, see kpn_core.pose.pose_covariance).
         Raises:
             ValueError: non-finite keypoints (the reference is then left unchanged).
         """
@@ -103,5 +104,5 @@ class ReferenceTracker:
                 self._ref = pred
         if ref is None:
             return np.eye(4), np.zeros((6, 6))
-        T, rms = relative_pose(ref, pred)
+        T, rms = pose_from_keypoints(ref, pred)
         return T, pose_covariance(ref.points_cam, T, rms)

@@ -15,6 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from kpn_core.geometry import rotation_distance, vector_angle
+
 from .camera import radial_displacement
 from .reconstruct import PairMotion, SparseModel
 
@@ -135,10 +137,8 @@ def rotation_spread_deg(cam_from_world: np.ndarray) -> float:
     Args:
         cam_from_world: (N, 4, 4).
     """
-    R = cam_from_world[:, :3, :3]
-    rel = np.einsum("aji,bjk->abik", R, R)  # R_a^T R_b for all pairs
-    cos = np.clip((np.trace(rel, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0)
-    return float(np.degrees(np.arccos(cos.min()))) if len(R) > 1 else 0.0
+    R = np.asarray(cam_from_world)[:, :3, :3]
+    return float(np.degrees(rotation_distance(R[:, None], R[None]).max())) if len(R) > 1 else 0.0
 
 
 def baseline_ratio(model: SparseModel) -> float:
@@ -162,9 +162,8 @@ def baseline_ratio(model: SparseModel) -> float:
 
 def viewpoint_spread_deg(centers: np.ndarray, target: np.ndarray) -> float:
     """Largest angle between two camera centres as seen from ``target`` (the object), degrees."""
-    v = centers - target
-    v = v / np.linalg.norm(v, axis=1, keepdims=True).clip(min=1e-12)
-    return float(np.degrees(np.arccos(np.clip((v @ v.T).min(), -1.0, 1.0)))) if len(v) > 1 else 0.0
+    v = np.asarray(centers) - target
+    return float(np.degrees(vector_angle(v[:, None], v[None]).max())) if len(v) > 1 else 0.0
 
 
 def model_gates(model: SparseModel, num_images: int, cfg: GateConfig, focal_fixed: bool = False) -> list[Gate]:

@@ -236,7 +236,7 @@ def _build(cfg, work, threads, pairs_mode, timer, report, t_start):
         _refuse_if_failed([G.Gate("model_built", 0.0, ">= 1", False,
                                   "COLMAP could not build any model: no image pair with enough matches and "
                                   "parallax (did the camera move around the object?)")], report)
-    model = R.load_model(best, staged.names)
+    model = R.load_sparse_model(best, staged.names)
 
     with timer.stage("gates"):
         gates = G.model_gates(model, n_in, cfg.gates, focal_fixed=cfg.focal is not None)

@@ -3,7 +3,7 @@
 Each stage is a function taking paths and returning its output path (hloc style);
 the native work runs in :mod:`sfm_labels.worker` under a timeout, so a COLMAP abort
 or hang becomes a :class:`ReconstructionError` instead of taking the caller down.
-:func:`load_model` is the COLMAP boundary: it turns the largest model into a
+:func:`load_sparse_model` is the COLMAP boundary: it turns the largest model into a
 :class:`SparseModel` of numpy arrays in this project's conventions (OpenCV camera
 axes, pixel centres at integers, 4x4 ``cam_from_world``).
 """
@@ -21,6 +21,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from kpn_core.geometry import camera_centers
 
 from .camera import COLMAP_PIXEL_OFFSET, Camera, camera_from_colmap, colmap_params_string
 
@@ -182,8 +184,7 @@ class SparseModel:
     @property
     def centers(self) -> np.ndarray:
         """(N, 3) camera centres in the world frame: ``-R^T t``."""
-        R, t = self.cam_from_world[:, :3, :3], self.cam_from_world[:, :3, 3:]
-        return -(R.transpose(0, 2, 1) @ t)[..., 0]
+        return camera_centers(self.cam_from_world)
 
     def mean_reprojection_error(self) -> float:
         """Observation-weighted mean reprojection error in pixels (COLMAP's definition)."""
@@ -192,7 +193,7 @@ class SparseModel:
         return float(np.sum(self.point_error * self.track_length) / np.sum(self.track_length))
 
 
-def load_model(model_dir: Path, order: list[str]) -> SparseModel:
+def load_sparse_model(model_dir: Path, order: list[str]) -> SparseModel:
     """Read a COLMAP model and convert it to a :class:`SparseModel` (the COLMAP boundary).
 
     Args:

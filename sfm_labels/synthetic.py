@@ -152,7 +152,8 @@ def orbit_sequence(
     from PIL import Image
 
     from kpn_core.geometry import intrinsics_from_fov
-    from kpn_core.render import builtin_background_files, composite, load_background, render_views
+    from kpn_core.photos import builtin_background_files, composite, load_background
+    from kpn_core.renderer import render_views
     from kpn_core.shapes import make_instance
 
     out_dir = Path(out_dir)

@@ -14,9 +14,8 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-import torch
 
-from kpn_core.geometry import crop_intrinsics, scale_intrinsics
+from kpn_core.geometry import crop_intrinsics, project, scale_intrinsics, transform_points
 
 from .camera import Camera, undistort_crop
 
@@ -57,11 +56,11 @@ def points_box(points_world: np.ndarray, cam_from_world: np.ndarray, K: np.ndarr
     Args:
         points_world: (N, 3); cam_from_world: (4, 4); K: (3, 3) pinhole intrinsics.
     """
-    Xc = points_world @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
+    Xc = transform_points(np.asarray(cam_from_world), np.asarray(points_world))
     Xc = Xc[Xc[:, 2] > 1e-6]
     if len(Xc) < 3:
         return None
-    uv = (Xc[:, :2] / Xc[:, 2:]) @ K[:2, :2].T + K[:2, 2]
+    uv = project(Xc, np.asarray(K))
     lo, hi = np.percentile(uv, [BOX_PERCENT, 100.0 - BOX_PERCENT], axis=0)
     return square_box(lo, hi, margin)
 
@@ -90,8 +89,8 @@ def mask_box(mask: np.ndarray, camera: Camera, margin: float = DEFAULT_MARGIN) -
 
 def crop_K(K: np.ndarray, box: Box, size: int) -> np.ndarray:
     """(3, 3) intrinsics of the pinhole image cropped to ``box`` and resized to size x size."""
-    Kt = crop_intrinsics(torch.from_numpy(np.asarray(K, dtype=np.float64)), box.x0, box.y0)
-    return scale_intrinsics(Kt, size / box.side, size / box.side).numpy()
+    Kt = crop_intrinsics(np.asarray(K), box.x0, box.y0)
+    return scale_intrinsics(Kt, size / box.side, size / box.side)
 
 
 def make_view(
@@ -110,7 +109,7 @@ def make_view(
     mid = int(min(max(round(box.side), size), SUPERSAMPLE * size))
     K_mid = crop_K(camera.K, box, mid)
     rgb = undistort_crop(image, camera, K_mid, (mid, mid))
-    K_out = scale_intrinsics(torch.from_numpy(K_mid), size / mid, size / mid).numpy()
+    K_out = scale_intrinsics(K_mid, size / mid, size / mid)
     if mid != size:
         rgb = cv2.resize(rgb, (size, size), interpolation=cv2.INTER_AREA)
     out_mask = None

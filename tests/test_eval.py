@@ -9,40 +9,21 @@ import cv2
 import numpy as np
 import pytest
 import torch
+from helpers import SMALL_SIZE, small_model
 from scipy.spatial.transform import Rotation
 
 from kpn_core.checkpoint import save_model
 from kpn_core.cli import main
-from kpn_core.config import DEFAULT_CAMERA_DISTANCE, DEFAULT_FOV_DEG, ModelConfig
+from kpn_core.config import DEFAULT_CAMERA_DISTANCE, DEFAULT_FOV_DEG
 from kpn_core.data import PairDataset
 from kpn_core.dataset import DatasetWriter, load_dataset, view_record
-from kpn_core.eval import (
-    evaluate,
-    evaluate_predictions,
-    keypoint_spread_3d,
-    landmark_predictions,
-    pair_rotation_errors_deg,
-    rotation_error_summary,
-)
+from kpn_core.eval import evaluate, evaluate_predictions, landmark_predictions
 from kpn_core.geometry import intrinsics_from_fov, look_at
-from kpn_core.model import KeypointNet
+from kpn_core.metrics import keypoint_spread_3d, pair_rotation_errors_deg, rotation_error_summary, rotation_errors_deg
 from kpn_core.predict import Detector
-from kpn_core.train import rotation_errors_deg
 
-SIZE = 32
+SIZE = SMALL_SIZE
 OBJECTS, VIEWS_PER_OBJECT, LANDMARKS = 3, 4, 8
-
-
-def small_model(seed: int = 0) -> KeypointNet:
-    torch.manual_seed(seed)
-    model = KeypointNet(
-        ModelConfig.small(image_size=SIZE, num_keypoints=6, channels=8, onet_channels=4, dilations=(1, 2, 4))
-    )
-    for m in model.modules():  # random BN statistics: varied, image-dependent keypoints
-        if isinstance(m, torch.nn.BatchNorm2d):
-            m.running_mean.uniform_(-0.2, 0.2)
-            m.running_var.uniform_(0.01, 0.05)
-    return model.eval()
 
 
 def make_dataset(root, size: int = SIZE, seed: int = 0):
@@ -275,7 +256,7 @@ def test_cli_eval_defaults_equal_the_library_defaults():
     import inspect
 
     from kpn_core.cli import eval as cli_eval
-    from kpn_core.eval import write_report
+    from kpn_core.report import write_report
 
     args = cli_eval.add_parser(argparse.ArgumentParser().add_subparsers()).parse_args(
         ["--ckpt", "m", "--data", "d", "--out", "o"]

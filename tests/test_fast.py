@@ -16,21 +16,18 @@ from kpn_core.checkpoint import save_model
 from kpn_core.cli import main as kpn_main
 from kpn_core.config import ModelConfig
 from kpn_core.export import OnnxKeypointNet
-from kpn_core.fast import (
-    CALIBRATION_PHOTOS,
-    SAMPLE_PHOTOS,
+from kpn_core.fast import compile_for_inference, resolve_precision
+from kpn_core.fused import (
     FastKeypointNet,
     batch_to_space,
-    compile_for_inference,
     fold_batchnorm,
     keypoint_sensitivity_px,
-    resolve_precision,
-    sample_photos,
     shift_coefficients,
     space_to_batch,
-    stand_in_model,
 )
 from kpn_core.model import spatial_softmax
+from kpn_core.photos import CALIBRATION_PHOTOS, SAMPLE_PHOTOS, sample_photos
+from kpn_core.testing import stand_in_model
 
 PHOTOS = tuple(p for p in SAMPLE_PHOTOS if p not in CALIBRATION_PHOTOS)  # the bf16 guard calibrates on the others
 

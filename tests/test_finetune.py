@@ -6,8 +6,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import tiny_config, write_tiny_dataset
 from safetensors.torch import load_file
-from test_train import tiny_config, write_tiny_dataset
 
 from kpn_core.checkpoint import save_model
 from kpn_core.cli import main as kpn_main

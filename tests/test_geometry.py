@@ -173,3 +173,47 @@ def test_pixel_grid_convention():
     grid = g.pixel_grid(3, 4)
     assert grid.shape == (3, 4, 2)
     assert grid[2, 1].tolist() == [1.0, 2.0]  # grid[v, u] == (u, v)
+
+
+def test_numpy_in_numpy_out_equals_torch(rng):
+    """Every function takes numpy arrays (float64 out) and agrees with its torch call."""
+    T = np.stack([rigid(Rotation.random(random_state=i).as_matrix(), rng.normal(size=3)).numpy() for i in range(3)])
+    K = random_K(rng)
+    pts = rng.normal(size=(3, 5, 3)) + [0, 0, 6]
+    calls = [
+        (g.transform_points, (T, pts)),
+        (g.invert_rigid, (T,)),
+        (g.relative_pose, (T[0], T[1])),
+        (g.project, (pts, K)),
+        (g.unproject, (pts[..., :2], pts[..., 2], K)),
+        (g.rotation_distance, (T[:, :3, :3], np.ascontiguousarray(T[::-1, :3, :3]))),
+        (g.rotation_angle, (T[::-1, :3, :3],)),  # negative strides are copied
+        (g.procrustes, (pts[0], pts[1])),
+        (g.scale_intrinsics, (K, 0.5, 2.0)),
+        (g.crop_intrinsics, (K, 3.0, 4.0)),
+        (g.orientation_flag, (T, K)),
+        (g.camera_centers, (T,)),
+        (g.vector_angle, (pts[0], pts[1])),
+        (g.look_at, (pts[0, 0], np.zeros(3), np.array([0.0, 0.0, 1.0]))),
+    ]
+    for fn, args in calls:
+        out = fn(*args)
+        ref = fn(*(torch.tensor(a.copy()) if isinstance(a, np.ndarray) else a for a in args))
+        assert isinstance(out, np.ndarray) and out.dtype == np.float64, fn.__name__
+        np.testing.assert_allclose(out, ref.numpy(), rtol=0, atol=1e-12, err_msg=fn.__name__)
+    read_only = pts.copy()
+    read_only.flags.writeable = False
+    np.testing.assert_allclose(g.transform_points(T, read_only), g.transform_points(T, pts))
+
+
+def test_camera_centers_and_vector_angle_closed_forms(rng):
+    R = Rotation.random(random_state=3).as_matrix()
+    c = rng.normal(size=3)
+    T = rigid(R, -R @ c).numpy()
+    np.testing.assert_allclose(g.camera_centers(T), c, atol=1e-12)
+    np.testing.assert_allclose(g.transform_points(T, c[None]), [[0.0, 0.0, 0.0]], atol=1e-12)
+    a = np.array([1.0, 0.0, 0.0])
+    for angle in (0.0, 1e-9, 0.3, math.pi / 2, math.pi - 1e-9, math.pi):
+        b = 2.5 * np.array([math.cos(angle), math.sin(angle), 0.0])
+        assert abs(float(g.vector_angle(a, b)) - angle) < 1e-15 + 1e-12 * angle
+    assert float(g.vector_angle(a, np.zeros(3))) == 0.0

@@ -7,12 +7,13 @@ import cv2
 import numpy as np
 import pytest
 import torch
+from helpers import SMALL_SIZE, small_model
 
 from kpn_core.checkpoint import save_model
 from kpn_core.cli import main
-from kpn_core.config import DEFAULT_FOV_DEG, ModelConfig
+from kpn_core.config import DEFAULT_FOV_DEG
 from kpn_core.geometry import intrinsics_from_fov, procrustes, project
-from kpn_core.model import KeypointNet
+from kpn_core.pose import pose_covariance, pose_from_keypoints
 from kpn_core.predict import (
     Detector,
     centre_square_crop,
@@ -21,25 +22,10 @@ from kpn_core.predict import (
     input_to_model_uv,
     model_to_input_K,
     model_to_input_uv,
-    pose_covariance,
-    relative_pose,
     square_box_around,
 )
 
-SIZE = 32
-
-
-def small_model(seed: int = 0) -> KeypointNet:
-    torch.manual_seed(seed)
-    model = KeypointNet(
-        ModelConfig.small(image_size=SIZE, num_keypoints=6, channels=8, onet_channels=4, dilations=(1, 2, 4))
-    )
-    # Random BN statistics so the untrained net gives varied, image-dependent keypoints.
-    for m in model.modules():
-        if isinstance(m, torch.nn.BatchNorm2d):
-            m.running_mean.uniform_(-0.2, 0.2)
-            m.running_var.uniform_(0.01, 0.05)
-    return model.eval()
+SIZE = SMALL_SIZE
 
 
 @pytest.fixture(scope="module")
@@ -215,6 +201,16 @@ def test_batched_equals_single(detector):
         np.testing.assert_allclose(b.z, s.z, rtol=1e-5)
 
 
+def test_predict_batch_checks_lengths(detector):
+    """Ks or crops shorter than the images used to drop images silently (zip)."""
+    imgs = [random_image(40, 50, seed=s) for s in range(3)]
+    assert len(detector.predict_batch(imgs, [None] * 3, [None] * 3)) == 3
+    with pytest.raises(ValueError, match="Ks: got 1 values for 3 images"):
+        detector.predict_batch(imgs, [None], [None] * 3)
+    with pytest.raises(ValueError, match="crops: got 2 values for 3 images"):
+        detector.predict_batch(imgs, [None] * 3, [None] * 2)
+
+
 def test_bad_inputs_name_the_culprit(detector, tmp_path):
     with pytest.raises(ValueError, match="image 0: expected an \\(H, W, 3\\) uint8"):
         detector(np.zeros((10, 10), np.uint8))
@@ -247,21 +243,21 @@ def random_rigid(rng) -> np.ndarray:
     return T
 
 
-class _P:  # the only field relative_pose reads
+class _P:  # the only field pose_from_keypoints reads
     def __init__(self, points_cam):
         self.points_cam = points_cam
 
 
-def test_relative_pose_recovers_a_rigid_motion():
+def test_pose_from_keypoints_recovers_a_rigid_motion():
     rng = np.random.default_rng(6)
     a = rng.normal(size=(10, 3)) + [0, 0, 7]
     T = random_rigid(rng)
     b = a @ T[:3, :3].T + T[:3, 3]
-    T_hat, rms = relative_pose(_P(a), _P(b))
+    T_hat, rms = pose_from_keypoints(_P(a), _P(b))
     np.testing.assert_allclose(T_hat, T, atol=1e-9)
     assert rms < 1e-9
     noise = rng.normal(scale=0.01, size=b.shape)
-    _, rms = relative_pose(_P(a), _P(b + noise))
+    _, rms = pose_from_keypoints(_P(a), _P(b + noise))
     assert 0.3 * 0.01 * np.sqrt(3) < rms < 0.01 * np.sqrt(3)
 
 

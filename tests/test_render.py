@@ -17,10 +17,11 @@ import numpy as np
 import pytest
 import torch
 import trimesh
-from render_fixtures import render_tiny, tiny_car_dataset  # noqa: F401  (fixture)
+from helpers import render_tiny
 from scipy.spatial.transform import Rotation
 
 from kpn_core import render as R
+from kpn_core import renderer
 from kpn_core.cli import build_parser
 from kpn_core.cli import main as kpn_main
 from kpn_core.cli.render import config_from_args
@@ -235,7 +236,7 @@ def test_viewpoints_follow_the_paper_model():
 def test_gl_pose_inverts_the_opencv_extrinsics():
     T = R.sample_cameras(np.random.default_rng(1), 5, R.RenderConfig())
     for t in T:
-        pose = R.gl_camera_pose(t)
+        pose = renderer.gl_camera_pose(t)
         np.testing.assert_allclose(pose @ np.diag([1.0, -1, -1, 1]) @ t, np.eye(4), atol=1e-12)
 
 
@@ -274,12 +275,12 @@ def test_silhouette_and_depth_pixel_convention():
         corners = [(u0, v0), (u1, v0), (u1, v1), (u0, v1)]
         pts = np.array([np.linalg.solve(K, [u, v, 1.0]) * 7.0 - [0, 0, 7.0] for u, v in corners])
         quad = trimesh.Trimesh(pts, [[0, 2, 1], [0, 3, 2]], process=False)
-        view = R.render_views(Instance(quad, None, (), "quad"), T[None], K, 128)
+        view = renderer.render_views(Instance(quad, None, (), "quad"), T[None], K, 128)
         rows, cols = np.nonzero(view.mask[0].any(1))[0], np.nonzero(view.mask[0].any(0))[0]
         assert (rows.min(), rows.max()) == (int(np.ceil(v0)), int(np.floor(v1)))
         assert (cols.min(), cols.max()) == (int(np.ceil(u0)), int(np.floor(u1)))
         np.testing.assert_allclose(view.depth[0][view.depth[0] > 0], 7.0, atol=1e-3)
-        du, dv = R.DEPTH_SAMPLE_OFFSET
+        du, dv = renderer.DEPTH_SAMPLE_OFFSET
         drows = np.nonzero((view.depth[0] > 0).any(1))[0]
         dcols = np.nonzero((view.depth[0] > 0).any(0))[0]
         assert (drows.min(), drows.max()) == (int(np.ceil(v0 - dv)), int(np.floor(v1 - dv)))
@@ -291,7 +292,7 @@ def test_non_square_images_keep_the_camera_model():
     K = np.array([[520.0, 0, 300.2], [0, 520.0, 250.7], [0, 0, 1]])
     inst = R.procedural_instance("car", 0, 0)
     cams = R.sample_cameras(np.random.default_rng(0), 3, R.RenderConfig())
-    view = R.render_views(inst, cams, K, (480, 640))
+    view = renderer.render_views(inst, cams, K, (480, 640))
     assert view.rgb.shape == (3, 480, 640, 3)
     for mask, T in zip(view.mask, cams, strict=True):
         uv = project_cv(inst.mesh.vertices, T, K)
@@ -304,9 +305,9 @@ def test_depth_matches_ray_cast(category_dataset):
     category, data = category_dataset
     rng = np.random.default_rng(0)
     errs = []
-    du, dv = R.DEPTH_SAMPLE_OFFSET
+    du, dv = renderer.DEPTH_SAMPLE_OFFSET
     for view, inst in list(_views_with_instances(category, data))[::3]:
-        rendering = R.render_views(inst, view.cam_from_world[None], view.K, 128)
+        rendering = renderer.render_views(inst, view.cam_from_world[None], view.K, 128)
         depth = rendering.depth[0]
         np.testing.assert_array_equal(rendering.mask[0], read_mask(view.mask))  # the stored mask is this silhouette
         # interior pixels (3x3 neighbourhood on the object) to stay off silhouette edges
@@ -361,8 +362,8 @@ def test_relative_pose_of_pairs(category_dataset):
         np.testing.assert_allclose(pairs[i]["T_b_a"].numpy(), T_b_a, atol=1e-5)
         # from the two rendered views: unproject a's depth, move with T_b_a, compare with b's depth
         inst = instances[a]
-        depth = R.render_views(inst, np.stack([Ta, Tb]), va.K, 128).depth
-        du, dv = R.DEPTH_SAMPLE_OFFSET  # where depth values are sampled
+        depth = renderer.render_views(inst, np.stack([Ta, Tb]), va.K, 128).depth
+        du, dv = renderer.DEPTH_SAMPLE_OFFSET  # where depth values are sampled
         vs, us = np.nonzero(cv2.erode((depth[0] > 0).astype(np.uint8), np.ones((3, 3), np.uint8)))
         uva = np.stack([us + du, vs + dv, np.ones_like(us, dtype=np.float64)], -1)
         pa = uva @ np.linalg.inv(va.K).T * depth[0][vs, us, None]

@@ -13,6 +13,7 @@ from visualization_msgs.msg import Marker
 
 from kpn_core.viz import keypoint_colors
 from kpn_ros import conversions as cv
+from kpn_ros.testing import make_test_image
 
 RNG = np.random.default_rng(0)
 RGB = RNG.integers(0, 256, size=(5, 7, 3), dtype=np.uint8)
@@ -81,7 +82,7 @@ def test_image_to_rgb_is_zero_copy_for_rgb8():
 @pytest.mark.parametrize("encoding", list(cv.IMAGE_ENCODINGS))
 @pytest.mark.parametrize("bigendian", [False, True])
 def test_make_test_image_round_trips(encoding, bigendian):
-    msg = cv.make_test_image(RGB, encoding, header(), padding=2, bigendian=bigendian)
+    msg = make_test_image(RGB, encoding, header(), padding=2, bigendian=bigendian)
     out = cv.image_to_rgb(msg)
     expected = RGB if cv.IMAGE_ENCODINGS[encoding][2] is not None else np.repeat(GREY[..., None], 3, axis=2)
     np.testing.assert_array_equal(out, expected)

@@ -40,6 +40,7 @@ from kpn_core.checkpoint import save_model
 from kpn_core.config import ModelConfig
 from kpn_core.model import KeypointNet
 from kpn_ros import conversions as cv
+from kpn_ros.testing import make_test_image
 
 ROOT = Path(__file__).resolve().parents[1]
 NUM_KEYPOINTS = 6
@@ -296,7 +297,7 @@ def header(i: int, frame: str = "camera_optical_frame") -> Header:
 
 def image(i: int, encoding: str = "rgb8", size=(96, 128), padding: int = 0) -> Image:
     rgb = np.random.default_rng(i).integers(0, 256, size=(*size, 3), dtype=np.uint8)
-    return cv.make_test_image(rgb, encoding, header(i), padding=padding)
+    return make_test_image(rgb, encoding, header(i), padding=padding)
 
 
 def connect(client: Client, proc: subprocess.Popen, publisher, outputs: list[str], timeout: float = 45.0) -> None:
@@ -566,7 +567,8 @@ def test_relative_pose_of_a_known_motion_with_the_shipped_model(client, pip_pref
     from kpn_core.checkpoint import read_header
     from kpn_core.config import DEFAULT_CAMERA_DISTANCE, DEFAULT_FOV_DEG
     from kpn_core.geometry import intrinsics_from_fov, relative_pose, rotation_distance
-    from kpn_core.render import procedural_instance, render_views
+    from kpn_core.render import procedural_instance
+    from kpn_core.renderer import render_views
     from kpn_ros.config import SHIPPED_MODEL
 
     assert SHIPPED_MODEL.is_file(), f"kpn_core ships no trained model at {SHIPPED_MODEL}: this check needs one"
@@ -601,7 +603,7 @@ def test_relative_pose_of_a_known_motion_with_the_shipped_model(client, pip_pref
         ci.k = K.ravel()
         info_pub.publish(ci)
         time.sleep(0.3)
-        frames = [cv.make_test_image(rgb[i], "rgb8", header(700 + i)) for i in range(2)]
+        frames = [make_test_image(rgb[i], "rgb8", header(700 + i)) for i in range(2)]
         for msg in frames:
             send_best_effort(client, pub, msg, poses)
         p = by_stamp(poses)[cv.header_key(frames[1].header)].pose.pose

@@ -11,77 +11,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from helpers import TINY_MODEL, tiny_config, write_tiny_dataset
 from safetensors.torch import load_file
 
 from kpn_core.checkpoint import load_model
 from kpn_core.cli import build_parser
 from kpn_core.cli import main as kpn_main
 from kpn_core.cli.train import ALIASES, DERIVED, flag_name, resolve_config
-from kpn_core.config import LossConfig, ModelConfig, TrainConfig, to_dict
-from kpn_core.dataset import DatasetWriter, view_record
-from kpn_core.geometry import intrinsics_from_fov, look_at
-from kpn_core.train import (
-    PairBatchSampler,
-    autocast_dtype,
-    preset,
-    read_run_config,
-    train,
-    uses_true_flag,
-    validate_config,
-)
-
-TINY_MODEL = ModelConfig(image_size=16, channels=4, onet_channels=4, dilations=(1, 2), num_keypoints=4)
-
-
-def tiny_config(**kw) -> TrainConfig:
-    base = dict(model=TINY_MODEL, steps=24, batch_size=2, num_workers=0, log_every=4, checkpoint_every=6,
-                val_every=12, val_pairs=6, precision="fp32")
-    base.update(kw)
-    return TrainConfig(**base)
-
-
-def write_tiny_dataset(
-    out: Path, landmarks: int = 4, objects: int = 3, views: int = 4, size: int = 16, seed: int = 0
-) -> Path:
-    """A real kpn dataset with noise images: enough for the mechanics, not for learning."""
-    rng = np.random.default_rng(seed)
-    K = intrinsics_from_fov(20.0, size, size).numpy()
-    meta = {
-        "image_size": [size, size],
-        "category": "test",
-        "source": "render",
-        "landmark_names": [f"l{i}" for i in range(landmarks)],
-    }
-    with DatasetWriter(out, meta) as w:
-        for o in range(objects):
-            lm = rng.uniform(-1, 1, (landmarks, 3)) if landmarks else None
-            ids = []
-            for v in range(views):
-                d = rng.normal(size=3)
-                d[2] = abs(d[2]) + 0.2
-                d /= np.linalg.norm(d)
-                T = look_at(
-                    torch.tensor(7.0 * d),
-                    torch.zeros(3, dtype=torch.float64),
-                    torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64),
-                ).numpy()
-                vid = f"o{o}v{v}"
-                mask = np.zeros((size, size), np.uint8)
-                mask[size // 4 : 3 * size // 4, size // 4 : 3 * size // 4] = 255
-                w.write_image(f"images/{vid}.png", rng.integers(0, 255, (size, size, 3), dtype=np.uint8))
-                w.write_image(f"masks/{vid}.png", mask)
-                w.add_view(view_record(vid, f"images/{vid}.png", f"masks/{vid}.png", K, T, f"o{o}", lm))
-                ids.append(vid)
-            for i in range(views):
-                for j in range(views):
-                    if i != j:
-                        w.add_pair(ids[i], ids[j])
-    return out
-
-
-@pytest.fixture(scope="session")
-def tiny(tmp_path_factory) -> Path:
-    return write_tiny_dataset(tmp_path_factory.mktemp("data") / "tiny")
+from kpn_core.config import LossConfig, ModelConfig, TrainConfig, preset, to_dict, validate_config
+from kpn_core.data import PairBatchSampler
+from kpn_core.hardware import autocast_dtype
+from kpn_core.run_files import read_run_config
+from kpn_core.train import train, uses_true_flag
 
 
 def weights(run: Path) -> dict[str, torch.Tensor]:

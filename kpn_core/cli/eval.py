@@ -5,8 +5,9 @@ import argparse
 from pathlib import Path
 
 from ..checkpoint import load_model, resolve_model_path
-from ..eval import evaluate, write_report
+from ..eval import evaluate
 from ..fast import PRECISIONS
+from ..report import write_report
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:

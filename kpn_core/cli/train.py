@@ -191,7 +191,8 @@ def _merge(base: dict, update: dict) -> dict:
 
 def resolve_config(args: argparse.Namespace) -> TrainConfig:
     """Apply the layers: defaults or RUN/config.json, preset, --config, flags."""
-    from ..train import preset, read_run_config
+    from ..config import preset
+    from ..run_files import read_run_config
 
     if args.resume:
         if args.preset:
@@ -238,7 +239,8 @@ def _check_types(cfg: TrainConfig, where: str) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..train import train, validate_config
+    from ..config import validate_config
+    from ..train import train
 
     cfg = resolve_config(args)
     validate_config(cfg)

@@ -1,0 +1,149 @@
+"""Rotation and keypoint metrics on arrays: the numbers of ``kpn eval`` and of training's validation.
+
+For a pair of views (a, b) the rotation error is the geodesic angle between the
+Procrustes rotation of the two 3D keypoint sets and the true relative rotation of
+``T_b_a``; 3D-SE is defined in kpn_core.eval. Training's validation
+(:func:`rotation_errors_deg`) and ``kpn eval`` summarise errors with the same function.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+from torch.utils.data import DataLoader
+
+from .data import PairDataset, to_device
+from .geometry import invert_rigid, procrustes, rotation_distance, transform_points, unproject
+from .model import KeypointNet, forward_pair
+
+ACCURACY_THRESHOLDS_DEG = (5.0, 15.0, 30.0)
+AUC_THRESHOLDS_DEG = (5.0, 10.0, 30.0)
+OUTLIER_DEG = 90.0  # the paper's cut for 3D-SE: larger errors are orientation failures
+
+
+def pair_rotation_errors_deg(points_a: np.ndarray, points_b: np.ndarray, T_b_a: np.ndarray) -> np.ndarray:
+    """Angle between the Procrustes rotation of each keypoint pair and the true one.
+
+    Args:
+        points_a, points_b: (P, N, 3) camera-frame keypoints of views a and b.
+        T_b_a: (P, 4, 4) true transforms from camera a to camera b.
+    Returns:
+        (P,) degrees in [0, 180].
+    """
+    T_hat = procrustes(np.asarray(points_a), np.asarray(points_b))
+    return np.degrees(rotation_distance(T_hat[..., :3, :3], np.asarray(T_b_a)[..., :3, :3]))
+
+
+def rotation_error_summary(errors_deg: np.ndarray) -> dict[str, float]:
+    """Statistics of rotation errors (degrees).
+
+    ``acc_T``: fraction of pairs with error < T. ``auc_T``: area under the accuracy
+    curve from 0 to T, normalised to [0, 1]; exactly ``mean(max(0, 1 - e / T))``.
+    ``over_90``: fraction of orientation failures (error >= 90).
+    """
+    e = np.asarray(errors_deg, dtype=np.float64)
+    if e.size == 0:
+        raise ValueError("no rotation errors to summarise (no pairs evaluated)")
+    out = {
+        "mean": float(e.mean()),
+        "median": float(np.median(e)),
+        "p25": float(np.percentile(e, 25)),
+        "p75": float(np.percentile(e, 75)),
+        "p90": float(np.percentile(e, 90)),
+        "max": float(e.max()),
+    }
+    out.update({f"acc_{t:g}": float((e < t).mean()) for t in ACCURACY_THRESHOLDS_DEG})
+    out.update({f"auc_{t:g}": float(np.clip(1.0 - e / t, 0.0, 1.0).mean()) for t in AUC_THRESHOLDS_DEG})
+    out["over_90"] = float((e >= OUTLIER_DEG).mean())
+    return out
+
+
+def object_frame_points(points_cam: np.ndarray, cam_from_world: np.ndarray) -> np.ndarray:
+    """Map camera-frame keypoints to the object (world) frame.
+
+    Args:
+        points_cam: (V, N, 3).
+        cam_from_world: (V, 4, 4).
+    Returns:
+        (V, N, 3).
+    """
+    return transform_points(invert_rigid(np.asarray(cam_from_world)), np.asarray(points_cam))
+
+
+def keypoint_spread_3d(points_obj: np.ndarray, objects: Sequence[str]) -> dict[str, Any]:
+    """3D-SE: spread of each keypoint's object-frame position over the views of an object.
+
+    See the module docstring for the definition.
+
+    Args:
+        points_obj: (V, N, 3) object-frame keypoints of the kept views.
+        objects: V object ids.
+    Returns:
+        ``3d_se`` (float, None when no object has two views), ``per_keypoint`` (N,)
+        list of the mean spread per keypoint index, ``objects`` and ``views`` counted.
+    """
+    pts = np.asarray(points_obj, dtype=np.float64)
+    labels = np.asarray(list(objects))
+    spreads, views = [], 0
+    for o in dict.fromkeys(labels.tolist()):
+        x = pts[labels == o]  # (n, N, 3)
+        if len(x) < 2:
+            continue
+        views += len(x)
+        d2 = ((x - x.mean(axis=0)) ** 2).sum(axis=-1).sum(axis=0)  # (N,)
+        spreads.append(np.sqrt(d2 / (len(x) - 1)))
+    if not spreads:
+        return {"3d_se": None, "per_keypoint": None, "objects": 0, "views": 0}
+    s = np.stack(spreads)  # (objects, N)
+    return {"3d_se": float(s.mean()), "per_keypoint": s.mean(axis=0).tolist(), "objects": len(s), "views": views}
+
+
+@torch.no_grad()
+def rotation_errors_deg(
+    model: KeypointNet, data: PairDataset, device: torch.device, max_pairs: int | None = None, batch_size: int = 16
+) -> Tensor:
+    """Relative-rotation error of the predicted keypoints on pairs of a dataset.
+
+    The network runs in eval mode as at inference: the flag comes from its O-Net
+    (constant without one). Each pair's rotation is the Procrustes fit of the two
+    3D keypoint sets, without pose noise; the error is its geodesic distance to the
+    true relative rotation.
+
+    Args:
+        model: the network (unwrapped, not DDP).
+        data: pairs to evaluate; ``max_pairs`` evenly spaced ones when given.
+    Returns:
+        (P,) errors in degrees, float64.
+    """
+    was_training = model.training
+    model.eval()
+    n = len(data)
+    idx = (
+        list(range(n))
+        if max_pairs is None or max_pairs >= n
+        else torch.linspace(0, n - 1, max_pairs).round().long().tolist()
+    )
+    errors = []
+    loader = DataLoader(torch.utils.data.Subset(data, idx), batch_size=batch_size, shuffle=False)
+    for batch in loader:
+        batch = to_device(batch, device, channels_last=False)
+        out_a, out_b = forward_pair(model, batch, true_flag=False)
+        p_a = unproject(out_a["uv"], out_a["z"], batch["K_a"]).double()
+        p_b = unproject(out_b["uv"], out_b["z"], batch["K_b"]).double()
+        R_hat = procrustes(p_a, p_b)[:, :3, :3]
+        errors.append(torch.rad2deg(rotation_distance(R_hat, batch["T_b_a"][:, :3, :3].double())).cpu())
+    model.train(was_training)
+    return torch.cat(errors)
+
+
+def summarize_errors(errors_deg: Tensor) -> dict[str, float]:
+    """``{"pairs", "mean_deg", "median_deg"}`` of a set of rotation errors."""
+    return {
+        "pairs": int(errors_deg.numel()),
+        "mean_deg": float(errors_deg.mean()),
+        "median_deg": float(errors_deg.median()),
+    }

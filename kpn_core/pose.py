@@ -1,0 +1,70 @@
+"""Relative pose of two views from their 3D keypoints (Procrustes, paper Sec. 4) and its covariance."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from .geometry import procrustes, transform_points
+
+if TYPE_CHECKING:
+    from .predict import Prediction
+
+
+def pose_from_keypoints(pred_a: Prediction, pred_b: Prediction) -> tuple[np.ndarray, float]:
+    """Rigid transform between two views from their keypoints (Procrustes, paper Sec. 4).
+
+    Args:
+        pred_a, pred_b: predictions of the same object in views a and b.
+    Returns:
+        (T_b_a (4, 4) float64 with ``points_b ~ T_b_a points_a``, residual RMS: the root
+        mean squared 3D distance ``||R a_i + t - b_i||`` after alignment, object units).
+    """
+    a, b = np.asarray(pred_a.points_cam, np.float64), np.asarray(pred_b.points_cam, np.float64)
+    if a.shape != b.shape or a.ndim != 2 or a.shape[1] != 3:
+        raise ValueError(f"pose_from_keypoints needs two (N, 3) point sets of one model, got {a.shape} and {b.shape}")
+    T = procrustes(a, b)
+    r = transform_points(T, a) - b
+    return T, float(np.sqrt(np.mean(np.sum(r**2, axis=1))))
+
+
+def pose_covariance(points_a: np.ndarray, T_b_a: np.ndarray, residual_rms: float) -> np.ndarray:
+    """First-order covariance of a Procrustes pose from its alignment residual.
+
+    Model: ``b_i = R a_i + t + e_i`` with isotropic noise ``e_i ~ N(0, sigma^2 I)``.
+    Perturb the estimate as ``R = exp([dtheta]_x) R_hat`` (rotation vector in frame b)
+    and ``t = t_hat + dt``; the residual Jacobian of point i is
+    ``J_i = [I, -[p_i]_x]`` with ``p_i = R_hat a_i`` (columns: dt, dtheta), and
+
+        Cov = sigma^2 (sum_i J_i^T J_i)^-1,   sigma^2 = N rms^2 / (N - 2)
+
+    where ``N rms^2 = sum_i ||r_i||^2`` spread over 3N coordinates minus 6 pose
+    parameters (the unbiased estimate 3N rms^2 / (3N - 6) per coordinate). Noise
+    in both point sets is folded into the one ``sigma``. A pseudo-inverse keeps
+    collinear sets finite (their unobservable rotation gets no information).
+
+    Args:
+        points_a: (N, 3) points of view a, N >= 3.
+        T_b_a: (4, 4) the estimate.
+        residual_rms: from :func:`pose_from_keypoints`.
+    Returns:
+        (6, 6) covariance ordered (tx, ty, tz, rx, ry, rz) as ROS PoseWithCovariance,
+        translation in object units, rotation in radians.
+    """
+    a = np.asarray(points_a, np.float64)
+    n = len(a)
+    if n < 3:
+        raise ValueError(f"pose_covariance needs at least 3 points, got {n}")
+    sigma2 = 3 * n * residual_rms**2 / (3 * n - 6)
+    p = a @ np.asarray(T_b_a, np.float64)[:3, :3].T  # (N, 3) rotated points, frame b
+    H = np.zeros((6, 6))
+    for q in p:
+        J = np.hstack([np.eye(3), -_skew(q)])  # d r_i / d (dt, dtheta)
+        H += J.T @ J
+    return sigma2 * np.linalg.pinv(H)
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    x, y, z = v
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])

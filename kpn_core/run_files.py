@@ -1,0 +1,131 @@
+"""The files of a training run directory ``RUN`` (layout in kpn_core.train).
+
+Writes are atomic (kpn_core.files); the training state loads without executing
+pickled code (``torch.load(weights_only=True)``), so its RNG states are stored in
+plain types.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import random
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from .config import TrainConfig, from_dict, to_dict
+from .files import atomic_write
+from .model import KeypointNet
+
+# Fields that may differ between a run and its resumption: they do not change the maths.
+RESUMABLE_CHANGES = frozenset({"steps", "num_workers", "log_every", "checkpoint_every", "val_every", "val_pairs"})
+MODEL_FILE = "model.safetensors"
+STATE_FILE = "state.pt"
+CONFIG_FILE = "config.json"
+LOG_FILE = "log.csv"
+
+
+def rng_state() -> dict[str, Any]:
+    """Global RNG states, in types that ``torch.load(weights_only=True)`` accepts."""
+    np_state = np.random.get_state(legacy=False)
+    return {
+        "torch": torch.get_rng_state(),
+        "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
+        "numpy": {
+            **np_state,
+            "state": {"key": np_state["state"]["key"].tolist(), "pos": int(np_state["state"]["pos"])},
+        },
+        "python": random.getstate(),
+    }
+
+
+def set_rng_state(state: dict[str, Any]) -> None:
+    torch.set_rng_state(state["torch"])
+    if state["cuda"] and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+    np_state = dict(state["numpy"])
+    np_state["state"] = {"key": np.asarray(np_state["state"]["key"], dtype=np.uint32), "pos": np_state["state"]["pos"]}
+    np.random.set_state(np_state)
+    py = state["python"]
+    random.setstate((py[0], tuple(py[1]), py[2]))
+
+
+def save_run_state(
+    run: Path, model: KeypointNet, optimizer: torch.optim.Optimizer, step: int, extra: dict[str, Any]
+) -> None:
+    """Write RUN/state.pt atomically: everything :func:`train` needs to resume at ``step``."""
+    state = {
+        "step": step,
+        "model": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+        "optimizer": optimizer.state_dict(),
+        "rng": rng_state(),
+        **extra,
+    }
+    atomic_write(run / STATE_FILE, lambda tmp: torch.save(state, tmp))
+
+
+def load_run_state(run: Path) -> dict[str, Any]:
+    """Read RUN/state.pt without executing pickled code."""
+    path = run / STATE_FILE
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no training state to resume from")
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # unpickling errors come in many types; all mean "not a state file"
+        raise ValueError(f"{path}: not a readable training state ({str(e).splitlines()[0]})") from None
+
+
+def read_run_config(run: str | os.PathLike) -> TrainConfig:
+    """The TrainConfig stored in RUN/config.json."""
+    path = Path(run) / CONFIG_FILE
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no run configuration (is {run} a training run?)")
+    return from_dict(TrainConfig, json.loads(path.read_text()))
+
+
+def check_resumable(saved: TrainConfig, cfg: TrainConfig, run: Path) -> None:
+    a, b = to_dict(saved), to_dict(cfg)
+    changed = sorted(k for k in a if a[k] != b[k] and k not in RESUMABLE_CHANGES)
+    if changed:
+        raise ValueError(
+            f"{run}: cannot resume with a different {', '.join(changed)} "
+            f"(only {', '.join(sorted(RESUMABLE_CHANGES))} may change)"
+        )
+
+
+class CsvLog:
+    """RUN/log.csv, one row per logged step; columns fixed by the first row."""
+
+    def __init__(self, path: Path, columns: list[str], keep_until_step: int | None):
+        self.path, self.columns = path, columns
+        rows: list[dict] = []
+        if keep_until_step is not None and path.is_file():
+            # A run killed after its last checkpoint may have logged later steps; they are redone.
+            with path.open(newline="") as f:
+                rows = [r for r in csv.DictReader(f) if int(r["step"]) <= keep_until_step]
+
+        def write(tmp: Path) -> None:
+            with tmp.open("w", newline="") as f:
+                w = csv.DictWriter(f, fieldnames=columns, extrasaction="ignore")
+                w.writeheader()
+                w.writerows(rows)
+
+        atomic_write(path, write)
+
+    def append(self, row: dict[str, Any]) -> None:
+        with self.path.open("a", newline="") as f:
+            csv.DictWriter(f, fieldnames=self.columns, extrasaction="ignore").writerow(
+                {k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()}
+            )
+
+
+def tensorboard_writer(run: Path):
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:  # tensorboard is optional; log.csv has the same numbers
+        return None
+    return SummaryWriter(str(run / "tb"))

@@ -1,0 +1,20 @@
+"""Fixtures shared by the test modules (builders in helpers.py)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from helpers import render_tiny, write_tiny_dataset
+
+
+@pytest.fixture(scope="session")
+def tiny(tmp_path_factory) -> Path:
+    """A session-wide 16 px noise dataset with landmarks (3 objects x 4 views, all ordered pairs)."""
+    return write_tiny_dataset(tmp_path_factory.mktemp("data") / "tiny")
+
+
+@pytest.fixture(scope="session")
+def tiny_car_dataset(tmp_path_factory) -> Path:
+    """A session-wide car render: 3 models x 2 pairs, 64 px, builtin backgrounds, landmarks, preview."""
+    return render_tiny(tmp_path_factory.mktemp("render") / "cars", models=3, preview=True)

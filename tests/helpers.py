@@ -1,0 +1,122 @@
+"""Builders shared by the test modules: tiny models, tiny datasets, tiny renders.
+
+Plain functions (fixtures built from them live in conftest.py); import them as
+``from helpers import small_model``. Everything is seeded, so tests are repeatable.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from kpn_core.config import ModelConfig, TrainConfig
+from kpn_core.dataset import DatasetWriter, view_record
+from kpn_core.geometry import intrinsics_from_fov, look_at
+from kpn_core.model import KeypointNet
+
+SMALL_SIZE = 32  # image side of small_model()
+TINY_MODEL = ModelConfig(image_size=16, channels=4, onet_channels=4, dilations=(1, 2), num_keypoints=4)
+
+
+def small_model(seed: int = 0) -> KeypointNet:
+    """An untrained 32 px network whose keypoints still vary with the image, in eval mode.
+
+    Random BatchNorm statistics make its keypoints image-dependent (fresh statistics
+    give nearly flat maps whose expectations all sit at the centre).
+    """
+    torch.manual_seed(seed)
+    cfg = ModelConfig.small(image_size=SMALL_SIZE, num_keypoints=6, channels=8, onet_channels=4, dilations=(1, 2, 4))
+    model = KeypointNet(cfg)
+    for m in model.modules():
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.uniform_(-0.2, 0.2)
+            m.running_var.uniform_(0.01, 0.05)
+    return model.eval()
+
+
+def tiny_config(**kw) -> TrainConfig:
+    """A training run of TINY_MODEL that takes a second: 24 steps of 2 pairs, float32."""
+    base = dict(
+        model=TINY_MODEL,
+        steps=24,
+        batch_size=2,
+        num_workers=0,
+        log_every=4,
+        checkpoint_every=6,
+        val_every=12,
+        val_pairs=6,
+        precision="fp32",
+    )
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def write_tiny_dataset(
+    out: Path, landmarks: int = 4, objects: int = 3, views: int = 4, size: int = 16, seed: int = 0
+) -> Path:
+    """A real kpn dataset with noise images: enough for the mechanics, not for learning."""
+    rng = np.random.default_rng(seed)
+    K = intrinsics_from_fov(20.0, size, size).numpy()
+    meta = {
+        "image_size": [size, size],
+        "category": "test",
+        "source": "render",
+        "landmark_names": [f"l{i}" for i in range(landmarks)],
+    }
+    with DatasetWriter(out, meta) as w:
+        for o in range(objects):
+            lm = rng.uniform(-1, 1, (landmarks, 3)) if landmarks else None
+            ids = []
+            for v in range(views):
+                d = rng.normal(size=3)
+                d[2] = abs(d[2]) + 0.2
+                d /= np.linalg.norm(d)
+                T = look_at(
+                    torch.tensor(7.0 * d),
+                    torch.zeros(3, dtype=torch.float64),
+                    torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64),
+                ).numpy()
+                vid = f"o{o}v{v}"
+                mask = np.zeros((size, size), np.uint8)
+                mask[size // 4 : 3 * size // 4, size // 4 : 3 * size // 4] = 255
+                w.write_image(f"images/{vid}.png", rng.integers(0, 255, (size, size, 3), dtype=np.uint8))
+                w.write_image(f"masks/{vid}.png", mask)
+                w.add_view(view_record(vid, f"images/{vid}.png", f"masks/{vid}.png", K, T, f"o{o}", lm))
+                ids.append(vid)
+            for i in range(views):
+                for j in range(views):
+                    if i != j:
+                        w.add_pair(ids[i], ids[j])
+    return out
+
+
+def render_tiny(
+    out: str | Path,
+    category: str = "car",
+    models: int = 2,
+    pairs_per_model: int = 2,
+    size: int = 64,
+    seed: int = 0,
+    backgrounds: str = "builtin",
+    **fields,
+) -> Path:
+    """Render a small dataset into ``out`` (no progress bar); returns ``out``.
+
+    2 models x 2 pairs at 64 px render in about a second after the first EGL context
+    of the process.
+    """
+    from kpn_core.render import render_dataset
+
+    return render_dataset(
+        out,
+        category=category,
+        models=models,
+        pairs_per_model=pairs_per_model,
+        size=size,
+        seed=seed,
+        backgrounds=backgrounds,
+        progress=False,
+        **fields,
+    )
