@@ -15,8 +15,10 @@ from torch import Tensor
 from torch.utils.data import Dataset as TorchDataset
 from torch.utils.data import Sampler
 
+from .augment import AugmentConfig, augment_view, view_rng
 from .dataset import Dataset, View, load_dataset
 from .geometry import orientation_points, project, relative_pose, scale_intrinsics, transform_points
+from .photos import background_files
 
 
 def read_rgb(path: str | os.PathLike) -> np.ndarray:
@@ -35,8 +37,19 @@ def read_mask(path: str | os.PathLike) -> np.ndarray:
     return m > 0
 
 
-def load_view(view: View, size: int | None = None) -> dict[str, Tensor]:
+def load_view(
+    view: View,
+    size: int | None = None,
+    augment: AugmentConfig | None = None,
+    rng: np.random.Generator | None = None,
+    backgrounds: list | None = None,
+) -> dict[str, Tensor]:
     """Image, mask and camera of one view as tensors, optionally resized to size x size.
+
+    With ``augment`` (and its generator ``rng``), the image is made by
+    :func:`kpn_core.augment.augment_view`: a new photo from ``backgrounds`` behind the
+    object, then camera effects. The mask and ``K`` are those of the stored view
+    (resized), whatever the augmentation.
 
     Returns:
         ``image`` (3, S, S) float32 in [0, 1]; ``mask`` (S, S) float32 0/1 (all ones
@@ -47,8 +60,14 @@ def load_view(view: View, size: int | None = None) -> dict[str, Tensor]:
     mask = read_mask(view.mask) if view.mask is not None else np.ones(rgb.shape[:2], bool)
     K = torch.from_numpy(view.K)
     h, w = rgb.shape[:2]
-    if size is not None and (h, w) != (size, size):
+    resize = size is not None and (h, w) != (size, size)
+    if augment is not None and augment.active:
+        if rng is None:
+            raise ValueError("load_view: augment needs its generator rng")
+        rgb = augment_view(rng, rgb, mask, (size, size) if resize else None, augment, backgrounds or [])
+    elif resize:
         rgb = cv2.resize(rgb, (size, size), interpolation=cv2.INTER_AREA)
+    if resize:
         mask = cv2.resize(mask.astype(np.uint8), (size, size), interpolation=cv2.INTER_NEAREST) > 0
         K = scale_intrinsics(K, size / w, size / h)
     return {
@@ -73,20 +92,52 @@ class PairDataset(TorchDataset):
       projections of the front/back points. Meaningful when the world frame is the
       canonical object frame (renders); see ``canonical``.
     * ``landmarks_a``, ``landmarks_b``: (L, 3) landmarks in each camera frame (L = 0 if none)
+
+    Index ``i`` is pair ``i % len(self)`` in epoch ``i // len(self)`` (what
+    :class:`PairBatchSampler` yields), so the same pair looks different in every
+    epoch when ``augment`` is given: view v of pair p in epoch e is made by
+    ``view_rng(seed, e, p, v)`` (:mod:`kpn_core.augment`), a new background photo
+    from ``backgrounds`` (default: the files of ``augment.backgrounds``) and camera
+    effects. Geometry (masks, K, poses, landmarks) never changes. Without
+    ``augment`` images are the stored ones, as they always were.
     """
 
-    def __init__(self, data: Dataset | str | os.PathLike, size: int | None = None, pairs: list | None = None):
+    def __init__(
+        self,
+        data: Dataset | str | os.PathLike,
+        size: int | None = None,
+        pairs: list | None = None,
+        augment: AugmentConfig | None = None,
+        backgrounds: list | None = None,
+        seed: int = 0,
+    ):
         self.data = data if isinstance(data, Dataset) else load_dataset(data)
         self.size = size
         self.pairs = list(self.data.pairs if pairs is None else pairs)
         self.canonical = self.data.canonical_frame
         self._front_back = orientation_points(torch.float32)
+        self.augment = augment if augment is not None and augment.active else None
+        self.seed = int(seed)
+        self.backgrounds: list[str] = []
+        if self.augment is not None:
+            self.augment.validate()
+            if self.augment.composites:
+                files = background_files(self.augment.backgrounds) if backgrounds is None else backgrounds
+                if not files:
+                    raise ValueError(f"augment.backgrounds {self.augment.backgrounds!r}: no background files")
+                self.backgrounds = [str(f) for f in files]
+                no_mask = [v.id for v in self.data.views.values() if v.mask is None]
+                if no_mask:
+                    raise ValueError(
+                        f"{self.data.root}: view {no_mask[0]} (and {len(no_mask) - 1} more) has no mask; "
+                        "compositing backgrounds needs masks (use augment.backgrounds='none')"
+                    )
 
     def __len__(self) -> int:
         return len(self.pairs)
 
-    def _view(self, view: View, tag: str) -> dict[str, Tensor]:
-        v = load_view(view, self.size)
+    def _view(self, view: View, tag: str, rng: np.random.Generator | None) -> dict[str, Tensor]:
+        v = load_view(view, self.size, self.augment, rng, self.backgrounds)
         T, K = v["cam_from_world"], v["K"]
         uv = project(transform_points(T, self._front_back), K)  # (2, 2)
         lm = (
@@ -98,9 +149,13 @@ class PairDataset(TorchDataset):
         return {f"{k}_{tag}": x for k, x in v.items()}
 
     def __getitem__(self, i: int) -> dict[str, Tensor]:
-        a, b = self.pairs[i]
-        item = self._view(self.data.views[a], "a")
-        item.update(self._view(self.data.views[b], "b"))
+        if i < 0:
+            raise IndexError(f"pair index {i} < 0")
+        epoch, p = divmod(int(i), len(self.pairs))
+        a, b = self.pairs[p]
+        rngs = [None, None] if self.augment is None else [view_rng(self.seed, epoch, p, v) for v in (0, 1)]
+        item = self._view(self.data.views[a], "a", rngs[0])
+        item.update(self._view(self.data.views[b], "b", rngs[1]))
         T_b_a = relative_pose(
             torch.from_numpy(self.data.views[a].cam_from_world), torch.from_numpy(self.data.views[b].cam_from_world)
         )  # in float64, then stored as float32
@@ -127,6 +182,10 @@ class PairBatchSampler(Sampler[list[int]]):
     not fill a batch on every process is dropped, so all processes take the same
     number of steps per epoch. Step s is batch ``s % per_epoch`` of epoch
     ``s // per_epoch``: starting at ``start_step`` reproduces a resumed run exactly.
+
+    Indices carry their epoch: pair p of epoch e is yielded as ``e * num_pairs + p``
+    (:class:`PairDataset` takes it modulo its length and draws that epoch's
+    augmentation from e).
     """
 
     def __init__(
@@ -144,7 +203,7 @@ class PairBatchSampler(Sampler[list[int]]):
         """This process's batches of one epoch."""
         g = torch.Generator().manual_seed(self.seed + epoch)
         perm = torch.randperm(self.num_pairs, generator=g).tolist()
-        mine = perm[self.rank :: self.world_size]
+        mine = [epoch * self.num_pairs + p for p in perm[self.rank :: self.world_size]]
         B = self.batch_size
         return [mine[i * B : (i + 1) * B] for i in range(self.per_epoch)]
 

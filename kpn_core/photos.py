@@ -70,7 +70,7 @@ def background_files(spec: str) -> list[Path]:
         return []
     if spec == "builtin":
         return builtin_background_files()
-    root = Path(spec)
+    root = Path(spec).expanduser()
     if not root.is_dir():
         raise FileNotFoundError(f"--backgrounds {spec}: not a directory (or 'builtin' / 'none')")
     files = sorted(p for p in root.rglob("*") if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)

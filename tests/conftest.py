@@ -18,3 +18,9 @@ def tiny(tmp_path_factory) -> Path:
 def tiny_car_dataset(tmp_path_factory) -> Path:
     """A session-wide car render: 3 models x 2 pairs, 64 px, builtin backgrounds, landmarks, preview."""
     return render_tiny(tmp_path_factory.mktemp("render") / "cars", models=3, preview=True)
+
+
+@pytest.fixture(scope="session")
+def black_car_dataset(tmp_path_factory) -> Path:
+    """A session-wide car render on black (the load-time compositing input): 2 models x 2 pairs, 64 px."""
+    return render_tiny(tmp_path_factory.mktemp("render") / "black-cars", models=2, backgrounds="none")
