@@ -73,6 +73,9 @@ def background_files(spec: str) -> list[Path]:
     root = Path(spec).expanduser()
     if not root.is_dir():
         raise FileNotFoundError(f"--backgrounds {spec}: not a directory (or 'builtin' / 'none')")
+    if (root / "manifest.json").is_file() and (root / "train").is_dir() and (root / "heldout").is_dir():
+        # a pool from `kpn backgrounds fetch`: taking all of it would mix held-out photos into training
+        raise ValueError(f"--backgrounds {spec}: a background pool; use {root / 'train'} or {root / 'heldout'}")
     files = sorted(p for p in root.rglob("*") if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
     if not files:
         raise ValueError(f"--backgrounds {spec}: no images ({', '.join(IMAGE_SUFFIXES)}) found")

@@ -25,7 +25,7 @@ from ..checkpoint import CheckpointError
 from ..dataset import DatasetError
 
 # Order shown in --help. A subcommand appears once its module exists.
-SUBCOMMANDS = ("render", "train", "eval", "predict", "export", "finetune")
+SUBCOMMANDS = ("render", "train", "eval", "predict", "export", "finetune", "backgrounds")
 USER_ERRORS = (DatasetError, CheckpointError, FileExistsError, FileNotFoundError, ValueError)
 
 
