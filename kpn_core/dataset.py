@@ -15,9 +15,12 @@ validates every record and raises :class:`DatasetError` naming the file and line
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import os
+import re
 import shutil
+import struct
 import tempfile
 from collections.abc import Iterable
 from dataclasses import dataclass, field
@@ -26,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from .files import umask_mode
+from .files import OutputLock, rename_noreplace, umask_mode
 
 FORMAT_NAME = "kpn-dataset"
 FORMAT_VERSION = 1
@@ -139,6 +142,132 @@ def _read_jsonl(path: Path) -> Iterable[tuple[int, dict]]:
             yield lineno, record
 
 
+def _confined(root: Path, rel: Any, what: str, where: str) -> Path:
+    """``root / rel`` if it names a file inside the dataset folder, symlinks resolved.
+
+    Absolute paths, ``..`` escapes and symlinks leading out of ``root`` are refused:
+    a dataset is a folder, and a consumer must never read (train on, or copy into a
+    report) a file outside it because a record said so.
+    """
+    if not isinstance(rel, str) or not rel:
+        raise DatasetError(f"{where}: {what} must be a non-empty relative path, got {rel!r}")
+    if os.path.isabs(rel):
+        raise DatasetError(f"{where}: {what} path {rel!r} is absolute; paths must be relative to the dataset folder")
+    path = root / rel
+    real_root = os.path.realpath(root)
+    real = os.path.realpath(path)
+    if os.path.commonpath([real_root, real]) != real_root:
+        raise DatasetError(f"{where}: {what} path {rel!r} resolves outside the dataset folder {root} (to {real})")
+    return path
+
+
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+PNG_IEND = b"\x00\x00\x00\x00IEND\xaeB`\x82"
+
+
+def png_header(path: str | os.PathLike) -> tuple[int, int]:
+    """(H, W) of a complete PNG file, read from its header; checks the file ends with IEND.
+
+    A cheap check (two small reads) that every file of a dataset is a whole PNG of the
+    right size, done at load so a bad file is found before training, not hours in.
+
+    Raises:
+        ValueError: not a regular file, not a PNG, or truncated (the reason names the file).
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise ValueError(f"{p}: not a regular file")
+    with p.open("rb") as f:
+        head = f.read(24)
+        if len(head) < 24 or head[:8] != PNG_SIGNATURE or head[12:16] != b"IHDR":
+            raise ValueError(f"{p}: not a PNG file")
+        w, h = struct.unpack(">II", head[16:24])
+        f.seek(0, os.SEEK_END)
+        if f.tell() < 24 + len(PNG_IEND):
+            raise ValueError(f"{p}: truncated PNG file")
+        f.seek(-len(PNG_IEND), os.SEEK_END)
+        if f.read() != PNG_IEND:
+            raise ValueError(f"{p}: truncated PNG file (no IEND chunk at its end)")
+    if w == 0 or h == 0:
+        raise ValueError(f"{p}: PNG of size {w}x{h}")
+    return int(h), int(w)
+
+
+JPEG_SUFFIXES = (".jpg", ".jpeg", ".jpe", ".jfif")
+
+
+def check_image_file(path: str | os.PathLike) -> Path:
+    """Refuse what must not be decoded as an image: a missing or non-regular file (a FIFO
+    would block ``imread`` forever, a device could be endless) or a truncated JPEG.
+
+    libjpeg decodes a truncated JPEG to an image that is grey below the cut and only
+    prints a warning; here a JPEG must end with its EOI marker (``FF D9``, trailing
+    zero padding allowed), and one with other bytes after it (some cameras append
+    data) is decoded by Pillow, which raises on a truncated file. A truncated PNG is
+    refused by the decoder itself (``cv2.imread`` returns None).
+
+    Returns:
+        ``path`` as a Path.
+    Raises:
+        ValueError: naming the file and the problem.
+    """
+    p = Path(path)
+    try:
+        st = os.stat(p)
+    except FileNotFoundError:
+        raise ValueError(f"{p}: no such file") from None
+    except OSError as e:
+        raise ValueError(f"{p}: cannot be read ({e.strerror})") from None
+    import stat as _stat
+
+    if not _stat.S_ISREG(st.st_mode):
+        raise ValueError(f"{p}: not a regular file (a pipe, device or folder is not read as an image)")
+    try:
+        with p.open("rb") as f:
+            head = f.read(3)
+            if head[:2] != b"\xff\xd8":
+                return p
+            f.seek(max(0, st.st_size - 4096))
+            tail = f.read().rstrip(b"\x00")
+    except OSError as e:
+        raise ValueError(f"{p}: cannot be read ({e.strerror})") from None
+    if tail.endswith(b"\xff\xd9"):
+        return p
+    try:
+        from PIL import Image, ImageFile
+
+        ImageFile.LOAD_TRUNCATED_IMAGES = False
+        with Image.open(p) as im:
+            im.load()
+    except Exception as e:  # OSError "image file is truncated", SyntaxError, ...
+        why = str(e).splitlines()[0] if str(e) else type(e).__name__
+        raise ValueError(f"{p}: truncated or corrupt JPEG ({why})") from None
+    return p
+
+
+def _check_image_files(views: dict[str, View], sources: dict[str, str], size: tuple[int, int]) -> None:
+    """Every image and mask a whole PNG of ``size`` (H, W); all problems reported at once."""
+    problems: list[str] = []
+    for view in views.values():
+        for p, what in ((view.image, "image"), (view.mask, "mask")):
+            if p is None:
+                continue
+            try:
+                hw = png_header(p)
+            except (ValueError, OSError) as e:
+                problems.append(f"{sources[view.id]}: {what} {e}")
+                continue
+            if hw != size:
+                problems.append(
+                    f"{sources[view.id]}: {what} {p} is {hw[1]}x{hw[0]}, but meta.json image_size says "
+                    f"{size[1]}x{size[0]} (W x H)"
+                )
+    if problems:
+        shown = "; ".join(problems[:5])
+        more = f"; and {len(problems) - 5} more" if len(problems) > 5 else ""
+        raise DatasetError(f"{len(problems)} bad image file(s): {shown}{more}")
+
+
 def validate_meta(meta: Any, where: str) -> dict:
     """Check a meta.json object; returns it unchanged."""
     if not isinstance(meta, dict):
@@ -171,8 +300,8 @@ def parse_view(record: dict, root: Path, where: str, n_landmarks: int | None, ch
     _check_K(K, where)
     T = _matrix(record["cam_from_world"], (4, 4), "cam_from_world", where)
     _check_rigid(T, where)
-    image = root / str(record["image"])
-    mask = None if record["mask"] is None else root / str(record["mask"])
+    image = _confined(root, record["image"], "image", where)
+    mask = None if record["mask"] is None else _confined(root, record["mask"], "mask", where)
     if check_files:
         for p, what in ((image, "image"), (mask, "mask")):
             if p is not None and not p.is_file():
@@ -193,9 +322,12 @@ def load_dataset(root: str | os.PathLike, check_files: bool = True) -> Dataset:
 
     Args:
         root: the dataset directory.
-        check_files: also check that every image and mask file exists.
+        check_files: also check that every image and mask file is a whole PNG of the
+            size ``meta.json`` gives (header and end read, not decoded); all bad files
+            are reported in one error.
     Raises:
-        DatasetError: naming the file (and line) of the first problem found.
+        DatasetError: naming the file (and line) of the first problem found. Image and
+        mask paths must resolve inside ``root`` (symlinks included) whatever ``check_files``.
     """
     root = Path(root)
     if not root.is_dir():
@@ -211,6 +343,7 @@ def load_dataset(root: str | os.PathLike, check_files: bool = True) -> Dataset:
     n_lm = len(meta["landmark_names"]) or None
 
     views: dict[str, View] = {}
+    sources: dict[str, str] = {}
     views_path = root / "views.jsonl"
     for lineno, record in _read_jsonl(views_path):
         where = f"{views_path}:{lineno}"
@@ -218,8 +351,11 @@ def load_dataset(root: str | os.PathLike, check_files: bool = True) -> Dataset:
         if view.id in views:
             raise DatasetError(f"{where}: duplicate view id {view.id!r}")
         views[view.id] = view
+        sources[view.id] = where
     if not views:
         raise DatasetError(f"{views_path}: no views")
+    if check_files:
+        _check_image_files(views, sources, (int(meta["image_size"][0]), int(meta["image_size"][1])))
 
     pairs: list[tuple[str, str]] = []
     pairs_path = root / "pairs.jsonl"
@@ -231,6 +367,8 @@ def load_dataset(root: str | os.PathLike, check_files: bool = True) -> Dataset:
             if record[key] not in views:
                 raise DatasetError(f"{where}: {key} = {record[key]!r} is not a view id in views.jsonl")
         a, b = views[record["a"]], views[record["b"]]
+        if a.id == b.id:
+            raise DatasetError(f"{where}: pair of view {a.id!r} with itself (a and b must differ)")
         if a.object != b.object:
             raise DatasetError(f"{where}: pair joins views of different objects ({a.object!r}, {b.object!r})")
         pairs.append((a.id, b.id))
@@ -272,6 +410,16 @@ def view_record(
     return rec
 
 
+def is_dataset(path: str | os.PathLike) -> bool:
+    """Whether ``path`` is a folder whose meta.json says it is a kpn dataset (what
+    ``overwrite`` may replace)."""
+    meta = Path(path) / "meta.json"
+    try:
+        return Path(path).is_dir() and json.loads(meta.read_text()).get("format") == FORMAT_NAME
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
 class DatasetWriter:
     """Build a dataset in a temporary directory and move it into place atomically.
 
@@ -284,23 +432,59 @@ class DatasetWriter:
         # commit happens on a clean exit of the with-block; on an exception the
         # temporary directory is deleted and ``out`` is left untouched.
 
-    ``out`` must not exist unless ``overwrite`` is true; then the old dataset is
-    replaced only after the new one is complete.
+    ``out`` must not exist unless ``overwrite`` is true, and then it must be a kpn
+    dataset (``meta.json`` says so) or an empty folder: a folder of anything else is
+    never deleted. The old dataset is replaced only after the new one is complete.
+    While writing, ``.<out name>.kpn-lock`` next to ``out`` is locked, so a second
+    writer into the same ``out`` fails at once; something that appears at ``out``
+    meanwhile is never replaced (without ``overwrite``) and the commit fails instead.
+    Temporary folders ``.kpn-tmp-<out name>.XXXXXXXX`` left by a killed writer are
+    removed by the next writer of the same ``out``.
     """
 
     def __init__(self, out: str | os.PathLike, meta: dict, overwrite: bool = False):
         self.out = Path(out)
-        if self.out.exists() and not overwrite:
-            raise FileExistsError(f"{self.out} already exists (pass overwrite / --force to replace it)")
+        self.overwrite = overwrite
+        self._check_replaceable()
         self.meta = validate_meta(
             {"format": FORMAT_NAME, "version": FORMAT_VERSION, **meta}, "meta given to DatasetWriter"
         )
         self.out.parent.mkdir(parents=True, exist_ok=True)
-        self.tmp = Path(tempfile.mkdtemp(prefix=f".kpn-tmp-{self.out.name}-", dir=self.out.parent))
-        self._views = (self.tmp / "views.jsonl").open("w")
-        self._pairs = (self.tmp / "pairs.jsonl").open("w")
-        self._ids: set[str] = set()
+        self._lock = OutputLock(self.out, "dataset")
         self._committed = False
+        self._views = self._pairs = None
+        try:
+            self._check_replaceable()  # again, now that no other kpn writer can change it
+            self._remove_stale()
+            self.tmp = Path(tempfile.mkdtemp(prefix=f".kpn-tmp-{self.out.name}.", dir=self.out.parent))
+            self._views = (self.tmp / "views.jsonl").open("w")
+            self._pairs = (self.tmp / "pairs.jsonl").open("w")
+        except BaseException:
+            if hasattr(self, "tmp"):
+                shutil.rmtree(self.tmp, ignore_errors=True)
+            self._lock.release()
+            raise
+        self._ids: set[str] = set()
+
+    def _check_replaceable(self) -> None:
+        if not os.path.lexists(self.out):
+            return
+        if not self.overwrite:
+            raise FileExistsError(f"{self.out} already exists (pass overwrite / --force to replace it)")
+        if self.out.is_symlink() or not self.out.is_dir():
+            raise FileExistsError(f"{self.out} exists and is not a kpn dataset folder; refusing to replace it")
+        if not is_dataset(self.out) and any(self.out.iterdir()):
+            raise FileExistsError(
+                f"{self.out} exists and is not a kpn dataset (no kpn meta.json); refusing to replace it "
+                f"even with --force: remove it yourself or choose another path"
+            )
+
+    def _remove_stale(self) -> None:
+        """Temporary folders of an earlier, killed writer of this ``out`` (we hold the lock)."""
+        pattern = re.compile(rf"^\.kpn-(tmp|old)-{re.escape(self.out.name)}\.[a-z0-9_]{{8}}$")
+        for p in self.out.parent.iterdir():
+            if pattern.match(p.name) and p.is_dir() and not p.is_symlink():
+                shutil.rmtree(p, ignore_errors=True)
 
     @property
     def root(self) -> Path:
@@ -319,40 +503,65 @@ class DatasetWriter:
 
         img = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2BGR)
         if not cv2.imwrite(str(self.path(rel)), img):
-            raise OSError(f"could not write {rel}")
+            raise OSError(f"could not write {self.tmp / rel} (disk full or not writable?)")
         return rel
 
     def add_view(self, record: dict) -> None:
         if record["id"] in self._ids:
             raise ValueError(f"duplicate view id {record['id']!r}")
         self._ids.add(record["id"])
-        self._views.write(json.dumps(record, separators=(",", ":")) + "\n")
+        self._views.write(json.dumps(record, separators=(",", ":"), allow_nan=False) + "\n")
 
     def add_pair(self, a: str, b: str) -> None:
         self._pairs.write(json.dumps({"a": a, "b": b}) + "\n")
 
     def commit(self) -> Path:
-        """Validate what was written and move it to ``out``; returns ``out``."""
+        """Validate what was written and move it to ``out``; returns ``out``.
+
+        Raises:
+            FileExistsError: something that is not ours appeared at ``out`` meanwhile.
+        """
         self._views.close()
         self._pairs.close()
-        (self.tmp / "meta.json").write_text(json.dumps(self.meta, indent=2) + "\n")
+        (self.tmp / "meta.json").write_text(json.dumps(self.meta, indent=2, allow_nan=False) + "\n")
         load_dataset(self.tmp)  # never publish something our own loader rejects
         os.chmod(self.tmp, umask_mode(0o777))  # mkdtemp made it 0700
-        if self.out.exists():
-            old = self.out.with_name(f".kpn-tmp-old-{self.out.name}-{os.getpid()}")
-            os.rename(self.out, old)
-            os.rename(self.tmp, self.out)
+        try:
+            self._check_replaceable()
+        except FileExistsError as e:
+            raise FileExistsError(f"{e} (it appeared while the dataset was being written)") from None
+        if os.path.lexists(self.out):
+            old = Path(tempfile.mkdtemp(prefix=f".kpn-old-{self.out.name}.", dir=self.out.parent))
+            os.rename(self.out, old / "data")  # a rename inside one folder: atomic
+            try:
+                rename_noreplace(self.tmp, self.out)
+            except BaseException:
+                os.rename(old / "data", self.out)  # put the old one back
+                shutil.rmtree(old, ignore_errors=True)
+                raise
             shutil.rmtree(old, ignore_errors=True)
         else:
-            os.rename(self.tmp, self.out)
+            try:
+                rename_noreplace(self.tmp, self.out)
+            except FileExistsError:
+                raise FileExistsError(
+                    f"{self.out} appeared while the dataset was being written; not replaced"
+                ) from None
         self._committed = True
+        self._lock.release()
         return self.out
 
     def abort(self) -> None:
-        for f in (self._views, self._pairs):
-            if not f.closed:
-                f.close()
-        shutil.rmtree(self.tmp, ignore_errors=True)
+        """Remove the temporary folder and release the lock, even when closing files fails
+        (a full disk makes the final flush fail)."""
+        try:
+            for f in (self._views, self._pairs):
+                if f is not None and not f.closed:
+                    with contextlib.suppress(OSError):
+                        f.close()
+        finally:
+            shutil.rmtree(self.tmp, ignore_errors=True)
+            self._lock.release()
 
     def __enter__(self) -> DatasetWriter:
         return self
@@ -366,4 +575,3 @@ class DatasetWriter:
                 raise
         elif not self._committed:
             self.abort()
-

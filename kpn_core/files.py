@@ -10,7 +10,11 @@ anything heavy is installed.
 
 from __future__ import annotations
 
+import ctypes
+import errno
+import fcntl
 import json
+import math
 import os
 import tempfile
 from collections.abc import Callable
@@ -88,6 +92,108 @@ def write_bytes(path: str | os.PathLike, data: bytes, mode: int | None = None) -
     return atomic_write(path, lambda tmp: tmp.write_bytes(data), mode)
 
 
+def json_safe(data: Any, default: Callable[[Any], Any] | None = None) -> Any:
+    """``data`` with every non-finite float (NaN, infinity) replaced by None.
+
+    Strict JSON has no NaN or Infinity (``json.dumps`` would write bare ``NaN``,
+    which other parsers reject), and an undefined figure (a mean over nothing, an
+    error without points) is honestly *null*. Objects with ``tolist`` (numpy arrays
+    and scalars) and those ``default`` converts are converted first.
+    """
+    if isinstance(data, float):
+        return data if math.isfinite(data) else None
+    if isinstance(data, dict):
+        return {k: json_safe(v, default) for k, v in data.items()}
+    if isinstance(data, list | tuple):
+        return [json_safe(v, default) for v in data]
+    if data is None or isinstance(data, str | int | bool):
+        return data
+    if hasattr(data, "tolist"):
+        return json_safe(data.tolist(), default)
+    if default is not None:
+        return json_safe(default(data), None)
+    return data
+
+
+def json_text(data: Any, default: Callable[[Any], Any] | None = None, indent: int | None = 2) -> str:
+    """Strict JSON text of ``data`` (non-finite numbers as null, see :func:`json_safe`)."""
+    return json.dumps(json_safe(data, default), indent=indent, allow_nan=False) + "\n"
+
+
 def write_json(path: str | os.PathLike, data: Any, default: Callable[[Any], Any] | None = None) -> Path:
-    """Write ``data`` as indented JSON (strict: no NaN or infinity) atomically."""
-    return write_text(path, json.dumps(data, indent=2, allow_nan=False, default=default) + "\n")
+    """Write ``data`` as indented strict JSON atomically: non-finite numbers become null."""
+    return write_text(path, json_text(data, default))
+
+
+def rename_noreplace(src: str | os.PathLike, dst: str | os.PathLike) -> None:
+    """Rename ``src`` to ``dst`` only if nothing is at ``dst``, atomically where the OS can.
+
+    Plain ``os.rename`` of a directory silently replaces an empty directory at ``dst``.
+    On Linux this uses ``renameat2(RENAME_NOREPLACE)``; elsewhere (or on a file system
+    without it) a check just before the rename.
+
+    Raises:
+        FileExistsError: something is at ``dst``.
+    """
+    src_b, dst_b = os.fsencode(src), os.fsencode(dst)
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        renameat2 = libc.renameat2
+    except (OSError, AttributeError):
+        renameat2 = None
+    if renameat2 is not None:
+        at_fdcwd, rename_noreplace_flag = -100, 1
+        if renameat2(at_fdcwd, src_b, at_fdcwd, dst_b, rename_noreplace_flag) == 0:
+            return
+        err = ctypes.get_errno()
+        if err == errno.EEXIST:
+            raise FileExistsError(err, os.strerror(err), os.fsdecode(dst_b))
+        if err not in (errno.ENOSYS, errno.EINVAL, errno.EPERM):
+            raise OSError(err, os.strerror(err), os.fsdecode(dst_b))
+    if os.path.lexists(dst):
+        raise FileExistsError(errno.EEXIST, os.strerror(errno.EEXIST), os.fsdecode(dst_b))
+    os.rename(src, dst)
+
+
+class OutputLock:
+    """An exclusive claim on an output path: ``.<name>.kpn-lock`` next to it, ``flock``-ed.
+
+    The lock is released when the process ends however it ends (the kernel drops
+    ``flock`` locks), so a killed writer never blocks the next one. A second writer
+    gets a FileExistsError naming the holder's PID.
+    """
+
+    def __init__(self, out: str | os.PathLike, what: str = "output", suffix: str = "kpn-lock"):
+        self.out = Path(out)
+        self.path = self.out.with_name(f".{self.out.name}.{suffix}")
+        self.fd: int | None = None
+        for _ in range(10):
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, umask_mode(0o666))
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
+                os.close(fd)
+                raise FileExistsError(
+                    f"{self.out}: another kpn process (PID {holder}) is writing this {what}; "
+                    f"wait for it or choose another path"
+                ) from None
+            try:  # the holder may have removed the file just before we locked it: lock the one that is there
+                same = os.stat(self.path).st_ino == os.fstat(fd).st_ino
+            except FileNotFoundError:
+                same = False
+            if same:
+                os.ftruncate(fd, 0)
+                os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+                self.fd = fd
+                return
+            os.close(fd)
+        raise FileExistsError(f"{self.out}: could not lock {self.path}")
+
+    def release(self) -> None:
+        if self.fd is not None:
+            try:
+                self.path.unlink(missing_ok=True)
+            finally:
+                os.close(self.fd)
+                self.fd = None

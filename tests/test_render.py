@@ -466,7 +466,7 @@ def test_killed_worker_leaves_nothing(tmp_path):
     victim, deadline = None, time.time() + 60
     while victim is None and time.time() < deadline and thread.is_alive():
         time.sleep(0.1)
-        if list(tmp_path.glob(".kpn-tmp-out-*/images/*/v001.png")):  # workers are writing
+        if list(tmp_path.glob(".kpn-tmp-out.*/images/*/v001.png")):  # workers are writing
             victim = _grandchild(os.getpid())
     assert victim is not None, "no render worker found"
     os.kill(victim, signal.SIGKILL)
