@@ -1,7 +1,8 @@
 """``sfm-labels``: relative-pose labels for real image sequences (a thin layer over pipeline.build).
 
-Exit status: 0 labels written; 2 bad arguments or input; 3 refused by the quality
-gates; 4 COLMAP crashed or timed out. The last line on stderr says why.
+Exit status: 0 labels written; 2 bad arguments or input (or any other error); 3
+refused by the quality gates; 4 COLMAP crashed or timed out; 130 Ctrl-C; 143 SIGTERM.
+The last line on stderr says why; ``-v`` adds the traceback of an error.
 """
 from __future__ import annotations
 
@@ -10,13 +11,13 @@ import logging
 import sys
 from pathlib import Path
 
-from kpn_core.dataset import DatasetError
+from kpn_core.errors import run_command
 
 from .camera import CAMERA_MODELS
 from .export import write_json
 from .gates import GateConfig
 from .images import InputError
-from .pipeline import BuildConfig, Refused, build
+from .pipeline import BuildConfig, Refused, build, check_apart
 from .reconstruct import ReconstructionError
 
 EXIT_OK, EXIT_INPUT, EXIT_REFUSED, EXIT_CRASH = 0, 2, 3, 4
@@ -132,17 +133,18 @@ def _fail(code: int, message: str) -> int:
 
 
 def cmd_build(args: argparse.Namespace) -> int:
+    cfg = config_from_args(args)
+    if args.report is not None:
+        if args.report.is_dir():
+            raise InputError(f"--report {args.report}: is a folder (give a file name, e.g. report.json)")
+        inputs = {"--images": cfg.images if cfg.video is None else None, "--masks": cfg.masks, "--video": cfg.video}
+        check_apart(inputs, {"--report": args.report})
     try:
-        cfg = config_from_args(args)
         out, report = build(cfg)
     except Refused as e:
         if args.report:
             write_json(args.report, e.report)
         return _fail(EXIT_REFUSED, "refused: " + "; ".join(e.reasons))
-    except ReconstructionError as e:
-        return _fail(EXIT_CRASH, str(e))
-    except (InputError, DatasetError, FileExistsError, FileNotFoundError, ValueError) as e:
-        return _fail(EXIT_INPUT, str(e))
     if args.report:
         write_json(args.report, report)
     rec = report["reconstruction"]
@@ -158,11 +160,11 @@ def cmd_build(args: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    logging.basicConfig(
-        level=logging.INFO if getattr(args, "verbose", False) else logging.WARNING,
-        format="sfm-labels: %(message)s",
-    )
-    return args.func(args)
+    verbose = getattr(args, "verbose", False)
+    logging.basicConfig(level=logging.INFO if verbose else logging.WARNING, format="sfm-labels: %(message)s")
+    # One error path (kpn_core.errors): a line naming the culprit, the traceback only with -v.
+    return run_command("sfm-labels", lambda: args.func(args), verbose,
+                       exit_codes=[(ReconstructionError, EXIT_CRASH)])
 
 
 if __name__ == "__main__":

@@ -63,6 +63,8 @@ class GateConfig:
                 changes[name] = typ(value)
             except ValueError:
                 raise ValueError(f"--gate {item!r}: {value!r} is not a valid {typ.__name__}") from None
+            if not math.isfinite(changes[name]):
+                raise ValueError(f"--gate {item!r}: the threshold must be a finite number")
         return dataclasses.replace(self, **changes)
 
 

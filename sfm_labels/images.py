@@ -17,6 +17,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from kpn_core.dataset import check_image_file
+
 logger = logging.getLogger(__name__)
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm")
@@ -176,6 +178,10 @@ def _stage(
         mask_path = None
         if masks_dir is not None:
             src_mask = _mask_for(masks_dir, stem)
+            try:
+                check_image_file(src_mask)
+            except ValueError as e:
+                raise InputError(str(e)) from None
             m = cv2.imread(str(src_mask), cv2.IMREAD_GRAYSCALE)
             if m is None:
                 raise InputError(f"{src_mask}: not a readable mask image")
@@ -222,6 +228,13 @@ def stage_images(
 
     def decoded() -> Iterator[tuple[str, str, np.ndarray]]:
         for path in readable:
+            try:
+                check_image_file(path)  # a truncated JPEG decodes half grey with only a libjpeg warning
+            except ValueError as e:
+                reason = str(e).split(": ", 1)[-1]
+                logger.warning("skipping %s: %s", path.name, reason)
+                skipped.append({"file": path.name, "reason": reason})
+                continue
             img = cv2.imread(str(path), cv2.IMREAD_COLOR)
             if img is None:  # a valid header but a truncated or corrupt body
                 logger.warning("skipping %s: cannot be decoded", path.name)

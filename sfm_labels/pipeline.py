@@ -12,7 +12,9 @@ The user's input is only read; ``out`` appears only when labels were written.
 from __future__ import annotations
 
 import logging
+import math
 import os
+import re
 import shutil
 import tempfile
 import time
@@ -25,6 +27,7 @@ import numpy as np
 from tqdm import tqdm
 
 from kpn_core.config import DEFAULT_CAMERA_DISTANCE, ModelConfig
+from kpn_core.dataset import OutputLock
 
 from . import export
 from . import gates as G
@@ -105,8 +108,14 @@ class BuildConfig:
             raise I.InputError(f"--mapper must be incremental or global, got {self.mapper!r}")
         if self.camera_model not in CAMERA_MODELS:
             raise I.InputError(f"--camera-model {self.camera_model!r} is not one of {', '.join(CAMERA_MODELS)}")
-        if self.size < 8:
-            raise I.InputError(f"--size must be at least 8, got {self.size}")
+        if not 8 <= self.size <= MAX_SIZE:
+            raise I.InputError(f"--size must be in [8, {MAX_SIZE}], got {self.size}")
+        if not (math.isfinite(self.margin) and 0 <= self.margin <= MAX_MARGIN):
+            raise I.InputError(
+                f"--margin must be in [0, {MAX_MARGIN:g}] (a fraction of the object's size), got {self.margin}"
+            )
+        if not self.timeout > 0:
+            raise I.InputError(f"--timeout must be positive, got {self.timeout}")
         if self.focal is not None and not self.focal > 0:
             raise I.InputError(f"--focal must be positive, got {self.focal}")
         if 0 < self.max_image_size < 64:
@@ -119,11 +128,52 @@ class BuildConfig:
             export.parse_pairs(str(self.pairs))
         except ValueError as e:
             raise I.InputError(str(e)) from None
-        if Path(self.out).exists() and not self.force:
+        if self.video is not None and not Path(self.video).is_file():
+            raise I.InputError(f"--video {self.video}: no such video file")
+        inputs = {"--video": self.video, "--masks": self.masks}
+        if self.video is None:
+            inputs["--images"] = self.images
+        outputs = {"--out": self.out, "--work": self.work}
+        if self.video is not None:
+            outputs["--images"] = self.images  # receives the frames
+        check_apart(inputs, outputs)
+        if self.work is not None and _overlap(Path(self.work), Path(self.out)):
+            raise I.InputError(f"--work {self.work} overlaps --out {self.out}: give them separate folders")
+        if os.path.lexists(self.out) and not self.force:
             raise FileExistsError(f"{self.out} already exists (pass --force to replace it)")
         images = None if self.images is None else Path(self.images)
         if self.video is not None and images is not None and images.is_dir() and any(images.iterdir()):
             raise I.InputError(f"--images {images}: with --video it receives the frames, so it must be empty or new")
+
+
+MAX_MARGIN = 3.0  # crop padding per side; beyond it the object is a speck in a view of background
+MAX_SIZE = 4096
+
+
+def _overlap(a: Path, b: Path) -> bool:
+    """Whether ``a`` and ``b`` are the same path or one lies inside the other (symlinks resolved)."""
+    ra, rb = Path(os.path.realpath(a)), Path(os.path.realpath(b))
+    return ra == rb or ra.is_relative_to(rb) or rb.is_relative_to(ra)
+
+
+def check_apart(inputs: dict[str, Path | None], outputs: dict[str, Path | None]) -> None:
+    """Refuse an output (folder or file) that is, contains or lies inside an input.
+
+    The user's input is read-only: ``--work P --images P/images`` (COLMAP's usual
+    layout) would otherwise stage resized copies over the original photos.
+
+    Raises:
+        InputError: naming both flags.
+    """
+    for oname, o in outputs.items():
+        if o is None:
+            continue
+        for iname, i in inputs.items():
+            if i is not None and _overlap(Path(o), Path(i)):
+                raise I.InputError(
+                    f"{oname} {o} overlaps {iname} {i}: inputs are only read, so outputs must lie outside them "
+                    f"(and not contain them)"
+                )
 
 
 class _Timer:
@@ -162,8 +212,39 @@ def build(cfg: BuildConfig) -> tuple[Path, dict]:
     t_start = time.perf_counter()
     threads = cfg.threads or os.cpu_count() or 1
     pairs_mode = export.parse_pairs(str(cfg.pairs))
-    work = Path(cfg.work) if cfg.work else Path(tempfile.mkdtemp(prefix="sfm-labels-"))
-    work.mkdir(parents=True, exist_ok=True)
+    out = Path(cfg.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    lock = OutputLock(out, "sfm-labels output", suffix="sfm-lock")  # one build per --out at a time
+    try:
+        _remove_stale_work(out)
+        if cfg.work:
+            work = Path(cfg.work)
+        else:  # next to --out, where a run killed outright leaves it for the next run to remove
+            work = Path(tempfile.mkdtemp(prefix=f"{WORK_PREFIX}{out.name}.", dir=out.parent))
+        work.mkdir(parents=True, exist_ok=True)
+        return _build_in(cfg, work, threads, pairs_mode, t_start)
+    finally:
+        lock.release()
+
+
+WORK_PREFIX = ".sfm-labels-work-"
+
+
+def _remove_stale_work(out: Path) -> None:
+    """Workspaces a killed run for the same ``out`` left behind (the caller holds the lock).
+
+    The temporary COLMAP workspace lives next to ``out`` as
+    ``.sfm-labels-work-<out name>.XXXXXXXX``, so a run killed outright (SIGKILL,
+    power loss) leaves it where the next run for that ``out`` finds and removes it.
+    """
+    pattern = re.compile(rf"^{re.escape(WORK_PREFIX)}{re.escape(out.name)}\.[a-z0-9_]{{8}}$")
+    for p in out.parent.iterdir():
+        if pattern.match(p.name) and p.is_dir() and not p.is_symlink():
+            logger.info("removing the workspace of an interrupted run: %s", p)
+            shutil.rmtree(p, ignore_errors=True)
+
+
+def _build_in(cfg: BuildConfig, work: Path, threads: int, pairs_mode, t_start: float) -> tuple[Path, dict]:
     timer = _Timer()
     report: dict = {"status": "running", "options": _options(cfg, threads), "gates": []}
     keep_work = cfg.work is not None
@@ -174,7 +255,8 @@ def build(cfg: BuildConfig) -> tuple[Path, dict]:
         raise
     except R.ReconstructionError:
         keep_work = True  # the logs (and the features computed so far) are what the user needs now
-        logger.warning("kept COLMAP's workspace for inspection: %s", work)
+        logger.warning("kept COLMAP's workspace for inspection: %s%s", work,
+                       "" if cfg.work else " (the next run for this --out removes it)")
         raise
     finally:
         report.setdefault("timings_s", dict(timer.seconds))

@@ -64,7 +64,7 @@ def run_stage(stage: str, params: dict, work: Path, timeout: float = DEFAULT_TIM
     work.mkdir(parents=True, exist_ok=True)
     spec, log = work / f"{stage}.json", work / f"{stage}.log"
     spec.write_text(json.dumps({"stage": stage, **params}))
-    env = dict(os.environ, GLOG_logtostderr="1", GLOG_minloglevel="0")
+    env = dict(os.environ, GLOG_logtostderr="1", GLOG_minloglevel="0", SFM_LABELS_PARENT_PID=str(os.getpid()))
     with log.open("w") as logf:
         proc = subprocess.Popen(
             [sys.executable, "-m", "sfm_labels.worker", str(spec)],

@@ -4,11 +4,15 @@ COLMAP aborts the whole process on some failures (glog CHECKs) instead of raisin
 so every native stage runs here, in a process of its own: a crash or a hang costs
 the parent nothing but this process (see :func:`sfm_labels.reconstruct.run_stage`).
 The parameters are a JSON object with a ``stage`` key; the exit status is 0 on
-success, and anything COLMAP prints goes to the stage's log file.
+success, and anything COLMAP prints goes to the stage's log file. The worker leads a
+session of its own (the terminal's Ctrl-C goes to the parent, which kills it) and
+dies with its parent (``kpn_core.procs.die_with_parent``), so a parent killed by
+SIGKILL leaves no COLMAP running.
 """
 from __future__ import annotations
 
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -87,8 +91,15 @@ def mapping(p: dict) -> None:
 STAGES = {"features": features, "match": match, "map": mapping}
 
 
+PARENT_ENV = "SFM_LABELS_PARENT_PID"
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
+    if os.environ.get(PARENT_ENV):  # started by run_stage: never outlive it (it may be SIGKILLed)
+        from kpn_core.procs import die_with_parent
+
+        die_with_parent(int(os.environ[PARENT_ENV]))
     params = json.loads(Path(argv[0]).read_text())
     STAGES[params["stage"]](params)
     return 0
