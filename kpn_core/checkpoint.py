@@ -16,7 +16,7 @@ import torch
 from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
 
-from .config import ModelConfig, from_dict, to_dict
+from .config import ModelConfig, check_model_config, from_dict, to_dict
 from .files import atomic_write
 from .model import KeypointNet
 
@@ -66,8 +66,19 @@ def read_header(path: str | os.PathLike) -> tuple[ModelConfig, dict]:
         raise CheckpointError(f"{p}: not a readable model file ({e})") from None
     if "kpn_model_config" not in meta:
         raise CheckpointError(f"{p}: safetensors file without a kpn model configuration")
-    cfg = from_dict(ModelConfig, json.loads(meta["kpn_model_config"]))
-    return cfg, json.loads(meta.get("kpn_info", "{}"))
+    try:
+        raw = json.loads(meta["kpn_model_config"])
+        info = json.loads(meta.get("kpn_info", "{}"))
+    except json.JSONDecodeError as e:
+        raise CheckpointError(f"{p}: the kpn header is not valid JSON ({e.msg})") from None
+    if not isinstance(raw, dict) or not isinstance(info, dict):
+        raise CheckpointError(f"{p}: the kpn header must hold JSON objects")
+    try:
+        cfg = from_dict(ModelConfig, raw)
+        check_model_config(cfg)
+    except (TypeError, ValueError) as e:
+        raise CheckpointError(f"{p}: model configuration in the header: {e}") from None
+    return cfg, info
 
 
 def load_model(path: str | os.PathLike, device: str | torch.device = "cpu") -> tuple[KeypointNet, dict]:
@@ -86,4 +97,7 @@ def load_model(path: str | os.PathLike, device: str | torch.device = "cpu") -> t
         raise CheckpointError(
             f"{p}: weights do not match the stored configuration ({str(e).splitlines()[0]})"
         ) from None
+    for name, t in state.items():
+        if t.is_floating_point() and not bool(torch.isfinite(t).all()):
+            raise CheckpointError(f"{p}: tensor {name!r} holds non-finite values (NaN or infinity); not a usable model")
     return model.to(device).eval(), info

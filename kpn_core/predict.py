@@ -47,11 +47,14 @@ from .config import DEFAULT_FOV_DEG
 from .data import read_rgb
 from .fast import compile_for_inference
 from .geometry import crop_intrinsics, intrinsics_from_fov, scale_intrinsics, unproject
+from .hardware import resolve_device
 from .model import KeypointNet
 
 log = logging.getLogger(__name__)
 
 Crop = tuple[int, int, int, int]  # (x0, y0, w, h) in input pixels
+MAX_CROP_FACTOR = 4  # a crop box may reach past the image (black fill), but not by more than this
+MIN_INPUT_SIDE = 8  # smaller inputs hold no object the network can see (a 1x1 image would be upscaled to S x S)
 
 
 # ----------------------------------------------------------------------------- the crop map
@@ -211,8 +214,11 @@ def _check_image(image: Any, where: str) -> np.ndarray:
     if not isinstance(image, np.ndarray) or image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
         desc = f"{image.dtype} array of shape {image.shape}" if isinstance(image, np.ndarray) else type(image).__name__
         raise ValueError(f"{where}: expected an (H, W, 3) uint8 RGB array, got a {desc}")
-    if min(image.shape[:2]) < 1:
-        raise ValueError(f"{where}: empty image of shape {image.shape}")
+    if min(image.shape[:2]) < MIN_INPUT_SIDE:
+        raise ValueError(
+            f"{where}: a {image.shape[1]}x{image.shape[0]} image is too small to predict on "
+            f"(each side must be at least {MIN_INPUT_SIDE} pixels)"
+        )
     return image
 
 
@@ -256,7 +262,7 @@ class Detector:
     ):
         self.model = model
         self.info = dict(info or {})
-        self.device = torch.device(device)
+        self.device = resolve_device(device)  # a one-line error for cuda without a GPU
         self.precision = precision
         self.batch_size = int(batch_size)
         self.size = int(model.cfg.image_size)
@@ -311,6 +317,10 @@ class Detector:
             img = _check_image(img, where)
             H, W = img.shape[:2]
             box = centre_square_crop(H, W) if crop is None else validate_crop(crop, f"{where}: crop")
+            if max(box[2], box[3]) > MAX_CROP_FACTOR * max(H, W):  # checked before the padded copy is allocated
+                raise ValueError(
+                    f"{where}: crop {box[2]}x{box[3]} is more than {MAX_CROP_FACTOR} times the {W}x{H} image"
+                )
             prepared.append((img, None if K is None else _check_K(K, where), box))
         out: list[Prediction] = []
         for start in range(0, len(prepared), self.batch_size):
@@ -319,6 +329,12 @@ class Detector:
             x = torch.from_numpy(batch).permute(0, 3, 1, 2).float().div_(255.0)  # (B, 3, S, S)
             res = self._fn(x)
             uv, z, flag = (res[k].detach().cpu().double().numpy() for k in ("uv", "z", "flag"))
+            bad = ~(np.isfinite(uv).all(axis=(1, 2)) & np.isfinite(z).all(axis=1) & np.isfinite(flag))
+            if bad.any():
+                raise ValueError(
+                    f"image {start + int(np.argmax(bad))}: the model produced non-finite keypoints "
+                    f"(are its weights finite?)"
+                )
             for j, (img, K, box) in enumerate(chunk):
                 out.append(self._finish(uv[j], z[j], flag[j], img.shape[:2], K, box))
         return out

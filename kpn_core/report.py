@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import csv
 import io
-import json
 import math
 import os
 from pathlib import Path
@@ -13,7 +12,7 @@ import numpy as np
 
 from .data import load_view
 from .eval import EvalResult
-from .files import write_bytes, write_text
+from .files import json_text, write_bytes, write_text
 
 
 def write_report(result: EvalResult, out_dir: str | os.PathLike, grid: int = 32) -> dict[str, Path]:
@@ -29,8 +28,7 @@ def write_report(result: EvalResult, out_dir: str | os.PathLike, grid: int = 32)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = {"metrics": out / "metrics.json", "pairs": out / "pairs.csv", "histogram": out / "errors_hist.png"}
-    text = json.dumps(result.metrics, indent=2, allow_nan=False) + "\n"
-    write_text(paths["metrics"], text)
+    write_text(paths["metrics"], json_text(result.metrics))  # strict JSON: an undefined figure is null
     write_text(paths["pairs"], _pairs_csv(result))
     title = f"{result.metrics['pairs']} pairs of {Path(result.dataset.root).name}"
     png = error_histogram_png(result.errors_deg, title)

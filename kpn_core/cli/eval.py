@@ -7,6 +7,7 @@ from pathlib import Path
 from ..checkpoint import load_model, resolve_model_path
 from ..eval import evaluate
 from ..fast import PRECISIONS
+from ..hardware import resolve_device
 from ..report import write_report
 
 
@@ -51,12 +52,13 @@ def run(args) -> int:
     out = Path(args.out)
     if (out / "metrics.json").exists() and not args.force:
         raise FileExistsError(f"{out / 'metrics.json'} already exists (pass --force to overwrite)")
+    device = resolve_device(args.device)  # before any work: cuda without a GPU is a one-line error
     model_path = resolve_model_path(args.ckpt)
     model, info = load_model(model_path)
     result = evaluate(
         model,
         args.data,
-        device=args.device,
+        device=device,
         batch_size=args.batch,
         precision=args.precision,
         info=info,

@@ -122,7 +122,7 @@ def run(args) -> int:
             "num_keypoints": det.num_keypoints,
             "predictions": [{"image": str(p), **pred.to_dict()} for p, pred in zip(args.images, preds, strict=True)],
         }
-        text = json.dumps(doc, indent=1) + "\n"
+        text = json.dumps(doc, indent=1, allow_nan=False) + "\n"  # Detector refuses non-finite keypoints
         if args.json == "-":
             sys.stdout.write(text)
         else:
