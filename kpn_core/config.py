@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -143,6 +144,7 @@ def preset(name: str) -> TrainConfig:
 
 def validate_config(cfg: TrainConfig) -> None:
     """Raise ValueError naming the first inconsistent setting."""
+    check_train_numbers(cfg)  # finite numbers, sizes bounded before anything is allocated
     if cfg.onet_mode not in ONET_MODES:
         raise ValueError(f"onet_mode must be one of {list(ONET_MODES)}, got {cfg.onet_mode!r}")
     if cfg.onet_mode == "pretrained" and not cfg.onet_checkpoint:
@@ -165,3 +167,69 @@ def validate_config(cfg: TrainConfig) -> None:
 def model_config_for(cfg: TrainConfig) -> ModelConfig:
     """The network of a run: the O-Net exists unless ``onet_mode`` is ``none``."""
     return dataclasses.replace(cfg.model, use_onet=cfg.onet_mode != "none")
+
+
+# ----------------------------------------------------------------------------- validation
+
+MAX_IMAGE_SIZE = 1024  # network input side; beyond it one batch of feature maps alone needs tens of GB
+MAX_CHANNELS = 1024
+
+
+def _number(value: Any, name: str, *, integer: bool = False) -> float:
+    kinds = (int,) if integer else (int, float)
+    if isinstance(value, bool) or not isinstance(value, kinds):
+        raise ValueError(f"{name} must be {'an integer' if integer else 'a number'}, got {value!r}")
+    if not math.isfinite(value):
+        raise ValueError(f"{name} must be finite, got {value!r}")
+    return value
+
+
+def check_model_config(cfg: ModelConfig, prefix: str = "") -> None:
+    """Raise ValueError naming the first field of a ModelConfig outside its range.
+
+    Sizes are bounded before anything is allocated: a typo such as ``--size 100000``
+    is refused here instead of trying to allocate tens of gigabytes.
+    """
+    p = prefix
+    size = _number(cfg.image_size, f"{p}image_size", integer=True)
+    if not 16 <= size <= MAX_IMAGE_SIZE:
+        raise ValueError(f"{p}image_size must be in [16, {MAX_IMAGE_SIZE}] pixels, got {size}")
+    if not 1 <= _number(cfg.num_keypoints, f"{p}num_keypoints", integer=True) <= 1024:
+        raise ValueError(f"{p}num_keypoints must be in [1, 1024], got {cfg.num_keypoints}")
+    for name in ("channels", "onet_channels"):
+        v = _number(getattr(cfg, name), p + name, integer=True)
+        if not 1 <= v <= MAX_CHANNELS:
+            raise ValueError(f"{p}{name} must be in [1, {MAX_CHANNELS}], got {v}")
+    dil = cfg.dilations
+    if not isinstance(dil, (tuple, list)) or not dil or not all(
+        isinstance(d, int) and not isinstance(d, bool) and 1 <= d <= size for d in dil
+    ):
+        raise ValueError(f"{p}dilations must be a non-empty list of integers in [1, image_size], got {dil!r}")
+    if not isinstance(cfg.use_onet, bool):
+        raise ValueError(f"{p}use_onet must be true or false, got {cfg.use_onet!r}")
+    _number(cfg.depth_offset, f"{p}depth_offset")
+    if not 0 <= _number(cfg.bn_momentum, f"{p}bn_momentum") <= 1:
+        raise ValueError(f"{p}bn_momentum must be in [0, 1], got {cfg.bn_momentum}")
+    if not _number(cfg.bn_eps, f"{p}bn_eps") > 0:
+        raise ValueError(f"{p}bn_eps must be positive, got {cfg.bn_eps}")
+    if not _number(cfg.leaky_slope, f"{p}leaky_slope") >= 0:
+        raise ValueError(f"{p}leaky_slope must be non-negative, got {cfg.leaky_slope}")
+
+
+def check_loss_config(cfg: LossConfig, prefix: str = "loss.") -> None:
+    """Raise ValueError naming the first LossConfig field that is not finite and in range
+    (weights >= 0; ``--noise nan`` would silently turn the noise off)."""
+    for f in dataclasses.fields(cfg):
+        v = _number(getattr(cfg, f.name), prefix + f.name)
+        if f.name == "separation_delta" and not v > 0:
+            raise ValueError(f"{prefix}{f.name} must be positive, got {v}")
+        if v < 0:
+            raise ValueError(f"{prefix}{f.name} must be non-negative, got {v}")
+
+
+def check_train_numbers(cfg: TrainConfig) -> None:
+    """Finite learning rate and clip, and the model and loss sections in range."""
+    for name in ("lr", "grad_clip", "flag_switch_fraction"):
+        _number(getattr(cfg, name), name)
+    check_model_config(cfg.model, "model.")
+    check_loss_config(cfg.loss, "loss.")

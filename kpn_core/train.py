@@ -36,7 +36,7 @@ from .checkpoint import load_model, save_model
 from .config import TrainConfig, model_config_for, preset, to_dict, validate_config
 from .data import PairBatchSampler, PairDataset, to_device
 from .distributed import Dist, init_distributed
-from .files import write_text
+from .files import OutputLock, write_text
 from .hardware import autocast_dtype, resolve_device
 from .losses import supervised_loss, total_loss
 from .metrics import rotation_errors_deg, summarize_errors
@@ -245,20 +245,41 @@ def train(
     dev = resolve_device(device)
     if threads is not None and threads < 1:
         raise ValueError(f"threads must be at least 1, got {threads}")
+    if until_step is not None and until_step < 1:
+        raise ValueError(f"until_step must be at least 1 (the step to stop after), got {until_step}")
     ddp, owns_group = init_distributed(dev)
     if dev.type == "cuda" and ddp.world_size > 1:
         dev = torch.device("cuda", ddp.local_rank)
     old_threads = torch.get_num_threads()
-    if threads is not None:
-        torch.set_num_threads(threads)
+    lock = None
     try:
+        if ddp.is_main:  # one process writes a run directory at a time: two runs would mix their files
+            run.parent.mkdir(parents=True, exist_ok=True)
+            lock = OutputLock(run, "training run")
+        if threads is not None:
+            torch.set_num_threads(threads)
         return _train(
             cfg, Path(data_dir), run, None if val_dir is None else Path(val_dir), resume, dev, ddp, until_step, progress
         )
     finally:
+        if lock is not None:
+            lock.release()
         torch.set_num_threads(old_threads)
         if owns_group:
             dist.destroy_process_group()
+
+
+# What a run directory may hold besides the run's own files being (re)written.
+RUN_ENTRIES = {CONFIG_FILE, LOG_FILE, MODEL_FILE, STATE_FILE, "tb"}
+
+
+def dataset_facts(meta: dict) -> dict:
+    """What a resumed run's data must share with the data it was started on."""
+    return {
+        "category": meta.get("category"),
+        "source": meta.get("source"),
+        "landmark_names": list(meta.get("landmark_names", [])),
+    }
 
 
 def _train(
@@ -287,10 +308,26 @@ def _train(
         state = None
         if (run / STATE_FILE).exists() or (run / MODEL_FILE).exists():
             raise FileExistsError(f"{run} already holds a training run (resume it, or choose another output directory)")
+        foreign = sorted(
+            p.name for p in run.iterdir() if p.name not in RUN_ENTRIES and not p.name.startswith(".")
+        ) if run.is_dir() else []
+        if foreign:
+            raise FileExistsError(
+                f"{run} is a folder of other files ({', '.join(foreign[:3])}{', ...' if len(foreign) > 3 else ''}); "
+                f"a run directory must be new or empty"
+            )
 
     # ---- data
     train_data = PairDataset(data_dir, size=cfg.model.image_size)
     _check_data(train_data, cfg, str(data_dir))
+    data_facts = dataset_facts(train_data.data.meta)
+    if state is not None and state.get("data_facts") not in (None, data_facts):
+        saved = state["data_facts"]
+        diff = sorted(k for k in data_facts if saved.get(k) != data_facts[k])
+        raise ValueError(
+            f"{run}: the run was trained on other data ({', '.join(f'{k} {saved.get(k)!r}' for k in diff)}); "
+            f"{data_dir} has {', '.join(f'{k} {data_facts[k]!r}' for k in diff)}: resume with the run's own dataset"
+        )
     val_data = PairDataset(val_dir, size=cfg.model.image_size) if val_dir is not None else None
 
     # ---- model and optimizer
@@ -375,7 +412,7 @@ def _train(
             model,
             optimizer,
             step,
-            {"elapsed_s": elapsed, "val_history": val_history, "world_size": ddp.world_size},
+            {"elapsed_s": elapsed, "val_history": val_history, "world_size": ddp.world_size, "data_facts": data_facts},
         )
         info = {
             "train_config": to_dict(cfg),
