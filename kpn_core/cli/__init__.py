@@ -2,9 +2,10 @@
 
 Each subcommand module defines ``add_parser(subparsers)`` returning its parser with
 ``func`` set to a handler ``(args) -> int``. Handlers are thin: they build a config
-from the flags and call a library function. Expected failures (bad input, missing
-files) are raised as the exceptions in ``USER_ERRORS`` and reported here as one line
-on stderr with exit status 2.
+from the flags and call a library function. Every failure is reported by
+:func:`kpn_core.errors.run_command`: one line on stderr naming the culprit, exit
+status 2 (130 on Ctrl-C, 143 on SIGTERM), the traceback only with ``-v``. Expected
+failures (bad input, missing files) are the exceptions in ``USER_ERRORS``.
 """
 from __future__ import annotations
 
@@ -23,6 +24,7 @@ import sys
 
 from ..checkpoint import CheckpointError
 from ..dataset import DatasetError
+from ..errors import run_command
 
 # Order shown in --help. A subcommand appears once its module exists.
 SUBCOMMANDS = ("render", "train", "eval", "predict", "export", "finetune", "backgrounds")
@@ -51,14 +53,7 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
-    try:
-        return int(args.func(args) or 0)
-    except USER_ERRORS as e:
-        print(f"kpn {args.command}: error: {e}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"kpn {args.command}: interrupted", file=sys.stderr)
-        return 130
+    return run_command(f"kpn {args.command}", lambda: args.func(args), verbose=args.verbose)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,83 @@
+"""One error path for the command lines (``kpn`` and ``sfm-labels``).
+
+Every failure of a command ends the same way: one line on stderr, ``PROG: error:
+MESSAGE``, naming the culprit (file, flag or field), and a non-zero exit status
+(2 unless the command maps an exception type to another status). The traceback is
+printed only with ``-v``. Ctrl-C ends with ``PROG: interrupted`` and status 130,
+SIGTERM with ``PROG: terminated`` and 143; both unwind normally, so temporary
+folders are removed and child processes killed on the way out.
+"""
+from __future__ import annotations
+
+import contextlib
+import signal
+import sys
+import traceback
+from collections.abc import Callable, Sequence
+
+EXIT_ERROR = 2
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised in the main thread so that cleanup runs as for Ctrl-C."""
+
+
+def _on_sigterm(signum, frame) -> None:
+    raise Terminated()
+
+
+def one_line(e: BaseException) -> str:
+    """A one-line description of an exception that names what failed."""
+    if isinstance(e, OSError) and e.strerror:
+        where = e.filename if e.filename is not None else ""
+        if e.filename2 is not None:
+            where = f"{where} -> {e.filename2}"
+        return f"{where}: {e.strerror}" if where else e.strerror
+    if isinstance(e, MemoryError):
+        return "out of memory (try a smaller size or batch)"
+    text = " ".join(str(e).split())
+    if isinstance(e, ValueError) and text:  # the project's own errors: the message names the culprit
+        return text
+    name = type(e).__name__
+    return f"{name}: {text}" if text else name
+
+
+def run_command(
+    prog: str,
+    call: Callable[[], int | None],
+    verbose: bool = False,
+    exit_codes: Sequence[tuple[type[BaseException] | tuple[type[BaseException], ...], int]] = (),
+) -> int:
+    """Run a command's handler with the one error path.
+
+    Args:
+        prog: prefix of the messages, e.g. ``"kpn train"``.
+        call: the handler; its return value is the exit status (None = 0).
+        verbose: also print the traceback of a failure.
+        exit_codes: (exception types, status) pairs checked in order before the
+            default status 2.
+    Returns:
+        the exit status.
+    """
+    old = None
+    with contextlib.suppress(ValueError):  # not the main thread: leave SIGTERM alone
+        old = signal.signal(signal.SIGTERM, _on_sigterm)
+    try:
+        return int(call() or 0)
+    except Terminated:
+        print(f"{prog}: terminated", file=sys.stderr)
+        return 128 + signal.SIGTERM
+    except KeyboardInterrupt:
+        print(f"{prog}: interrupted", file=sys.stderr)
+        return 130
+    except Exception as e:
+        if verbose:
+            traceback.print_exc()
+        code = next((c for types, c in exit_codes if isinstance(e, types)), EXIT_ERROR)
+        hint = "" if verbose else " (-v shows the traceback)"
+        expected = isinstance(e, ValueError | OSError)
+        print(f"{prog}: error: {one_line(e)}{'' if expected else hint}", file=sys.stderr)
+        return code
+    finally:
+        if old is not None:
+            signal.signal(signal.SIGTERM, old)
