@@ -15,6 +15,8 @@ from typing import TYPE_CHECKING
 import cv2
 import numpy as np
 
+from .dataset import check_image_file
+
 if TYPE_CHECKING:  # torch is imported on use: render workers never load it
     from torch import Tensor
 
@@ -89,7 +91,12 @@ def load_background(path: Path, size: int) -> np.ndarray | None:
     Scaling once on load keeps every later crop-and-resize cheap; crops then span
     between 2/3 and 2 output sizes of the photo, a mild zoom range.
     """
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    try:
+        check_image_file(path)  # regular files only; a truncated JPEG would be half grey
+    except ValueError:
+        img = None
+    else:
+        img = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if img is None or min(img.shape[:2]) < 16:
         logger.warning("skipping unreadable background %s", path)
         return None

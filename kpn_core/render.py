@@ -51,6 +51,7 @@ from . import config as kpn_config
 from .dataset import DatasetWriter, view_record
 from .geometry import intrinsics_from_fov, look_at, project, transform_points
 from .photos import background_files, composite, load_background, random_crop
+from .procs import die_with_parent
 from .renderer import Renderer, landmark_visibility
 from .shapes import (
     CATEGORIES,
@@ -209,10 +210,15 @@ class _Result:
 _WORKER: dict = {}
 
 
-def _init_worker(cfg: RenderConfig, K: np.ndarray, root: str, backgrounds: list[Path], pool: bool = False) -> None:
+def _init_worker(
+    cfg: RenderConfig, K: np.ndarray, root: str, backgrounds: list[Path], pool: bool = False, main_pid: int = 0
+) -> None:
     """Per-process state: the EGL renderer, K, the dataset's temporary root, the background files."""
     if pool:  # Ctrl-C reaches the whole process group; only the parent should act on it
         import signal
+
+        # never outlive the forkserver (which dies with the main process): no orphans after a SIGKILL
+        die_with_parent(also_watch=main_pid or None)
 
         signal.signal(signal.SIGINT, signal.SIG_IGN)
         # the geometry of a view is a few 4x4 products: one thread, the pool uses the cores
@@ -349,7 +355,9 @@ def _run_jobs(cfg: RenderConfig, root: Path, backgrounds: list[Path], jobs: Iter
 
     Workers come from a forkserver: they start from a clean process (no inherited
     EGL context or torch threads) and each opens its own EGL context. A worker that
-    dies makes the pool raise BrokenProcessPool instead of hanging.
+    dies makes the pool raise BrokenProcessPool instead of hanging. The forkserver
+    and the workers die with this process (``kpn_core.procs.die_with_parent``), so a
+    SIGKILL leaves no orphans.
     """
     K = intrinsics(cfg)
     if cfg.workers == 1:
@@ -360,9 +368,12 @@ def _run_jobs(cfg: RenderConfig, root: Path, backgrounds: list[Path], jobs: Iter
             _close_worker()
         return
     ctx = multiprocessing.get_context("forkserver")
-    ctx.set_forkserver_preload(["kpn_core.render"])
+    ctx.set_forkserver_preload(["kpn_core._forkserver_guard", "kpn_core.render"])
     with concurrent.futures.ProcessPoolExecutor(
-        cfg.workers, mp_context=ctx, initializer=_init_worker, initargs=(cfg, K, str(root), backgrounds, True)
+        cfg.workers,
+        mp_context=ctx,
+        initializer=_init_worker,
+        initargs=(cfg, K, str(root), backgrounds, True, os.getpid()),
     ) as pool:
         window: collections.deque = collections.deque()
         try:
@@ -470,6 +481,12 @@ def render_dataset(
     cfg.elevation_deg = tuple(cfg.elevation_deg)
     mesh_root, sources = _mesh_sources(cfg)  # before the writer: bad paths fail early
     backgrounds = background_files(cfg.backgrounds)
+    if backgrounds and not any(load_background(p, cfg.size) is not None for p in backgrounds):
+        # stops at the first photo that loads; when none does, every view would be rendered on black
+        raise ValueError(
+            f"--backgrounds {cfg.backgrounds}: none of its {len(backgrounds)} image file(s) can be read "
+            f"(use --backgrounds none for black on purpose)"
+        )
     n_views = 0
     with DatasetWriter(out, dataset_meta(cfg), overwrite=overwrite) as writer:
         failed: list[str] = []
