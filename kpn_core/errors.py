@@ -36,7 +36,7 @@ def one_line(e: BaseException) -> str:
     if isinstance(e, MemoryError):
         return "out of memory (try a smaller size or batch)"
     text = " ".join(str(e).split())
-    if isinstance(e, ValueError) and text:  # the project's own errors: the message names the culprit
+    if isinstance(e, ValueError | OSError) and text:  # the project's own errors: the message names the culprit
         return text
     name = type(e).__name__
     return f"{name}: {text}" if text else name
@@ -73,10 +73,12 @@ def run_command(
     except Exception as e:
         if verbose:
             traceback.print_exc()
-        code = next((c for types, c in exit_codes if isinstance(e, types)), EXIT_ERROR)
-        hint = "" if verbose else " (-v shows the traceback)"
-        expected = isinstance(e, ValueError | OSError)
-        print(f"{prog}: error: {one_line(e)}{'' if expected else hint}", file=sys.stderr)
+        mapped = [c for types, c in exit_codes if isinstance(e, types)]
+        code = mapped[0] if mapped else EXIT_ERROR
+        expected = bool(mapped) or isinstance(e, ValueError | OSError)
+        message = " ".join(str(e).split()) if mapped and str(e) else one_line(e)
+        hint = "" if verbose or expected else " (-v shows the traceback)"
+        print(f"{prog}: error: {message}{hint}", file=sys.stderr)
         return code
     finally:
         if old is not None:

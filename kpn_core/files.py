@@ -116,13 +116,27 @@ def json_safe(data: Any, default: Callable[[Any], Any] | None = None) -> Any:
 
 
 def json_text(data: Any, default: Callable[[Any], Any] | None = None, indent: int | None = 2) -> str:
-    """Strict JSON text of ``data`` (non-finite numbers as null, see :func:`json_safe`)."""
+    """Strict JSON text of ``data`` with non-finite numbers as null (see :func:`json_safe`)."""
     return json.dumps(json_safe(data, default), indent=indent, allow_nan=False) + "\n"
 
 
-def write_json(path: str | os.PathLike, data: Any, default: Callable[[Any], Any] | None = None) -> Path:
-    """Write ``data`` as indented strict JSON atomically: non-finite numbers become null."""
-    return write_text(path, json_text(data, default))
+def write_json(
+    path: str | os.PathLike, data: Any, default: Callable[[Any], Any] | None = None, nonfinite: str = "raise"
+) -> Path:
+    """Write ``data`` as indented strict JSON (no NaN or Infinity) atomically.
+
+    Args:
+        nonfinite: ``"raise"``: a non-finite number is a ValueError naming ``path``
+            (nothing is written); ``"null"``: it is written as null (reports, where a
+            figure can be undefined, e.g. the reprojection error of no points).
+    """
+    if nonfinite == "null":
+        return write_text(path, json_text(data, default))
+    try:
+        text = json.dumps(data, indent=2, allow_nan=False, default=default) + "\n"
+    except ValueError as e:
+        raise ValueError(f"{path}: refusing to write a non-finite number as JSON ({e})") from None
+    return write_text(path, text)
 
 
 def rename_noreplace(src: str | os.PathLike, dst: str | os.PathLike) -> None:

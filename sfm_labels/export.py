@@ -39,8 +39,9 @@ def select_pairs(names: list[str], mode: str | int) -> list[tuple[str, str]]:
 
 
 def write_json(path: str | os.PathLike, data: dict) -> Path:
-    """Write JSON atomically (kpn_core.files), numpy scalars and arrays as numbers and lists."""
-    return files.write_json(path, data, default=_json_default)
+    """Write strict JSON atomically (kpn_core.files), numpy scalars and arrays as numbers and
+    lists, non-finite numbers (e.g. the reprojection error of a model without points) as null."""
+    return files.write_json(path, data, default=_json_default, nonfinite="null")
 
 
 def _json_default(o):
