@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import shutil
 import sys
 import tempfile
 import time
@@ -34,7 +35,7 @@ def main() -> int:
     import logging
 
     logging.disable(logging.WARNING)  # the cases' expected warnings are not the output
-    root = Path(tempfile.mkdtemp(prefix="kpn-faults-"))
+    root = Path(tempfile.mkdtemp(prefix="kpn-faults-"))  # each case's folder is removed after it
     counts: Counter = Counter()
     t0 = time.perf_counter()
     print("| # | case | outcome | seconds | message / detail |")
@@ -47,6 +48,7 @@ def main() -> int:
         counts[outcome.klass] += 1
         detail = outcome.detail.replace("|", "\\|").replace(str(root), "TMP")[:150]
         print(f"| {number} | {name} | {outcome.klass} | {time.perf_counter() - t:.1f} | {detail} |", flush=True)
+    shutil.rmtree(root, ignore_errors=True)
     total = sum(counts.values())
     load = os.getloadavg()[0]
     print(f"\n{total} cases in {time.perf_counter() - t0:.0f} s (load {load:.1f} on {os.cpu_count()} cores)")

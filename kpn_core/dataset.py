@@ -305,7 +305,8 @@ def parse_view(record: dict, root: Path, where: str, n_landmarks: int | None, ch
     if check_files:
         for p, what in ((image, "image"), (mask, "mask")):
             if p is not None and not p.is_file():
-                raise DatasetError(f"{where}: {what} file {p} is missing")
+                why = "is not a regular file" if os.path.lexists(p) else "is missing"
+                raise DatasetError(f"{where}: {what} file {p} {why}")
     landmarks = None
     if record.get("landmarks") is not None:
         lm = record["landmarks"]

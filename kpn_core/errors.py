@@ -35,7 +35,10 @@ def one_line(e: BaseException) -> str:
         return f"{where}: {e.strerror}" if where else e.strerror
     if isinstance(e, MemoryError):
         return "out of memory (try a smaller size or batch)"
-    text = " ".join(str(e).split())
+    raw = str(e)
+    if "Original Traceback (most recent call last)" in raw:  # re-raised from a DataLoader worker
+        raw = raw.strip().splitlines()[-1].partition(": ")[2] or raw
+    text = " ".join(raw.split())
     if isinstance(e, ValueError | OSError) and text:  # the project's own errors: the message names the culprit
         return text
     name = type(e).__name__

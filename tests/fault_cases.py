@@ -24,6 +24,7 @@ second in-process. Subprocesses are used only where a process is what is tested
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import ctypes
 import hashlib
@@ -695,6 +696,28 @@ def _(tmp):
     return outcome
 
 
+@case(6, "an image whose body is corrupt (header and end intact), read by a data worker")
+def _(tmp):
+    data = tiny_dataset(tmp / "ds", landmarks=0)
+    rec = json.loads((data / "views.jsonl").read_text().splitlines()[0])
+    path = data / rec["image"]
+    b = bytearray(path.read_bytes())
+    for i in range(40, len(b) - 20):
+        b[i] ^= 0x55
+    path.write_bytes(bytes(b))
+    args = train_args(data, tmp / "run")
+    args[args.index("--workers") + 1] = "1"
+    run = kpn(*args)
+    return judge(run, 2, r"o0v0\.png: not a readable image$")
+
+
+@case(4, 'view "image": "" (the dataset folder itself)')
+def _(tmp):
+    data = tiny_dataset(tmp / "ds", landmarks=0)
+    edit_views(data, 1, image="")
+    return judge(kpn(*train_args(data, tmp / "run")), 2, r"views\.jsonl:1: image must be a non-empty relative path")
+
+
 # 7. silent nonsense
 
 
@@ -922,6 +945,22 @@ def _(tmp):
     return judge(run, 2, r"x\.png: not a regular file", survivors=left)
 
 
+@case(9, "a FIFO as a dataset image (kpn train)")
+def _(tmp):
+    data = tiny_dataset(tmp / "ds", landmarks=0)
+    rec = json.loads((data / "views.jsonl").read_text().splitlines()[1])
+    (data / rec["image"]).unlink()
+    os.mkfifo(data / rec["image"])
+    run, left = run_proc(["-m", "kpn_core.cli", *map(str, train_args(data, tmp / "run"))], timeout=120)
+    return judge(run, 2, r"views\.jsonl:2: image file .*o0v1\.png is not a regular file", survivors=left)
+
+
+@case(2, "sfm-labels --video that does not exist")
+def _(tmp):
+    run = sfm("build", "--video", tmp / "missing.mp4", "--images", tmp / "frames", "--out", tmp / "out")
+    return judge(run, 2, r"--video .*missing\.mp4: no such video file", absent=[tmp / "out", tmp / "frames"])
+
+
 # 10. no orphans, no workspaces left
 
 
@@ -958,6 +997,7 @@ def _sequence(tmp: Path) -> Path:
 
     if not _SEQUENCE:
         cache = Path(tempfile.mkdtemp(prefix="kpn-faults-seq-")) / "images"
+        atexit.register(shutil.rmtree, cache.parent, True)
         synthetic.colmap_sequence(cache, num_frames=8, width=480, height=360)
         _SEQUENCE.append(cache)
     shutil.copytree(_SEQUENCE[0], tmp / "images")
