@@ -10,7 +10,7 @@ ros2run resolves a package's prefix through the ament index
   ``PREFIX/bin/keypoint_node`` console script pip wrote.
 * ``pip install -e .`` (editable) skips data files with current setuptools, so for
   a development install run ``python -m kpn_ros.ament`` once: it writes the same
-  three files into ``sys.prefix`` (or ``--prefix``). It is idempotent.
+  files into ``sys.prefix`` (or ``--prefix``). It is idempotent.
 """
 from __future__ import annotations
 
@@ -25,20 +25,23 @@ from kpn_core.files import atomic_write
 PACKAGE = "kpn_ros"
 EXECUTABLE = "keypoint_node"
 _HERE = Path(__file__).resolve().parent
+#: Shipped with the package into PREFIX/share/kpn_ros/config (parameters with defaults, RViz).
+CONFIG_FILES = ("keypoint_node.yaml", "keypoint_node.rviz")
 
 
 def ament_files(prefix: str | os.PathLike) -> dict[Path, Path]:
-    """Destination in ``prefix`` -> source file in this package, for the three files."""
+    """Destination in ``prefix`` -> source file in this package: index marker, package.xml, executable, config."""
     prefix = Path(prefix)
     return {
         prefix / "share" / "ament_index" / "resource_index" / "packages" / PACKAGE: _HERE / "resource" / PACKAGE,
         prefix / "share" / PACKAGE / "package.xml": _HERE / "package.xml",
         prefix / "lib" / PACKAGE / EXECUTABLE: _HERE / "resource" / "pip" / EXECUTABLE,
+        **{prefix / "share" / PACKAGE / "config" / name: _HERE / "config" / name for name in CONFIG_FILES},
     }
 
 
 def install_ament_index(prefix: str | os.PathLike = sys.prefix) -> list[Path]:
-    """Write the ament marker, package.xml and the ros2run executable into ``prefix``.
+    """Write the ament marker, package.xml, the ros2run executable and the config files into ``prefix``.
 
     Each file is copied to a unique temporary name and renamed, so a concurrent
     ``ros2 run`` never sees a half-written script.

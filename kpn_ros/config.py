@@ -7,7 +7,12 @@ Nothing here needs a running ROS graph, so it is tested on its own.
 """
 from __future__ import annotations
 
+import difflib
+import json
 import re
+import sys
+import textwrap
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -23,14 +28,17 @@ DEFAULT_PRECISION = "auto" if "auto" in PRECISIONS else "fp32"
 
 REFERENCE_MODES = ("previous", "first")
 RELIABILITIES = ("best_effort", "reliable")
+TRANSPORTS = ("raw", "compressed")
 _DEVICE_RE = re.compile(r"^(cpu|cuda|cuda:\d+)$")
 _BOX_RE = re.compile(r"^\s*(-?\d+)\s*,\s*(-?\d+)\s*,\s*(\d+)\s*,\s*(\d+)\s*$")
+#: Parameters that used to exist: the error says what replaced them.
+RENAMED = {"use_compressed": "transport (raw | compressed): -p transport:=compressed"}
 
 
 @dataclass(frozen=True)
 class Param:
     """One declared parameter: default (its type is the parameter's type), help text,
-    and whether it may change while the node runs."""
+    whether it may change while the node is configured, and its NodeConfig field."""
 
     name: str
     default: Any
@@ -38,10 +46,16 @@ class Param:
     dynamic: bool = False
     choices: tuple[str, ...] | None = None
 
+    @property
+    def field(self) -> str:
+        """The :class:`NodeConfig` attribute: the name with dots as underscores."""
+        return self.name.replace(".", "_")
 
+
+# The one place defaults live: NodeConfig, the shipped YAML (config/keypoint_node.yaml,
+# checked by a test) and docs/ros.md all follow this table.
 PARAMETERS: tuple[Param, ...] = (
-    Param("model", str(SHIPPED_MODEL) if SHIPPED_MODEL.is_file() else "",
-          "model file (.safetensors) or run directory; empty: the model shipped with kpn_core"),
+    Param("model", "", "model file (.safetensors) or run directory; empty: the model shipped with kpn_core"),
     Param("device", "cpu", "torch device: cpu, cuda or cuda:N"),
     Param("precision", DEFAULT_PRECISION, "inference path of kpn_core.fast: " + ", ".join(PRECISIONS),
           choices=PRECISIONS),
@@ -49,48 +63,103 @@ PARAMETERS: tuple[Param, ...] = (
     Param("crop", "center", "object region given to the network: center (largest centred square), "
           "full (whole frame, resized without keeping the aspect ratio) or x0,y0,w,h in input pixels"),
     Param("reference", "previous", "relative_pose is from this frame to the current one: previous | first "
-          "(first: the first frame after start or ~/reset_reference)", dynamic=True, choices=REFERENCE_MODES),
-    Param("use_compressed", False, "also subscribe to image/compressed (sensor_msgs/CompressedImage)"),
+          "(first: the first confident frame after start or ~/reset_reference)", dynamic=True,
+          choices=REFERENCE_MODES),
+    Param("transport", "raw", "image transport: raw subscribes to image (sensor_msgs/Image), compressed to "
+          "<resolved image topic>/compressed (sensor_msgs/CompressedImage); never both", choices=TRANSPORTS),
     Param("camera_info_matrix", "k", "intrinsics from CameraInfo K (raw image) or P (rectified image)",
           choices=("k", "p")),
+    Param("min_confidence", -1.0, "no relative_pose or object_pose below this confidence (0-1); "
+          "negative: the model's own threshold (Detector.confidence_threshold)", dynamic=True),
+    Param("min_image_size", 32, "images whose shorter side is below this many pixels are rejected"),
+    Param("time_jump_threshold", 1.0, "seconds: a frame stamped this much before the last processed one means "
+          "the clock restarted (bag loop, simulation reset): the reference is reset and the frame processed; "
+          "an older frame within it is dropped as out of order"),
+    Param("loss_warn_share", 0.1, "/diagnostics turns WARN when this share (0-1) of the camera's frames, "
+          "estimated from the stamps, never arrived"),
     Param("publish_markers", True, "publish visualization_msgs/MarkerArray on markers", dynamic=True),
     Param("object_size", 0.0, "longest side of the real object in metres: points and poses are published in "
           "metres; 0 keeps the model's units (the canonical object's longest side is 2)"),
     Param("marker_diameter", 0.0, "sphere size in output units; 0: 3% of the median keypoint depth", dynamic=True),
     Param("diagnostics_period", 1.0, "seconds between /diagnostics messages"),
+    Param("autostart", True, "configure and activate at start (false: wait for the lifecycle services)"),
     Param("image_qos.reliability", "best_effort", "reliability of the image, image/compressed and camera_info "
           "subscriptions (best_effort matches every publisher)", choices=RELIABILITIES),
     Param("image_qos.depth", 1, "history depth of the input subscriptions (1: only the newest frame waits)"),
     Param("output_qos.reliability", "reliable", "reliability of the output publishers", choices=RELIABILITIES),
     Param("output_qos.depth", 10, "history depth of the output publishers"),
 )
+_D = {p.name: p.default for p in PARAMETERS}
 
 
 @dataclass(frozen=True)
 class NodeConfig:
-    """Validated parameter values (see :data:`PARAMETERS` for their meaning)."""
+    """Validated parameter values; field ``a_b`` is parameter ``a.b`` (see :data:`PARAMETERS`).
+
+    Defaults are read from :data:`PARAMETERS`, so the two cannot drift apart. ``model``
+    is resolved (an empty parameter becomes the shipped model's path).
+    """
 
     model: Path
-    device: str = "cpu"
-    precision: str = DEFAULT_PRECISION
-    num_threads: int = 0
-    crop: str = "center"
-    reference: str = "previous"
-    use_compressed: bool = False
-    camera_info_matrix: str = "k"
-    publish_markers: bool = True
-    object_size: float = 0.0
-    marker_diameter: float = 0.0
-    diagnostics_period: float = 1.0
-    image_reliability: str = "best_effort"
-    image_depth: int = 1
-    output_reliability: str = "reliable"
-    output_depth: int = 10
+    device: str = _D["device"]
+    precision: str = _D["precision"]
+    num_threads: int = _D["num_threads"]
+    crop: str = _D["crop"]
+    reference: str = _D["reference"]
+    transport: str = _D["transport"]
+    camera_info_matrix: str = _D["camera_info_matrix"]
+    min_confidence: float = _D["min_confidence"]
+    min_image_size: int = _D["min_image_size"]
+    time_jump_threshold: float = _D["time_jump_threshold"]
+    loss_warn_share: float = _D["loss_warn_share"]
+    publish_markers: bool = _D["publish_markers"]
+    object_size: float = _D["object_size"]
+    marker_diameter: float = _D["marker_diameter"]
+    diagnostics_period: float = _D["diagnostics_period"]
+    autostart: bool = _D["autostart"]
+    image_qos_reliability: str = _D["image_qos.reliability"]
+    image_qos_depth: int = _D["image_qos.depth"]
+    output_qos_reliability: str = _D["output_qos.reliability"]
+    output_qos_depth: int = _D["output_qos.depth"]
 
 
 def default_values() -> dict[str, Any]:
     """Parameter name -> default."""
-    return {p.name: p.default for p in PARAMETERS}
+    return dict(_D)
+
+
+def unknown_parameter_error(name: str) -> str:
+    """The one-line error for a parameter the node does not declare, naming the closest declared one."""
+    if name in RENAMED:
+        return f"parameter {name} no longer exists; use {RENAMED[name]}"
+    close = difflib.get_close_matches(name, [p.name for p in PARAMETERS], n=1, cutoff=0.6)
+    hint = f"; did you mean {close[0]}?" if close else f"; declared: {', '.join(p.name for p in PARAMETERS)}"
+    return f"unknown parameter {name!r}{hint}"
+
+
+def check_known(names: Iterable[str], extra: Iterable[str] = ()) -> None:
+    """Raise ``ValueError`` for the first name that is neither declared nor in ``extra``.
+
+    ``qos_overrides.*`` (the standard QoS override parameters) are always accepted.
+    """
+    known = {p.name for p in PARAMETERS} | set(extra)
+    for name in sorted(names):
+        if name not in known and not name.startswith("qos_overrides."):
+            raise ValueError(unknown_parameter_error(name))
+
+
+def empty_override_error(argv: Sequence[str]) -> str | None:
+    """The one-line error for ``-p NAME:=`` with no value in ROS arguments (rcl refuses it
+    with a traceback-sized message), or None when there is none."""
+    args = list(argv)
+    for flag, value in zip(args, args[1:], strict=False):
+        if flag in ("-p", "--param") and ":=" in value:
+            name, _, val = value.rpartition(":=")
+            if not val.strip():
+                name = name.rpartition(":")[2]
+                what = "a model path, or leave it out for the shipped model" if name == "model" else "a value"
+                return f"parameter {name}: empty value in '{flag} {value}'; give {what}"
+    return None
 
 
 def resolve_model(value: str) -> Path:
@@ -130,48 +199,119 @@ def parse_crop(value: str, height: int, width: int) -> tuple[int, int, int, int]
     return (x0, y0, w, h)
 
 
+def params_file_error(path: str) -> str | None:
+    """The one-line error for a ``--params-file`` that rcl would refuse with a parse trace:
+    unreadable, not YAML, or a parameter with no value (``device:``). None when it is fine."""
+    import yaml  # a dependency of rclpy
+
+    try:
+        with open(path) as f:
+            root = yaml.compose(f)
+    except (OSError, yaml.YAMLError) as e:
+        return f"--params-file {path}: {str(e).splitlines()[0]}"
+
+    def walk(node, keys: list[str]) -> str | None:
+        if isinstance(node, yaml.MappingNode):
+            for k, v in node.value:
+                if isinstance(v, yaml.ScalarNode) and v.tag.endswith(":null"):
+                    name = ".".join(keys[2:] + [k.value]) if len(keys) >= 2 else k.value
+                    return (f"--params-file {path}: parameter {name} has no value (line {k.start_mark.line + 1}); "
+                            "give it one or remove the line")
+                found = walk(v, keys + [k.value])
+                if found:
+                    return found
+        return None
+
+    return walk(root, []) if root is not None else None
+
+
+def ros_args_error(argv: Sequence[str]) -> str | None:
+    """:func:`empty_override_error`, then :func:`params_file_error` of every ``--params-file``."""
+    args = list(argv)
+    error = empty_override_error(args)
+    for flag, value in zip(args, args[1:], strict=False):
+        if error:
+            break
+        if flag == "--params-file":
+            error = params_file_error(value)
+    return error
+
+
 def parse_config(values: dict[str, Any]) -> NodeConfig:
     """Validate parameter values (name -> value, defaults filled in) into a NodeConfig.
 
     Raises:
-        ValueError: ``parameter NAME: ...`` for the first invalid value.
+        ValueError: ``parameter NAME: ...`` for the first invalid value, or the
+            :func:`unknown_parameter_error` of an undeclared name.
     """
-    v = {**default_values(), **values}
-    unknown = set(v) - {p.name for p in PARAMETERS}
-    if unknown:
-        raise ValueError(f"unknown parameters: {sorted(unknown)}")
+    check_known(values)
+    v = {**_D, **values}
     for p in PARAMETERS:
         if p.choices is not None and v[p.name] not in p.choices:
             raise ValueError(f"parameter {p.name}: expected one of {', '.join(p.choices)}, got {v[p.name]!r}")
     if not _DEVICE_RE.match(v["device"]):
         raise ValueError(f"parameter device: expected cpu, cuda or cuda:N, got {v['device']!r}")
     parse_crop(v["crop"], 1, 1)  # syntax only; the box may reach past any frame (filled with black)
-    for name in ("image_qos.depth", "output_qos.depth"):
+    for name in ("image_qos.depth", "output_qos.depth", "min_image_size"):
         if v[name] < 1:
             raise ValueError(f"parameter {name}: must be at least 1, got {v[name]}")
     if v["num_threads"] < 0:
         raise ValueError(f"parameter num_threads: must be >= 0, got {v['num_threads']}")
-    if not v["diagnostics_period"] > 0:
-        raise ValueError(f"parameter diagnostics_period: must be > 0, got {v['diagnostics_period']}")
+    for name in ("diagnostics_period", "time_jump_threshold"):
+        if not v[name] > 0:
+            raise ValueError(f"parameter {name}: must be > 0, got {v[name]}")
     if v["object_size"] < 0:
         raise ValueError(f"parameter object_size: must be >= 0 metres, got {v['object_size']}")
     if v["marker_diameter"] < 0:
         raise ValueError(f"parameter marker_diameter: must be >= 0, got {v['marker_diameter']}")
-    return NodeConfig(
-        model=resolve_model(v["model"]),
-        device=v["device"],
-        precision=v["precision"],
-        num_threads=int(v["num_threads"]),
-        crop=v["crop"],
-        reference=v["reference"],
-        use_compressed=bool(v["use_compressed"]),
-        camera_info_matrix=v["camera_info_matrix"],
-        publish_markers=bool(v["publish_markers"]),
-        object_size=float(v["object_size"]),
-        marker_diameter=float(v["marker_diameter"]),
-        diagnostics_period=float(v["diagnostics_period"]),
-        image_reliability=v["image_qos.reliability"],
-        image_depth=int(v["image_qos.depth"]),
-        output_reliability=v["output_qos.reliability"],
-        output_depth=int(v["output_qos.depth"]),
-    )
+    if not v["min_confidence"] <= 1:
+        raise ValueError(f"parameter min_confidence: must be <= 1 (negative: the model's threshold), "
+                         f"got {v['min_confidence']}")
+    if not 0 < v["loss_warn_share"] <= 1:
+        raise ValueError(f"parameter loss_warn_share: must be in (0, 1], got {v['loss_warn_share']}")
+    fields = {p.field: type(p.default)(v[p.name]) for p in PARAMETERS}
+    fields["model"] = resolve_model(v["model"])
+    return NodeConfig(**fields)
+
+
+def params_yaml(node_name: str = "/**") -> str:
+    """The parameter file listing every parameter with its default and description
+    (what ``config/keypoint_node.yaml`` ships; a test keeps the two equal)."""
+    lines = [
+        "# Every parameter of the kpn_ros keypoint node, with its default (docs/ros.md).",
+        "#   ros2 run kpn_ros keypoint_node --ros-args --params-file PREFIX/share/kpn_ros/config/keypoint_node.yaml",
+        "# Generated from kpn_ros/config.py (PARAMETERS): python -m kpn_ros.config > kpn_ros/config/keypoint_node.yaml",
+        f"{json.dumps(node_name)}:",
+        "  ros__parameters:",
+    ]
+    groups: dict[str, list[Param]] = {}
+    for p in PARAMETERS:
+        groups.setdefault(p.name.partition(".")[0] if "." in p.name else "", []).append(p)
+    for p in PARAMETERS:
+        if "." in p.name:
+            continue
+        lines += _yaml_entry(p, p.name, "    ")
+    for group, params in groups.items():
+        if not group:
+            continue
+        lines.append(f"    {group}:")
+        for p in params:
+            lines += _yaml_entry(p, p.name.partition(".")[2], "      ")
+    return "\n".join(lines) + "\n"
+
+
+def _yaml_entry(p: Param, key: str, indent: str) -> list[str]:
+    text = p.description + (" (dynamic)" if p.dynamic else "")
+    out = [f"{indent}# {line}" for line in textwrap.wrap(text, 110 - len(indent))]
+    value = p.default
+    if isinstance(value, bool):
+        literal = "true" if value else "false"
+    elif isinstance(value, str):
+        literal = json.dumps(value)
+    else:
+        literal = repr(value)
+    return out + [f"{indent}{key}: {literal}"]
+
+
+if __name__ == "__main__":
+    sys.stdout.write(params_yaml())

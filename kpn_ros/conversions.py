@@ -25,6 +25,7 @@ import cv2
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Point, PoseWithCovarianceStamped
+from scipy.spatial.transform import Rotation
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2, PointField
 from std_msgs.msg import ColorRGBA, Header
 from visualization_msgs.msg import Marker, MarkerArray
@@ -195,8 +196,10 @@ def rgb_to_image(rgb: np.ndarray, header: Header) -> Image:
 
 # ----------------------------------------------------------------------------- point clouds
 
-# The keypoint cloud's record: float32 x, y, z (camera frame), u, v (pixels), uint32 id.
-KEYPOINT_DTYPE = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("u", "<f4"), ("v", "<f4"), ("id", "<u4")])
+# The keypoint cloud's record: float32 x, y, z (camera frame), u, v (pixels), uint32 id,
+# float32 confidence (the frame's, the same in every point).
+KEYPOINT_DTYPE = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("u", "<f4"), ("v", "<f4"), ("id", "<u4"),
+                           ("confidence", "<f4")])
 
 _POINTFIELD_DTYPES = {
     PointField.INT8: "i1",
@@ -211,12 +214,13 @@ _POINTFIELD_DTYPES = {
 _NUMPY_TO_POINTFIELD = {np.dtype(v).newbyteorder("<").str[1:]: k for k, v in _POINTFIELD_DTYPES.items()}
 
 
-def structured_to_pointcloud2(records: np.ndarray, header: Header) -> PointCloud2:
+def structured_to_pointcloud2(records: np.ndarray, header: Header, dense_fields: tuple[str, ...] | None = None
+                              ) -> PointCloud2:
     """Pack a 1-D structured array (one record per point) into an unorganised PointCloud2.
 
     Field offsets, ``point_step`` (``records.dtype.itemsize``) and ``row_step`` come
     from the dtype; data are little-endian. ``is_dense`` is True when no float field
-    holds NaN or inf.
+    (of ``dense_fields``, default all) holds NaN or inf.
     """
     records = np.asarray(records)
     if records.dtype.names is None or records.ndim != 1:
@@ -234,22 +238,25 @@ def structured_to_pointcloud2(records: np.ndarray, header: Header) -> PointCloud
     msg.is_bigendian = False
     msg.point_step = int(records.dtype.itemsize)
     msg.row_step = msg.point_step * msg.width
-    floats = [n for n in records.dtype.names if records.dtype[n].kind == "f"]
+    floats = [n for n in (dense_fields or records.dtype.names) if records.dtype[n].kind == "f"]
     msg.is_dense = bool(all(np.isfinite(records[n]).all() for n in floats))
     msg.data = _uint8_payload(records)
     return msg
 
 
-def keypoints_to_pointcloud2(points_cam: np.ndarray, uv: np.ndarray, header: Header) -> PointCloud2:
+def keypoints_to_pointcloud2(
+    points_cam: np.ndarray, uv: np.ndarray, header: Header, confidence: float = float("nan")
+) -> PointCloud2:
     """The ``keypoints`` message: one point per keypoint, in model order.
 
     Args:
         points_cam: (N, 3) camera optical-frame points (model units).
         uv: (N, 2) pixel coordinates in the input image.
         header: copied from the input image.
+        confidence: the frame's confidence in [0, 1] (NaN: unknown), in every point.
     Returns:
-        PointCloud2 with fields x, y, z, u, v (float32) and id (uint32, the keypoint
-        index), point_step 24.
+        PointCloud2 with fields x, y, z, u, v (float32), id (uint32, the keypoint
+        index) and confidence (float32), point_step 28.
     """
     points_cam, uv = np.asarray(points_cam), np.asarray(uv)
     if points_cam.ndim != 2 or points_cam.shape[1] != 3 or uv.shape != (len(points_cam), 2):
@@ -258,7 +265,8 @@ def keypoints_to_pointcloud2(points_cam: np.ndarray, uv: np.ndarray, header: Hea
     rec["x"], rec["y"], rec["z"] = points_cam[:, 0], points_cam[:, 1], points_cam[:, 2]
     rec["u"], rec["v"] = uv[:, 0], uv[:, 1]
     rec["id"] = np.arange(len(points_cam), dtype=np.uint32)
-    return structured_to_pointcloud2(rec, header)
+    rec["confidence"] = confidence
+    return structured_to_pointcloud2(rec, header, dense_fields=("x", "y", "z", "u", "v"))
 
 
 def pointcloud2_to_structured(msg: PointCloud2) -> np.ndarray:
@@ -304,16 +312,15 @@ def pointcloud2_to_structured(msg: PointCloud2) -> np.ndarray:
 
 
 def rotation_matrix_to_quaternion(R: np.ndarray) -> np.ndarray:
-    """Unit quaternion (x, y, z, w) of a rotation matrix, with w >= 0.
-
-    Shepperd's method: the largest of the four squared components is taken from the
-    diagonal and the others from off-diagonal sums, so the result is accurate for
-    every angle, including 180 degrees.
+    """Unit quaternion (x, y, z, w) of a rotation matrix, with w >= 0 (SciPy's Rotation).
 
     Args:
         R: (3, 3) rotation matrix (orthonormal, det +1).
     Returns:
         (4,) float64 (x, y, z, w), ROS/SciPy order.
+    Raises:
+        ValueError: not finite, not 3x3, or not a rotation (SciPy would silently
+            project any matrix onto the nearest rotation).
     """
     R = np.asarray(R, dtype=np.float64)
     if R.shape != (3, 3) or not np.all(np.isfinite(R)):
@@ -321,22 +328,29 @@ def rotation_matrix_to_quaternion(R: np.ndarray) -> np.ndarray:
     err = np.abs(R.T @ R - np.eye(3)).max()
     if err > 1e-4 or np.linalg.det(R) <= 0:
         raise ValueError(f"not a rotation matrix (|R^T R - I| = {err:.2e}, det = {np.linalg.det(R):.3f})")
-    t = np.trace(R)
-    diag = np.array([R[0, 0], R[1, 1], R[2, 2], t])
-    k = int(np.argmax(diag))
-    if k == 3:  # w is the largest
-        w = 0.5 * np.sqrt(1.0 + t)
-        q = np.array([(R[2, 1] - R[1, 2]) / (4 * w), (R[0, 2] - R[2, 0]) / (4 * w), (R[1, 0] - R[0, 1]) / (4 * w), w])
-    else:
-        i, j, m = k, (k + 1) % 3, (k + 2) % 3
-        s = 2.0 * np.sqrt(1.0 + R[i, i] - R[j, j] - R[m, m])  # s = 4 |q_i|
-        q = np.empty(4)
-        q[i] = 0.25 * s
-        q[j] = (R[j, i] + R[i, j]) / s
-        q[m] = (R[m, i] + R[i, m]) / s
-        q[3] = (R[m, j] - R[j, m]) / s
-    q /= np.linalg.norm(q)
+    q = Rotation.from_matrix(R).as_quat()  # (x, y, z, w)
     return -q if q[3] < 0 else q
+
+
+#: kpn_core's pose covariances are over (rotation vector, translation); ROS's over
+#: (translation, rotation). ``C_ros = C_core[ROS_FROM_CORE][:, ROS_FROM_CORE]``.
+ROS_FROM_CORE = np.array([3, 4, 5, 0, 1, 2])
+
+
+def core_to_ros_covariance(cov_rt: np.ndarray, translation_scale: float = 1.0) -> np.ndarray:
+    """A (6, 6) covariance over (rotation vector, translation) in ROS order (t, r).
+
+    Args:
+        cov_rt: kpn_core order, translation in object units.
+        translation_scale: output units per object unit (``object_size / 2`` for metres):
+            translation rows and columns are multiplied by it.
+    """
+    C = np.asarray(cov_rt, dtype=np.float64)
+    if C.shape != (6, 6):
+        raise ValueError(f"covariance must be 6x6, got {C.shape}")
+    C = C[ROS_FROM_CORE][:, ROS_FROM_CORE]
+    s = np.r_[np.full(3, float(translation_scale)), np.ones(3)]
+    return C * s[:, None] * s[None, :]
 
 
 def pose_to_msg(T_b_a: np.ndarray, covariance: np.ndarray, header: Header) -> PoseWithCovarianceStamped:
@@ -413,6 +427,40 @@ def keypoints_to_markers(
         label.text = str(int(i))
         out.markers += [sphere, label]
     return out
+
+
+def object_axes_markers(
+    T_cam_object: np.ndarray, header: Header, length: float, ns: str = "kpn/object"
+) -> list[Marker]:
+    """Three arrows for the object's axes (x red, y green, z blue), ids 0, 1, 2 in ``ns``.
+
+    Args:
+        T_cam_object: (4, 4) the object's pose in the camera frame (output units).
+        length: arrow length in output units.
+    """
+    T = np.asarray(T_cam_object, dtype=np.float64)
+    origin = T[:3, 3]
+    out = []
+    for i, rgb in enumerate(((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))):
+        m = Marker(header=header, ns=ns, id=i, type=Marker.ARROW, action=Marker.ADD)
+        m.pose.orientation.w = 1.0
+        tip = origin + length * T[:3, i]
+        m.points = [Point(x=float(origin[0]), y=float(origin[1]), z=float(origin[2])),
+                    Point(x=float(tip[0]), y=float(tip[1]), z=float(tip[2]))]
+        m.scale.x, m.scale.y, m.scale.z = 0.05 * length, 0.1 * length, 0.15 * length  # shaft, head diameters, head
+        m.color = ColorRGBA(r=rgb[0], g=rgb[1], b=rgb[2], a=1.0)
+        out.append(m)
+    return out
+
+
+def text_marker(text: str, position: np.ndarray, header: Header, size: float, ns: str = "kpn/confidence") -> Marker:
+    """A white view-facing text (e.g. the frame's confidence) at ``position`` (camera frame)."""
+    m = Marker(header=header, ns=ns, id=0, type=Marker.TEXT_VIEW_FACING, action=Marker.ADD, text=text)
+    m.pose.position = Point(x=float(position[0]), y=float(position[1]), z=float(position[2]))
+    m.pose.orientation.w = 1.0
+    m.scale.z = max(float(size), 1e-6)
+    m.color = ColorRGBA(r=1.0, g=1.0, b=1.0, a=1.0)
+    return m
 
 
 # ----------------------------------------------------------------------------- diagnostics

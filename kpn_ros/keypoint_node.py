@@ -1,16 +1,21 @@
-"""ROS 2 node: KeypointNet keypoints, relative pose and RViz markers for a camera stream.
+"""ROS 2 managed node: KeypointNet keypoints, confidence, object and relative pose, RViz markers.
 
     ros2 run kpn_ros keypoint_node --ros-args -r image:=/camera/image_rect \\
         -r camera_info:=/camera/camera_info -p model:=runs/cars/model
 
-Threads: the executor thread runs the subscription callbacks, which only store the
-newest frame (:class:`kpn_ros.pipeline.LatestSlot`) and count, and the diagnostics
-timer and the reset service. One worker thread decodes the newest frame
-(kpn_ros.conversions), runs the model (kpn_core.predict.Detector) and publishes.
-Decoding, inference and message building are separate functions; a message that
-cannot be decoded is counted, warned about (throttled) and dropped.
+Lifecycle (rclpy LifecycleNode, the standard ``~/change_state`` / ``~/get_state``
+services): parameters are declared at construction (an unknown one ends the node);
+*configure* validates them, loads and warms the model and creates the publishers;
+*activate* subscribes and starts the worker; *deactivate* unsubscribes and stops it;
+*cleanup* frees the model. With ``autostart`` (default) the node configures and
+activates itself, so ``ros2 run`` gives a working node as before.
 
-Topics, parameters and frames: docs/ros.md.
+Threads: the executor thread runs the subscription callbacks, which only store the
+newest frame (:class:`kpn_ros.pipeline.LatestSlot`) and count, the diagnostics timer,
+the services and the lifecycle transitions. One worker thread decodes the newest
+frame (kpn_ros.conversions), runs the model (kpn_core.predict.Detector) and publishes.
+
+Topics, parameters, frames and what confidence gates: docs/ros.md.
 """
 from __future__ import annotations
 
@@ -22,12 +27,15 @@ import os
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import dataclasses
+import gc
+import re
 import sys
 import threading
 import time
 import traceback
 from typing import Any
 
+import cv2
 import numpy as np
 import rclpy
 import torch
@@ -36,26 +44,27 @@ from geometry_msgs.msg import PoseWithCovarianceStamped
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
-from rclpy.node import Node
+from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.qos_overriding_options import QoSOverridingOptions
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
 from std_msgs.msg import Header
 from std_srvs.srv import Trigger
-from visualization_msgs.msg import MarkerArray
+from visualization_msgs.msg import Marker, MarkerArray
 
 from kpn_core.predict import Detector, Prediction
 from kpn_core.viz import draw_points
 
 from . import conversions as conv
-from .config import PARAMETERS, NodeConfig, parse_config, parse_crop
-from .pipeline import LatestSlot, ReferenceTracker
+from .config import PARAMETERS, NodeConfig, check_known, parse_config, parse_crop, ros_args_error
+from .pipeline import LatestSlot, ReferenceTracker, StampGate, floor_covariance
 from .stats import FrameStats
 
 NODE_NAME = "keypoint_node"
 WARN_PERIOD_S = 2.0  # at most one warning per kind of bad input per period
 
 _RELIABILITY = {"best_effort": ReliabilityPolicy.BEST_EFFORT, "reliable": ReliabilityPolicy.RELIABLE}
+_DYNAMIC = {p.name for p in PARAMETERS if p.dynamic}
 
 
 def qos_profile(reliability: str, depth: int) -> QoSProfile:
@@ -70,14 +79,74 @@ def stamp_seconds(header: Header) -> float:
     return header.stamp.sec + 1e-9 * header.stamp.nanosec
 
 
-class KeypointNode(Node):
-    """The keypoint node. Construct, then :meth:`configure` (which may raise
-    ``ValueError`` / ``ParameterException`` for bad parameters or a bad model file)."""
+@dataclasses.dataclass(frozen=True)
+class Trust:
+    """How far one frame's outputs can be trusted (kpn_core's confidence, issue 9).
+
+    ``confidence`` is NaN when the installed kpn_core gives none (then nothing is
+    gated). ``object_pose``: (4, 4) cam_from_object in object units, or None.
+    ``object_pose_cov``: (6, 6) over (rotation vector, translation), or None.
+    """
+
+    confidence: float
+    object_score: float
+    flag_score: float
+    object_pose: np.ndarray | None
+    object_pose_cov: np.ndarray | None
+
+
+def trust_of(pred: Prediction) -> Trust:
+    """The confidence fields of a Prediction (NaN / None where this kpn_core has none)."""
+    nan = float("nan")
+    return Trust(
+        confidence=float(getattr(pred, "confidence", nan)),
+        object_score=float(getattr(pred, "object_score", nan)),
+        flag_score=float(getattr(pred, "flag_score", 1.0)),
+        object_pose=getattr(pred, "object_pose", None),
+        object_pose_cov=getattr(pred, "object_pose_cov", None),
+    )
+
+
+def loss_message(missing: float, camera_hz: float, received_hz: float, reliability: str) -> str:
+    """The WARN text for frames lost before the node: what was measured, the cause, the fix."""
+    head = (f"transport loss: {100 * missing:.0f}% of the camera's frames never arrived "
+            f"(camera {camera_hz:.1f} Hz from stamps, {received_hz:.1f} Hz received)")
+    if reliability == "best_effort":
+        return (head + "; large best-effort frames lose UDP fragments: use image_qos.reliability:=reliable with a "
+                "reliable publisher, transport:=compressed, shared memory, or larger socket buffers (docs/ros.md)")
+    return (head + "; over reliable QoS this is the publisher or DDS history dropping frames: raise image_qos.depth "
+            "and the publisher's depth, or check the camera driver (docs/ros.md)")
+
+
+class KeypointNode(LifecycleNode):
+    """The keypoint node (a managed node; see the module docstring for the transitions).
+
+    Raises (at construction):
+        ValueError: a parameter override the node does not declare (the message names
+            the closest declared one).
+        ParameterException: an override of the wrong type.
+    """
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(NODE_NAME, **kwargs)
+        for p in PARAMETERS:
+            constraints = f"one of: {', '.join(p.choices)}" if p.choices else ""
+            when = "" if p.dynamic else " (takes effect at configure)"
+            self.declare_parameter(
+                p.name, p.default,
+                ParameterDescriptor(description=p.description + when, additional_constraints=constraints),
+            )
+        # Parameters given on the command line or in a --params-file for this node
+        # (rclpy keeps them in _parameter_overrides): a misspelt one must not pass silently.
+        check_known(getattr(self, "_parameter_overrides", {}).keys(), extra=self._parameters.keys())
+        self.add_on_set_parameters_callback(self._on_set_parameters)
         self.cfg: NodeConfig | None = None
         self.detector: Detector | None = None
+        self.configure_error: str | None = None
+        self.min_confidence = float("nan")
+        self._active = False
+        self._inputs: list = []
+        self._outputs: list = []
         self._slot: LatestSlot[tuple[str, Any, float]] = LatestSlot()
         self._worker: threading.Thread | None = None
         self._info_lock = threading.Lock()
@@ -85,81 +154,158 @@ class KeypointNode(Node):
         self._said: set[str] = set()  # one-time notices already given
         self._last_warning: dict[str, tuple[float, int]] = {}  # kind -> (time, suppressed since)
         self._errors_reported = 0
+        self._last_confidence = float("nan")
         self.stats = FrameStats(start=time.monotonic())
+        self.tracker = ReferenceTracker(self.get_parameter("reference").value)
+        self.gate = StampGate()
 
-    # ------------------------------------------------------------------ start-up
+    # ------------------------------------------------------------------ lifecycle transitions
 
-    def configure(self) -> None:
-        """Declare and validate parameters, load the model, create topics, start the worker."""
-        for p in PARAMETERS:
-            self.declare_parameter(
-                p.name,
-                p.default,
-                ParameterDescriptor(
-                    description=p.description,
-                    read_only=not p.dynamic,
-                    additional_constraints=f"one of: {', '.join(p.choices)}" if p.choices else "",
-                ),
-            )
-        cfg = parse_config({p.name: self.get_parameter(p.name).value for p in PARAMETERS})
-        if cfg.device.startswith("cuda"):
-            index = int(cfg.device.partition(":")[2] or 0)
-            if not torch.cuda.is_available() or index >= torch.cuda.device_count():
-                n = torch.cuda.device_count()
-                raise ValueError(f"parameter device: {cfg.device} requested but torch sees {n} CUDA devices")
-        if cfg.num_threads:
-            torch.set_num_threads(cfg.num_threads)
-        detector = Detector.from_checkpoint(cfg.model, device=cfg.device, precision=cfg.precision)
-        if detector.num_keypoints < 3:
-            raise ValueError(
-                f"parameter model: {cfg.model} predicts {detector.num_keypoints} keypoints; relative_pose needs 3"
-            )
-        detector(np.zeros((detector.size, detector.size, 3), np.uint8))  # warm-up: the first frame is not slower
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Validate the parameters, load and warm up the model, create publishers and services."""
+        try:
+            cfg = parse_config({p.name: self.get_parameter(p.name).value for p in PARAMETERS})
+            if cfg.device.startswith("cuda"):
+                index = int(cfg.device.partition(":")[2] or 0)
+                if not torch.cuda.is_available() or index >= torch.cuda.device_count():
+                    n = torch.cuda.device_count()
+                    raise ValueError(f"parameter device: {cfg.device} requested but torch sees {n} CUDA devices")
+            if cfg.num_threads:
+                torch.set_num_threads(cfg.num_threads)
+            detector = Detector.from_checkpoint(cfg.model, device=cfg.device, precision=cfg.precision)
+            if detector.num_keypoints < 3:
+                raise ValueError(
+                    f"parameter model: {cfg.model} predicts {detector.num_keypoints} keypoints; relative_pose needs 3"
+                )
+            detector(np.zeros((detector.size, detector.size, 3), np.uint8))  # warm-up: the first frame is not slower
+        except (ValueError, OSError, RuntimeError, KeyError) as e:
+            self.configure_error = str(e).splitlines()[0] if str(e) else type(e).__name__
+            self.get_logger().error(self.configure_error)
+            return TransitionCallbackReturn.FAILURE
+        self.configure_error = None
         self.cfg, self.detector = cfg, detector
+        self.min_confidence = self._resolve_min_confidence(cfg.min_confidence)
         self.tracker = ReferenceTracker(cfg.reference)
-        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.gate = StampGate(cfg.time_jump_threshold)
+        self.stats = FrameStats(start=time.monotonic())
+        self._said.clear()
 
-        qin = qos_profile(cfg.image_reliability, cfg.image_depth)
-        qout = qos_profile(cfg.output_reliability, cfg.output_depth)
-        # The standard ROS 2 mechanism on top: -p qos_overrides./TOPIC.subscription.reliability:=...
-        overrides = QoSOverridingOptions.with_default_policies()
-        sub = dict(qos_profile=qin, qos_overriding_options=overrides)
-        self.create_subscription(Image, "image", lambda m: self._enqueue("image", m), **sub)
-        if cfg.use_compressed:
-            self.create_subscription(
-                CompressedImage, "image/compressed", lambda m: self._enqueue("compressed", m), **sub
-            )
-        self.create_subscription(CameraInfo, "camera_info", self._on_camera_info, **sub)
-        pub = dict(qos_profile=qout, qos_overriding_options=overrides)
+        qout = qos_profile(cfg.output_qos_reliability, cfg.output_qos_depth)
+        pub = dict(qos_profile=qout, qos_overriding_options=QoSOverridingOptions.with_default_policies())
         self.pub_keypoints = self.create_publisher(PointCloud2, "keypoints", **pub)
         self.pub_pose = self.create_publisher(PoseWithCovarianceStamped, "relative_pose", **pub)
+        self.pub_object_pose = self.create_publisher(PoseWithCovarianceStamped, "object_pose", **pub)
         self.pub_markers = self.create_publisher(MarkerArray, "markers", **pub)
         self.pub_debug = self.create_publisher(Image, "debug_image", **pub)
         self.pub_diagnostics = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        self.create_service(Trigger, "~/reset_reference", self._on_reset_reference)
-        self.create_timer(cfg.diagnostics_period, self._publish_diagnostics)
-
-        self._worker = threading.Thread(target=self._work, name="kpn_inference", daemon=True)
-        self._worker.start()
+        self._outputs = [self.pub_keypoints, self.pub_pose, self.pub_object_pose, self.pub_markers,
+                             self.pub_debug, self.pub_diagnostics]
+        self._reset_service = self.create_service(Trigger, "~/reset_reference", self._on_reset_reference)
+        self._diagnostics_timer = self.create_timer(cfg.diagnostics_period, self._publish_diagnostics)
         self.get_logger().info(
-            f"model {cfg.model} ({detector.num_keypoints} keypoints, {detector.size}x{detector.size}, "
-            f"{cfg.device}, {cfg.precision}); listening on {self.resolve_topic_name('image')}"
-            + (f" and {self.resolve_topic_name('image/compressed')}" if cfg.use_compressed else "")
+            f"configured: model {cfg.model} ({detector.num_keypoints} keypoints, {detector.size}x{detector.size}, "
+            f"{cfg.device}, {cfg.precision}), min_confidence {self.min_confidence:.3g}"
         )
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Subscribe to the image (one transport) and the camera info; start the worker."""
+        cfg = self.cfg
+        qin = qos_profile(cfg.image_qos_reliability, cfg.image_qos_depth)
+        # The standard ROS 2 mechanism on top: -p qos_overrides./TOPIC.subscription.reliability:=...
+        sub = dict(qos_profile=qin, qos_overriding_options=QoSOverridingOptions.with_default_policies())
+        image_topic = self.resolve_topic_name("image")  # with remapping and namespace applied
+        if cfg.transport == "compressed":
+            # image_transport's convention: <base topic>/compressed, from the RESOLVED base topic.
+            topic = image_topic.rstrip("/") + "/compressed"
+            self._inputs = [self.create_subscription(
+                CompressedImage, topic, lambda m: self._enqueue("compressed", m), **sub)]
+        else:
+            topic = image_topic
+            self._inputs = [self.create_subscription(Image, "image", lambda m: self._enqueue("image", m), **sub)]
+        self._inputs.append(self.create_subscription(CameraInfo, "camera_info", self._on_camera_info, **sub))
+        self._slot = LatestSlot()
+        self._worker = threading.Thread(target=self._work, args=(self._slot,), name="kpn_inference", daemon=True)
+        self._active = True
+        self._worker.start()
+        self.get_logger().info(f"active: listening on {topic} ({cfg.transport})")
+        return super().on_activate(state)
+
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Unsubscribe and stop the worker (it finishes the frame it is on)."""
+        self._stop_processing()
+        self.get_logger().info("inactive: not subscribed")
+        return super().on_deactivate(state)
+
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Destroy publishers, the service and the timer; free the model."""
+        self._release()
+        self.get_logger().info("unconfigured: model freed")
+        return super().on_cleanup(state)
+
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._stop_processing()
+        self._release()
+        return super().on_shutdown(state)
+
+    def on_error(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._stop_processing()
+        self._release()
+        return TransitionCallbackReturn.SUCCESS  # back to unconfigured
+
+    def _stop_processing(self) -> None:
+        self._active = False
+        for s in self._inputs:
+            self.destroy_subscription(s)
+        self._inputs = []
+        self._slot.close()
+        if self._worker is not None and self._worker is not threading.current_thread():
+            self._worker.join(timeout=10.0)
+        self._worker = None
+
+    def _release(self) -> None:
+        if self.cfg is None:
+            return
+        self.destroy_timer(self._diagnostics_timer)
+        self.destroy_service(self._reset_service)
+        for p in self._outputs:
+            self.destroy_publisher(p)
+        self._outputs = []
+        self.cfg, self.detector = None, None
+        with self._info_lock:
+            self._camera_info = None
+        gc.collect()
+        if torch.cuda.is_available():
+            torch.cuda.empty_cache()
+
+    def _resolve_min_confidence(self, value: float) -> float:
+        """The ``min_confidence`` parameter, negative meaning the model's own threshold."""
+        if value >= 0:
+            return float(value)
+        return float(getattr(self.detector, "confidence_threshold", float("nan")))
 
     def _on_set_parameters(self, params: list) -> SetParametersResult:
-        """Runtime changes of the dynamic parameters (the others are read-only)."""
+        """Dynamic parameters change any time; the others only while unconfigured."""
         for p in params:
+            if p.name not in _DYNAMIC and self.cfg is not None and p.name in {q.name for q in PARAMETERS}:
+                return SetParametersResult(
+                    successful=False, reason=f"{p.name} takes effect at configure: deactivate and clean up first")
             if p.name == "reference" and p.value not in ("previous", "first"):
                 reason = f"reference must be previous or first, got {p.value!r}"
                 return SetParametersResult(successful=False, reason=reason)
             if p.name == "marker_diameter" and not p.value >= 0:
                 return SetParametersResult(successful=False, reason=f"marker_diameter must be >= 0, got {p.value}")
+            if p.name == "min_confidence" and not p.value <= 1:
+                return SetParametersResult(successful=False, reason=f"min_confidence must be <= 1, got {p.value}")
+        if self.cfg is None:
+            return SetParametersResult(successful=True)
         for p in params:
             if p.name == "reference":
                 self.tracker.mode = p.value
                 self.tracker.reset()
-            elif p.name in ("publish_markers", "marker_diameter"):
+            elif p.name == "min_confidence":
+                self.min_confidence = self._resolve_min_confidence(p.value)
+            if p.name in _DYNAMIC:
                 self.cfg = dataclasses.replace(self.cfg, **{p.name: p.value})
         return SetParametersResult(successful=True)
 
@@ -167,7 +313,7 @@ class KeypointNode(Node):
 
     def _enqueue(self, kind: str, msg: Any) -> None:
         now = time.monotonic()
-        self.stats.frame_received(now, self._slot.put((kind, msg, now)))
+        self.stats.frame_received(now, self._slot.put((kind, msg, now)), stamp=stamp_seconds(msg.header))
 
     def _on_camera_info(self, msg: CameraInfo) -> None:
         try:
@@ -181,24 +327,41 @@ class KeypointNode(Node):
     def _on_reset_reference(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         self.tracker.reset()
         response.success = True
-        response.message = "the next frame becomes the reference"
+        response.message = "the next confident frame becomes the reference"
         return response
 
     def _publish_diagnostics(self) -> None:
-        s = self.stats.summary(time.monotonic())
+        if self.cfg is None:
+            return
+        now = time.monotonic()
+        s = self.stats.summary(now)
+        loss = self.stats.stream_loss(now)
         errors_new = s["errors"] - self._errors_reported
         self._errors_reported = s["errors"]
+        lossy = loss.missing_share >= self.cfg.loss_warn_share  # False for NaN (no regular rate seen)
         if errors_new:
             level, text = "error", f"{errors_new} frames failed to process"
+        elif lossy:
+            text = loss_message(loss.missing_share, loss.camera_rate_hz, s["input_rate_hz"],
+                                self.cfg.image_qos_reliability)
+            level = "warn"
         elif s["rejected_in_window"]:
             level, text = "warn", f"{s['rejected_in_window']} messages rejected in the last {self.stats.window:g} s"
+        elif not self._active:
+            level, text = "ok", "inactive (lifecycle): not subscribed"
         elif s["input_rate_hz"] == 0:
             level, text = "ok", "waiting for images"
+        elif self._last_confidence < self.min_confidence:
+            level, text = "ok", (f"no confident object: confidence {self._last_confidence:.2f} < "
+                                 f"min_confidence {self.min_confidence:.2f}, no pose published")
         else:
             level, text = "ok", f"{s['processing_rate_hz']:.1f} Hz"
         with self._info_lock:
             intrinsics = "camera_info" if self._camera_info is not None else "model_default"
-        values = {**s, "intrinsics": intrinsics, "model": str(self.cfg.model), "device": self.cfg.device}
+        values = {**s, "camera_rate_hz": loss.camera_rate_hz, "input_missing_share": loss.missing_share,
+                  "confidence_last": self._last_confidence, "min_confidence": self.min_confidence,
+                  "state": "active" if self._active else "inactive", "transport": self.cfg.transport,
+                  "intrinsics": intrinsics, "model": str(self.cfg.model), "device": self.cfg.device}
         header = Header(stamp=self.get_clock().now().to_msg())
         self.pub_diagnostics.publish(
             conv.diagnostics_msg(
@@ -208,16 +371,16 @@ class KeypointNode(Node):
 
     # ------------------------------------------------------------------ worker thread
 
-    def _work(self) -> None:
-        while not self._slot.closed:
-            item = self._slot.take(timeout=0.5)
+    def _work(self, slot: LatestSlot) -> None:
+        while not slot.closed:
+            item = slot.take(timeout=0.5)
             if item is None:
                 continue
             try:
                 self._process(*item)
             except Exception:  # noqa: BLE001  a bug must not silently end the stream: count, report, go on
-                if self._slot.closed or not self.context.ok():
-                    return  # shutting down: publishers are gone
+                if slot.closed or not self.context.ok():
+                    return  # deactivating or shutting down
                 self.stats.error()
                 self.get_logger().error(
                     f"processing a frame failed:\n{traceback.format_exc()}", throttle_duration_sec=10.0
@@ -226,10 +389,15 @@ class KeypointNode(Node):
     def _decode(self, kind: str, msg: Any) -> np.ndarray | None:
         """RGB of an Image / CompressedImage message, or None (counted) if it is bad."""
         try:
-            return conv.image_to_rgb(msg) if kind == "image" else conv.compressed_image_to_rgb(msg)
+            rgb = conv.image_to_rgb(msg) if kind == "image" else conv.compressed_image_to_rgb(msg)
         except ValueError as e:
             self._reject(kind, e)
             return None
+        h, w = rgb.shape[:2]
+        if min(h, w) < self.cfg.min_image_size:
+            self._reject(kind, ValueError(f"{w}x{h} image is smaller than min_image_size {self.cfg.min_image_size}"))
+            return None
+        return rgb
 
     def _intrinsics_for(self, width: int, height: int) -> np.ndarray | None:
         """K for a frame of this size from the latest CameraInfo, or None (model intrinsics)."""
@@ -250,7 +418,25 @@ class KeypointNode(Node):
         self._notice_once("info", f"using intrinsics from {self.resolve_topic_name('camera_info')}")
         return K
 
+    def _check_time(self, stamp: float) -> bool:
+        """Apply the stamp gate: False for an out-of-order frame (counted, warned)."""
+        decision = self.gate.classify(stamp)
+        if decision.action == "drop":
+            self.stats.count("frames_out_of_order")
+            self._warn_throttled("out_of_order", f"dropped a frame stamped {decision.back_s:.3f} s before the last "
+                                 "processed one (out of order)")
+            return False
+        if decision.action == "reset":
+            self.stats.count("time_jumps")
+            self.tracker.reset()
+            self._warn_throttled("time_jump", f"stamps jumped back {decision.back_s:.3f} s (clock restarted?): "
+                                 "reference reset")
+        return True
+
     def _process(self, kind: str, msg: Any, t_arrival: float) -> None:
+        stamp = stamp_seconds(msg.header)
+        if not self._check_time(stamp):
+            return
         rgb = self._decode(kind, msg)
         if rgb is None:
             return
@@ -261,41 +447,85 @@ class KeypointNode(Node):
         except ValueError as e:  # e.g. CameraInfo K the detector rejects
             self._reject(kind, e)
             return
-        if self.cfg.object_size > 0:  # model units (longest side 2) -> metres
-            pred = pred.scaled(self.cfg.object_size / 2.0)
-        self._publish(msg.header, rgb, pred)
+        trust = trust_of(pred)
+        if np.isnan(trust.confidence):
+            self._notice_once("no_confidence", "this kpn_core gives no confidence: poses are not gated")
+        self._publish(msg.header, rgb, pred, trust)
+        self.gate.processed(stamp)
         now = time.monotonic()
-        latency = self.get_clock().now().nanoseconds * 1e-9 - stamp_seconds(msg.header)
+        latency = self.get_clock().now().nanoseconds * 1e-9 - stamp
         self.stats.frame_processed(now, latency, now - t_arrival)
 
-    def _publish(self, header: Header, rgb: np.ndarray, pred: Prediction) -> None:
-        """All outputs of one frame, each with the input image's header."""
-        self.pub_keypoints.publish(conv.keypoints_to_pointcloud2(pred.points_cam, pred.uv, header))
-        try:
-            T, cov = self.tracker.update(pred)
-        except ValueError as e:
-            self._reject("pose", e)
-        else:
-            self.pub_pose.publish(conv.pose_to_msg(T, cov, header))
+    def _publish(self, header: Header, rgb: np.ndarray, pred: Prediction, trust: Trust) -> None:
+        """All outputs of one frame, each with the input image's header.
+
+        keypoints always (with the confidence in every point); relative_pose and
+        object_pose only when the frame is confident; markers always (a DELETEALL,
+        then keypoints and axes when confident, and the confidence as text).
+        """
         cfg = self.cfg
+        scale = cfg.object_size / 2.0 if cfg.object_size > 0 else 1.0  # model units (longest side 2) -> metres
+        out = pred.scaled(scale) if scale != 1.0 else pred
+        confidence = trust.confidence
+        confident = not confidence < self.min_confidence  # NaN confidence or threshold: not gated
+        self._last_confidence = confidence
+        self.pub_keypoints.publish(conv.keypoints_to_pointcloud2(out.points_cam, out.uv, header, confidence))
+        object_T = None
+        if not confident:
+            self.stats.count("frames_low_confidence")
+        else:
+            try:
+                T, cov = self.tracker.update(out, flag_score=trust.flag_score, translation_scale=scale)
+            except ValueError as e:
+                self._reject("pose", e)
+            else:
+                self.pub_pose.publish(conv.pose_to_msg(T, cov, header))
+            if trust.object_pose is not None and trust.object_pose_cov is not None:
+                object_T = np.array(trust.object_pose, dtype=np.float64)
+                object_T[:3, 3] *= scale
+                cov = floor_covariance(conv.core_to_ros_covariance(trust.object_pose_cov, scale), scale)
+                self.pub_object_pose.publish(conv.pose_to_msg(object_T, cov, header))
         if cfg.publish_markers:
-            markers = conv.keypoints_to_markers(pred.points_cam, header, diameter=cfg.marker_diameter or None)
-            self.pub_markers.publish(markers)
+            self.pub_markers.publish(self._markers(out, header, confident, confidence, object_T, scale))
         if self.pub_debug.get_subscription_count() > 0:  # the overlay costs a copy and drawing: only on demand
-            self.pub_debug.publish(conv.rgb_to_image(draw_points(rgb, pred.uv, labels=True), header))
+            overlay = draw_points(rgb, out.uv, labels=True)
+            text = f"confidence {confidence:.2f}" + ("" if confident else f" < {self.min_confidence:.2f}: no pose")
+            cv2.putText(overlay, text, (5, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
+            self.pub_debug.publish(conv.rgb_to_image(overlay, header))
+
+    def _markers(self, out: Prediction, header: Header, confident: bool, confidence: float,
+                 object_T: np.ndarray | None, scale: float) -> MarkerArray:
+        cfg = self.cfg
+        pts = out.points_cam
+        if confident:
+            arr = conv.keypoints_to_markers(pts, header, diameter=cfg.marker_diameter or None)
+        else:  # clear what the last confident frame showed; no keypoints for a frame we do not trust
+            arr = MarkerArray(markers=[Marker(header=header, ns="kpn", id=0, action=Marker.DELETEALL)])
+        if object_T is not None:
+            arr.markers += conv.object_axes_markers(object_T, header, length=scale)  # half the object's longest side
+        finite = pts[np.all(np.isfinite(pts), axis=1)]
+        if len(finite):
+            size = cfg.marker_diameter or 0.03 * float(np.median(np.abs(finite[:, 2])))
+            where = finite.mean(axis=0) - [0.0, 4 * size, 0.0]  # above the keypoints (-y is up)
+            text = f"{confidence:.2f}" if confident else f"{confidence:.2f} < {self.min_confidence:.2f}"
+            arr.markers.append(conv.text_marker(text, where, header, 2 * size))
+        return arr
 
     # ------------------------------------------------------------------ bad input, notices
 
     def _reject(self, kind: str, error: Exception) -> None:
         """Count a dropped message and warn, at most once per WARN_PERIOD_S per kind."""
+        self.stats.message_rejected(time.monotonic(), kind)
+        self._warn_throttled(kind, f"dropped {kind} message: {error}")
+
+    def _warn_throttled(self, kind: str, text: str) -> None:
         now = time.monotonic()
-        self.stats.message_rejected(now, kind)
         last, suppressed = self._last_warning.get(kind, (-np.inf, 0))
         if now - last < WARN_PERIOD_S:
             self._last_warning[kind] = (last, suppressed + 1)
             return
         more = f" ({suppressed} more since the last warning)" if suppressed else ""
-        self.get_logger().warning(f"dropped {kind} message: {error}{more}")
+        self.get_logger().warning(text + more)
         self._last_warning[kind] = (now, 0)
 
     def _notice_once(self, key: str, text: str) -> None:
@@ -307,28 +537,52 @@ class KeypointNode(Node):
 
     def close(self) -> None:
         """Stop the worker (finishing its current frame) and destroy the node."""
+        self._active = False
         self._slot.close()
         if self._worker is not None:
             self._worker.join(timeout=10.0)
         self.destroy_node()
 
 
+def _error_line(text: str) -> None:
+    """One error line in ROS's console format, for failures before a node exists."""
+    print(f"[ERROR] [{NODE_NAME}]: {text}", file=sys.stderr, flush=True)
+
+
+def _rcl_error(e: Exception) -> str:
+    """rcl's init error without its C source locations: 'Couldn't parse ...: No value at line 3'."""
+    text = re.sub(r", at /\S+:\d+", "", str(e).splitlines()[0] if str(e) else type(e).__name__)
+    return text.replace("failed to initialize rcl: ", "")
+
+
 def main(argv: list[str] | None = None) -> int:
     """Console script ``keypoint_node`` (also ``ros2 run kpn_ros keypoint_node``).
 
     Returns:
-        0 after a clean shutdown (SIGINT / SIGTERM), 2 when the parameters or the
-        model file are wrong (one error line says which).
+        0 after a clean shutdown (SIGINT / SIGTERM), 2 when the arguments, the
+        parameters or the model file are wrong (one error line says which).
     """
-    rclpy.init(args=sys.argv if argv is None else argv)
+    args = sys.argv if argv is None else argv
+    bad = ros_args_error(args)  # what rcl would refuse with a multi-line trace
+    if bad:
+        _error_line(bad)
+        return 2
+    try:
+        rclpy.init(args=args)
+    except Exception as e:  # noqa: BLE001  rclpy raises its C RCLError for unparsable arguments and files
+        _error_line(_rcl_error(e))
+        return 2
     node = None
     try:
-        node = KeypointNode()
         try:
-            node.configure()
-        except (ValueError, ParameterException, FileNotFoundError) as e:
-            node.get_logger().error(str(e).splitlines()[0] if str(e) else type(e).__name__)
+            node = KeypointNode()
+        except (ValueError, ParameterException) as e:
+            _error_line(str(e).splitlines()[0])
             return 2
+        if node.get_parameter("autostart").value:
+            if node.trigger_configure() != TransitionCallbackReturn.SUCCESS:
+                return 2  # configure logged the one error line
+            node.trigger_activate()
         executor = SingleThreadedExecutor()
         executor.add_node(node)
         executor.spin()

@@ -19,6 +19,7 @@ if __name__ == "__main__":  # the root pip install ships this file as kpn_ros.se
         data_files=[
             ("share/ament_index/resource_index/packages", ["resource/" + PACKAGE]),
             ("share/" + PACKAGE, ["package.xml"]),
+            ("share/" + PACKAGE + "/config", ["config/keypoint_node.yaml", "config/keypoint_node.rviz"]),
         ],
         install_requires=["setuptools"],
         zip_safe=True,

@@ -1,4 +1,5 @@
 """kpn_ros.conversions against numpy / OpenCV / SciPy oracles (no DDS, fast)."""
+
 from __future__ import annotations
 
 import array
@@ -213,8 +214,8 @@ def test_rgb_to_image_round_trip_and_header():
 def test_keypoints_pointcloud2_layout_and_round_trip():
     pts = RNG.normal(size=(10, 3)).astype(np.float64) + [0, 0, 7]
     uv = RNG.uniform(0, 640, size=(10, 2))
-    msg = cv.keypoints_to_pointcloud2(pts, uv, header(1, 2, "cam"))
-    assert (msg.height, msg.width, msg.point_step, msg.row_step) == (1, 10, 24, 240)
+    msg = cv.keypoints_to_pointcloud2(pts, uv, header(1, 2, "cam"), confidence=0.75)
+    assert (msg.height, msg.width, msg.point_step, msg.row_step) == (1, 10, 28, 280)
     assert msg.is_bigendian is False and msg.is_dense is True
     layout = [(f.name, f.offset, f.datatype, f.count) for f in msg.fields]
     F, U = PointField.FLOAT32, PointField.UINT32
@@ -225,17 +226,21 @@ def test_keypoints_pointcloud2_layout_and_round_trip():
         ("u", 12, F, 1),
         ("v", 16, F, 1),
         ("id", 20, U, 1),
+        ("confidence", 24, F, 1),
     ]
     # Parse the bytes with an independently written numpy dtype.
     oracle = np.dtype(
         {
-            "names": ["x", "y", "z", "u", "v", "id"],
-            "formats": ["<f4"] * 5 + ["<u4"],
-            "offsets": [0, 4, 8, 12, 16, 20],
-            "itemsize": 24,
+            "names": ["x", "y", "z", "u", "v", "id", "confidence"],
+            "formats": ["<f4"] * 5 + ["<u4", "<f4"],
+            "offsets": [0, 4, 8, 12, 16, 20, 24],
+            "itemsize": 28,
         }
     )
     rec = np.frombuffer(bytes(msg.data), dtype=oracle)
+    np.testing.assert_array_equal(rec["confidence"], np.float32(0.75))
+    # an unknown confidence (NaN) does not make the points non-dense
+    assert cv.keypoints_to_pointcloud2(pts, uv, header()).is_dense is True
     np.testing.assert_array_equal(np.stack([rec["x"], rec["y"], rec["z"]], 1), pts.astype(np.float32))
     np.testing.assert_array_equal(np.stack([rec["u"], rec["v"]], 1), uv.astype(np.float32))
     np.testing.assert_array_equal(rec["id"], np.arange(10))
@@ -283,9 +288,9 @@ def test_keypoints_to_pointcloud2_rejects_mismatched_shapes():
 # ----------------------------------------------------------------------------- poses
 
 
-def test_rotation_matrix_to_quaternion_matches_scipy_everywhere():
+def test_rotation_matrix_to_quaternion_round_trips_with_w_non_negative():
     rots = [Rotation.random(random_state=s) for s in range(200)]
-    # The branches of Shepperd's method: identity, 180 degrees about each axis, near-180.
+    # The hard cases of any matrix-to-quaternion method: identity, 180 degrees about each axis, near-180.
     rots += [Rotation.identity()] + [Rotation.from_rotvec(np.pi * e) for e in np.eye(3)]
     rots += [Rotation.from_rotvec((np.pi - 1e-7) * np.array([1.0, 1.0, 0.0]) / np.sqrt(2))]
     for r in rots:
@@ -325,6 +330,32 @@ def test_pose_to_msg():
     bad[3, 0] = 1.0
     with pytest.raises(ValueError, match="4x4 rigid transform"):
         cv.pose_to_msg(bad, C, header())
+
+
+def test_core_to_ros_covariance_reorders_and_scales():
+    A = RNG.normal(size=(6, 6))
+    C_rt = A @ A.T  # kpn_core order: (rx, ry, rz, tx, ty, tz)
+    C = cv.core_to_ros_covariance(C_rt, translation_scale=0.5)
+    # var(tx) in ROS is var(tx) of kpn_core times 0.5^2; cov(tx, rx) times 0.5; rotations unchanged.
+    assert C[0, 0] == pytest.approx(0.25 * C_rt[3, 3]) and C[3, 3] == pytest.approx(C_rt[0, 0])
+    assert C[0, 3] == pytest.approx(0.5 * C_rt[3, 0]) and C[4, 5] == pytest.approx(C_rt[1, 2])
+    # The same as propagating samples: x_ros = S P x_core.
+    x = RNG.multivariate_normal(np.zeros(6), C_rt, size=200000)
+    y = x[:, cv.ROS_FROM_CORE] * np.r_[np.full(3, 0.5), np.ones(3)]
+    np.testing.assert_allclose(np.cov(y.T), C, atol=0.05 * np.abs(C).max())
+
+
+def test_object_axes_markers_point_along_the_rotation_columns():
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler("zyx", [0.3, -0.2, 1.0]).as_matrix()
+    T[:3, 3] = [0.1, -0.2, 5.0]
+    arrows = cv.object_axes_markers(T, header(1, 1, "cam"), length=2.0)
+    assert [m.id for m in arrows] == [0, 1, 2] and all(m.type == Marker.ARROW for m in arrows)
+    for i, m in enumerate(arrows):
+        a, b = (np.array([p.x, p.y, p.z]) for p in m.points)
+        np.testing.assert_allclose(a, T[:3, 3])
+        np.testing.assert_allclose(b - a, 2.0 * T[:3, i], atol=1e-12)
+        assert [m.color.r, m.color.g, m.color.b][i] == 1.0
 
 
 # ----------------------------------------------------------------------------- markers, diagnostics

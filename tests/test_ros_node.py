@@ -6,6 +6,7 @@ prefix, then the executable files under PREFIX/lib/kpn_ros) and started as a
 subprocess. A test client in this process publishes images and checks the outputs.
 DDS stays on this machine: a per-run ROS_DOMAIN_ID, localhost discovery, UDPv4.
 """
+
 from __future__ import annotations
 
 import array
@@ -20,6 +21,7 @@ import tomllib
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 import rclpy
@@ -97,8 +99,12 @@ def pip_prefix(tmp_path_factory) -> Path:
         pkg = pattern.rstrip("*")
         shutil.copytree(ROOT / pkg, src / pkg, ignore=ignore)
     pip = [sys.executable, "-m", "pip", "--disable-pip-version-check", "-q"]
-    subprocess.run(pip + ["wheel", "--no-deps", "--no-build-isolation", "-w", str(tmp / "wheel"), str(src)],
-                   check=True, capture_output=True, cwd=tmp)
+    subprocess.run(
+        pip + ["wheel", "--no-deps", "--no-build-isolation", "-w", str(tmp / "wheel"), str(src)],
+        check=True,
+        capture_output=True,
+        cwd=tmp,
+    )
     wheel = next((tmp / "wheel").glob("kpn-*.whl"))
     prefix = tmp / "prefix"
     # --ignore-installed: never touch the kpn installed in this interpreter's environment.
@@ -249,13 +255,14 @@ def nodes(pip_prefix, model_path, dds_env, tmp_path_factory):
     logs = tmp_path_factory.mktemp("logs")
     # Reliable input here, so that every frame of a test arrives (best effort may lose a
     # fragmented image under load); the remapped node keeps the best-effort default.
+    # min_confidence 0: the random model's confidence means nothing; these tests need every pose.
     default = start_node(
         pip_prefix,
         [
             "-p",
             f"model:={model_path}",
             "-p",
-            "use_compressed:=true",
+            "min_confidence:=0.0",
             "-p",
             "diagnostics_period:=0.5",
             "-p",
@@ -265,7 +272,8 @@ def nodes(pip_prefix, model_path, dds_env, tmp_path_factory):
     )
     params = model_path.parent / "params.yaml"  # a parameter file, as launch files pass them
     params.write_text(
-        f"/**:\n  ros__parameters:\n    model: {model_path}\n    reference: first\n    image_qos:\n      depth: 2\n"
+        f"/**:\n  ros__parameters:\n    model: {model_path}\n    reference: first\n"
+        "    min_confidence: 0.0\n    image_qos:\n      depth: 2\n"
     )
     remapped = start_node(
         pip_prefix,
@@ -290,8 +298,14 @@ def nodes(pip_prefix, model_path, dds_env, tmp_path_factory):
 
 
 def header(i: int, frame: str = "camera_optical_frame") -> Header:
+    """A header stamped now (wall clock) plus ``i`` microseconds: unique, and later than every
+    frame sent before, so the node's stamp-order gate never drops a test's frame."""
+    return stamp_header(time.time() + 1e-6 * i, frame)
+
+
+def stamp_header(t: float, frame: str = "camera_optical_frame") -> Header:
     h = Header(frame_id=frame)
-    h.stamp.sec, h.stamp.nanosec = 1000 + i, 1000 * i
+    h.stamp.sec, h.stamp.nanosec = int(t), int(round((t - int(t)) * 1e9)) % 1_000_000_000
     return h
 
 
@@ -419,12 +433,10 @@ def test_camera_info_gives_the_points_its_intrinsics(client, nodes):
 
 def test_malformed_messages_are_dropped_and_the_next_good_frame_processed(client, nodes):
     pub = client.node.create_publisher(Image, "/image", 10)
-    cpub = client.node.create_publisher(CompressedImage, "/image/compressed", 10)
     info_pub = client.node.create_publisher(CameraInfo, "/camera_info", 10)
     kps = client.listen(PointCloud2, "/keypoints")
     diags = client.listen(DiagnosticArray, "/diagnostics")
     connect(client, nodes["default"], pub, ["/keypoints", "/diagnostics"])
-    client.wait_for(lambda: cpub.get_subscription_count() > 0, 10, "image/compressed subscription")
     bad = []
     for i, change in enumerate(
         [
@@ -435,19 +447,15 @@ def test_malformed_messages_are_dropped_and_the_next_good_frame_processed(client
             dict(width=0),
             dict(data=image(0).data[:-7]),
             dict(data=image(0).data[:0]),
+            dict(height=8, width=8, step=24, data=image(0).data[:192]),
         ]
-    ):
+    ):  # below min_image_size
         msg = image(100 + i)
         for k, v in change.items():
             setattr(msg, k, v)
         bad.append(msg)
     for msg in bad:
         pub.publish(msg)
-        time.sleep(0.03)
-    for data in (b"", b"\xff\xd8\xff garbage"):
-        c = CompressedImage(header=header(200), format="jpeg")
-        c.data = array.array("B", data)
-        cpub.publish(c)
         time.sleep(0.03)
     info_pub.publish(CameraInfo(header=header(300), width=128, height=96))  # K all zero: uncalibrated
     time.sleep(0.2)
@@ -464,11 +472,7 @@ def test_malformed_messages_are_dropped_and_the_next_good_frame_processed(client
         if not diags:
             return False
         v = {k: int(x) for k, x in cv.diagnostic_values(diags[-1]).items() if k.startswith(("rejected_", "frames_"))}
-        return (
-            v.get("rejected_camera_info", 0) >= 1
-            and v.get("rejected_image", 0) + v["frames_dropped"] >= len(bad)
-            and v.get("rejected_compressed", 0) >= 1
-        )
+        return v.get("rejected_camera_info", 0) >= 1 and v.get("rejected_image", 0) + v["frames_dropped"] >= len(bad)
 
     try:
         client.wait_for(counted, 5, "rejections in /diagnostics")
@@ -490,16 +494,18 @@ def test_reset_reference_service(client, nodes):
         pub.publish(msg)
         client.wait_for(lambda msg=msg: cv.header_key(msg.header) in by_stamp(poses), 10, "relative_pose")
     p0, p1 = (by_stamp(poses)[cv.header_key(m.header)].pose for m in frames)
-    # The frame after a reset is the reference: exactly the identity, zero covariance.
-    assert np.all(np.asarray(p0.covariance) == 0) and p0.pose.orientation.w == 1.0
-    assert np.any(np.asarray(p1.covariance) != 0)
+    # The frame after a reset is the reference: exactly the identity, with the floor
+    # covariance (never zero); the next frame's covariance is larger.
+    c0, c1 = np.asarray(p0.covariance).reshape(6, 6), np.asarray(p1.covariance).reshape(6, 6)
+    assert p0.pose.orientation.w == 1.0 and np.all(np.linalg.eigvalsh(c0) > 0)
+    assert np.all(np.diag(c1) >= np.diag(c0))
 
 
-def call(client: Client, srv_type, name: str, request):
+def call(client: Client, srv_type, name: str, request, timeout: float = 20.0):
     srv = client.node.create_client(srv_type, name)
-    assert srv.wait_for_service(timeout_sec=10), name
+    assert srv.wait_for_service(timeout_sec=timeout), name
     future = srv.call_async(request)
-    client.wait_for(future.done, 10, f"{name} response")
+    client.wait_for(future.done, timeout, f"{name} response")
     return future.result()
 
 
@@ -510,8 +516,8 @@ def test_parameters_have_descriptors_and_are_validated_at_runtime(client, nodes)
         "/keypoint_node/describe_parameters",
         DescribeParameters.Request(names=["model", "reference", "image_qos.depth"]),
     ).descriptors
-    assert [d.read_only for d in described] == [True, False, True]
     assert "previous" in described[1].additional_constraints and described[0].description
+    assert "takes effect at configure" in described[0].description and "configure" not in described[1].description
 
     def set_string(name, value):
         p = Parameter(name=name, value=ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=value))
@@ -521,7 +527,8 @@ def test_parameters_have_descriptors_and_are_validated_at_runtime(client, nodes)
 
     bad = set_string("reference", "sideways")
     assert not bad.successful and "previous or first" in bad.reason
-    assert not set_string("model", "/elsewhere.safetensors").successful  # read-only
+    refused = set_string("model", "/elsewhere.safetensors")  # configured: only dynamic parameters change
+    assert not refused.successful and "deactivate and clean up first" in refused.reason
     assert set_string("reference", "previous").successful
 
 
@@ -545,6 +552,281 @@ def test_remapped_names_parameter_file_and_clean_shutdown_on_sigint(client, node
     code, out = stop_node(proc)
     assert code == 0, out
     assert "Traceback" not in out
+
+
+def test_stamps_out_of_order_are_dropped_and_a_jump_back_resets_the_reference(client, nodes):
+    pub = client.node.create_publisher(Image, "/image", 10)
+    kps = client.listen(PointCloud2, "/keypoints")
+    poses = client.listen(PoseWithCovarianceStamped, "/relative_pose")
+    diags = client.listen(DiagnosticArray, "/diagnostics")
+    connect(client, nodes["default"], pub, ["/keypoints", "/relative_pose", "/diagnostics"])
+    t0 = time.time() + 10.0
+    rgb = [np.random.default_rng(800 + i).integers(0, 256, size=(96, 128, 3), dtype=np.uint8) for i in range(4)]
+    first, second = (make_test_image(rgb[i], "rgb8", stamp_header(t0 + 0.1 * i)) for i in range(2))
+    late = make_test_image(rgb[2], "rgb8", stamp_header(t0 + 0.05))  # older than `second`: out of order
+    replay = make_test_image(rgb[3], "rgb8", stamp_header(t0 - 100.0))  # the clock restarted
+    for msg in (first, second):
+        pub.publish(msg)
+        client.wait_for(lambda msg=msg: cv.header_key(msg.header) in by_stamp(poses), 10, "relative_pose")
+
+    def counted(key):
+        return lambda: bool(diags) and int(cv.diagnostic_values(diags[-1]).get(key, 0)) >= 1
+
+    pub.publish(late)
+    client.wait_for(counted("frames_out_of_order"), 20, "frames_out_of_order in /diagnostics")
+    pub.publish(replay)
+    client.wait_for(lambda: cv.header_key(replay.header) in by_stamp(poses), 10, "relative_pose after the jump")
+    client.wait_for(counted("time_jumps"), 20, "time_jumps in /diagnostics")
+    assert cv.header_key(late.header) not in by_stamp(kps)  # dropped: outputs never go back in time
+    # After the jump the reference restarts: the replayed frame is its own reference (identity),
+    # not a motion from `second`, 100 s in its future.
+    p = by_stamp(poses)[cv.header_key(replay.header)].pose.pose
+    assert (p.orientation.w, p.position.x, p.position.y, p.position.z) == (1.0, 0.0, 0.0, 0.0)
+    assert "out of order" in node_output(nodes["default"]) and "jumped back" in node_output(nodes["default"])
+
+
+def test_missing_frames_turn_diagnostics_warn_naming_transport_loss(client, nodes):
+    """A 30 Hz camera stream of which every third frame never arrives (a lossy link, made
+    deterministic by not sending those frames): the node estimates the camera's rate from
+    the stamps and says what is lost, why and what to do."""
+    pub = client.node.create_publisher(Image, "/image", 10)
+    diags = client.listen(DiagnosticArray, "/diagnostics")
+    connect(client, nodes["default"], pub, ["/diagnostics"])
+    rgb = np.random.default_rng(900).integers(0, 256, size=(96, 128, 3), dtype=np.uint8)
+    t0, start = time.time(), time.monotonic()
+
+    def warned():
+        return any(d.status[0].level == b"\x01" and "transport loss" in d.status[0].message for d in diags[-3:])
+
+    i = 0
+    while time.monotonic() - start < 6.0 or not warned():  # 6 s: the node's 5 s window holds only this stream
+        assert time.monotonic() - start < 60, f"no transport-loss WARN; last: {diags[-1].status[0].message}"
+        if i % 3 != 2:
+            pub.publish(make_test_image(rgb, "rgb8", stamp_header(t0 + i / 30.0)))
+        i += 1
+        time.sleep(max(0.0, start + i / 30.0 - time.monotonic()))
+    status = next(d.status[0] for d in reversed(diags) if "transport loss" in d.status[0].message)
+    v = {kv.key: kv.value for kv in status.values}
+    assert float(v["camera_rate_hz"]) == pytest.approx(30.0, rel=0.05)
+    assert float(v["input_missing_share"]) == pytest.approx(1 / 3, abs=0.08)
+    assert "reliable" in status.message and "docs/ros.md" in status.message
+    # When the stream is whole again the warning goes away.
+    t1, start, i = time.time() + 1.0, time.monotonic(), 0
+    seen = len(diags)
+    while not any("transport loss" not in d.status[0].message for d in diags[seen:]):
+        assert time.monotonic() - start < 60, "the transport-loss WARN never cleared"
+        pub.publish(make_test_image(rgb, "rgb8", stamp_header(t1 + i / 30.0)))
+        i += 1
+        time.sleep(max(0.0, start + i / 30.0 - time.monotonic()))
+
+
+def test_compressed_transport_follows_the_remapped_image_topic_and_ignores_raw(
+    client, pip_prefix, model_path, dds_env, tmp_path
+):
+    proc = start_node(
+        pip_prefix,
+        [
+            "-r",
+            "__node:=kpn_jpeg",
+            "-r",
+            "image:=/front/image_raw",
+            "-r",
+            "keypoints:=/front/kp",
+            "-p",
+            f"model:={model_path}",
+            "-p",
+            "transport:=compressed",
+            "-p",
+            "min_confidence:=0.0",
+            "-p",
+            "image_qos.reliability:=reliable",
+        ],
+        tmp_path / "jpeg.log",
+    )
+    try:
+        raw = client.node.create_publisher(Image, "/front/image_raw", 10)
+        jpeg = client.node.create_publisher(CompressedImage, "/front/image_raw/compressed", 10)
+        kps = client.listen(PointCloud2, "/front/kp")
+        client.wait_for(
+            lambda: jpeg.get_subscription_count() > 0 or proc.poll() is not None,
+            45,
+            "a subscription on /front/image_raw/compressed",
+        )
+        assert proc.poll() is None, node_output(proc)
+        assert raw.get_subscription_count() == 0  # one transport, never both
+        assert client.node.count_subscribers("/image/compressed") == 0  # not the unremapped name
+        rgb = np.random.default_rng(7).integers(0, 256, size=(96, 128, 3), dtype=np.uint8)
+        msgs = []
+        for i in range(3):
+            c = CompressedImage(header=header(i), format="jpeg")
+            c.data = array.array("B", cv2.imencode(".jpg", rgb)[1].tobytes())
+            msgs.append(c)
+        client.wait_for(lambda: client.node.count_publishers("/front/kp") > 0, 20, "keypoints publisher")
+        for c in msgs:
+            send_best_effort(client, jpeg, c, kps)
+        c = CompressedImage(header=header(50), format="jpeg")  # bad data: dropped, the node goes on
+        c.data = array.array("B", b"\xff\xd8\xff garbage")
+        jpeg.publish(c)
+        client.wait_for(lambda: "dropped compressed message" in node_output(proc), 20, "the bad JPEG warning")
+        after = CompressedImage(header=header(60), format="jpeg")
+        after.data = msgs[0].data
+        send_best_effort(client, jpeg, after, kps)
+        assert len(by_stamp(kps)) == len(kps)  # one output per frame: nothing processed twice
+    finally:
+        stop_node(proc)
+
+
+# ----------------------------------------------------------------------------- lifecycle and start-up
+
+
+def lifecycle(client: Client, node: str, transition: str | None = None):
+    """Drive ``node`` over the standard lifecycle services: the state label after ``transition``."""
+    from lifecycle_msgs.msg import Transition
+    from lifecycle_msgs.srv import ChangeState, GetState
+
+    if transition is not None:
+        ok = call(
+            client,
+            ChangeState,
+            f"{node}/change_state",
+            ChangeState.Request(transition=Transition(label=transition)),
+            timeout=60,
+        ).success
+        if not ok:
+            return "failed: " + call(client, GetState, f"{node}/get_state", GetState.Request()).current_state.label
+    return call(client, GetState, f"{node}/get_state", GetState.Request()).current_state.label
+
+
+def test_lifecycle_transitions_over_the_standard_services(client, pip_prefix, model_path, dds_env, tmp_path):
+    missing = tmp_path / "not-yet.safetensors"
+    proc = start_node(
+        pip_prefix,
+        [
+            "-r",
+            "__node:=kpn_managed",
+            "-r",
+            "image:=/managed/image",
+            "-r",
+            "keypoints:=/managed/kp",
+            "-p",
+            "autostart:=false",
+            "-p",
+            f"model:={missing}",
+            "-p",
+            "min_confidence:=0.0",
+            "-p",
+            "image_qos.reliability:=reliable",
+        ],
+        tmp_path / "managed.log",
+    )
+    node = "/kpn_managed"
+    try:
+        pub = client.node.create_publisher(Image, "/managed/image", 10)
+        kps = client.listen(PointCloud2, "/managed/kp")
+        assert lifecycle(client, node) == "unconfigured"
+        assert pub.get_subscription_count() == 0 and client.node.count_publishers("/managed/kp") == 0
+        # configure fails on a bad model and the node stays unconfigured; fixed, it succeeds
+        assert lifecycle(client, node, "configure") == "failed: unconfigured"
+        assert f"parameter model: {missing}: no such file" in node_output(proc)
+        p = Parameter(
+            name="model", value=ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=str(model_path))
+        )
+        assert (
+            call(client, SetParameters, f"{node}/set_parameters", SetParameters.Request(parameters=[p]))
+            .results[0]
+            .successful
+        )  # unconfigured: allowed
+        assert lifecycle(client, node, "configure") == "inactive"
+        client.wait_for(lambda: client.node.count_publishers("/managed/kp") > 0, 20, "keypoints publisher")
+        assert pub.get_subscription_count() == 0  # inactive: not subscribed, so nothing is processed
+        assert lifecycle(client, node, "activate") == "active"
+        connect(client, proc, pub, ["/managed/kp"])
+        assert lifecycle(client, node, "deactivate") == "inactive"
+        client.wait_for(lambda: pub.get_subscription_count() == 0, 20, "the image subscription to go")
+        n = len(kps)
+        pub.publish(image(1))
+        assert lifecycle(client, node, "cleanup") == "unconfigured"  # frees the model, destroys publishers
+        client.wait_for(lambda: client.node.count_publishers("/managed/kp") == 0, 20, "publishers to go")
+        assert len(kps) == n  # nothing was processed while inactive
+        assert lifecycle(client, node, "configure") == "inactive"
+        assert lifecycle(client, node, "activate") == "active"
+        connect(client, proc, pub, ["/managed/kp"])
+        assert lifecycle(client, node, "shutdown") == "finalized"
+        assert proc.poll() is None  # finalized, still answering until it is stopped
+    finally:
+        code, out = stop_node(proc)
+    assert code == 0 and "Traceback" not in out, out
+
+
+@pytest.mark.parametrize(
+    "args, expected",
+    [
+        (["-p", "min_confidance:=0.5"], "unknown parameter 'min_confidance'; did you mean min_confidence?"),
+        (["-p", "model:="], "parameter model: empty value in '-p model:='"),
+        (["-p", "use_compressed:=true"], "use_compressed no longer exists; use transport"),
+        (["-p", "transport:=theora"], "parameter transport: expected one of raw, compressed, got 'theora'"),
+        (["--params-file", "{yaml_typo}"], "unknown parameter 'refrence'; did you mean reference?"),
+        (["--params-file", "{yaml_empty}"], "parameter device has no value (line 4)"),
+    ],
+)
+def test_bad_parameters_end_the_node_with_one_error_line(pip_prefix, tmp_path, args, expected):
+    (tmp_path / "typo.yaml").write_text("keypoint_node:\n  ros__parameters:\n    refrence: first\n")
+    (tmp_path / "empty.yaml").write_text("/**:\n  ros__parameters:\n    reference: first\n    device:\n")
+    args = [a.format(yaml_typo=tmp_path / "typo.yaml", yaml_empty=tmp_path / "empty.yaml") for a in args]
+    exe = ros2run_executable("kpn_ros", "keypoint_node", str(pip_prefix))
+    proc = subprocess.run(
+        [exe, "--ros-args", *args], env=prefix_env(pip_prefix), capture_output=True, text=True, timeout=90
+    )
+    lines = (proc.stdout + proc.stderr).strip().splitlines()
+    assert proc.returncode == 2, lines
+    assert len(lines) == 1 and "[ERROR]" in lines[0] and expected in lines[0], lines
+
+
+def test_shipped_parameter_file_and_rviz_config_are_installed_where_ros_users_look(pip_prefix):
+    import yaml
+
+    from kpn_ros import config
+
+    share = pip_prefix / "share" / "kpn_ros" / "config"
+    assert (share / "keypoint_node.yaml").read_text() == config.params_yaml()
+    rviz = yaml.safe_load((share / "keypoint_node.rviz").read_text())
+    topics = {d["Topic"]["Value"]: d["Class"] for d in rviz["Visualization Manager"]["Displays"]}
+    assert topics == {
+        "/debug_image": "rviz_default_plugins/Image",
+        "/markers": "rviz_default_plugins/MarkerArray",
+        "/keypoints": "rviz_default_plugins/PointCloud2",
+        "/object_pose": "rviz_default_plugins/PoseWithCovariance",
+        "/relative_pose": "rviz_default_plugins/PoseWithCovariance",
+    }
+
+
+def test_ros2_run_with_the_shipped_parameter_file_starts_an_active_node(
+    client, pip_prefix, model_path, dds_env, tmp_path
+):
+    params = pip_prefix / "share" / "kpn_ros" / "config" / "keypoint_node.yaml"
+    proc = start_node(
+        pip_prefix,
+        [
+            "--params-file",
+            str(params),
+            "-r",
+            "__node:=kpn_shipped",
+            "-r",
+            "image:=/shipped/image",
+            "-r",
+            "keypoints:=/shipped/kp",
+            "-p",
+            f"model:={model_path}",
+        ],
+        tmp_path / "shipped.log",
+    )
+    try:
+        pub = client.node.create_publisher(Image, "/shipped/image", qos_profile_sensor_data)
+        client.listen(PointCloud2, "/shipped/kp")
+        connect(client, proc, pub, ["/shipped/kp"])
+        assert lifecycle(client, "/kpn_shipped") == "active"  # autostart: ros2 run gives an active node
+    finally:
+        stop_node(proc)
 
 
 # ----------------------------------------------------------------------------- a trained model

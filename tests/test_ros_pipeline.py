@@ -1,9 +1,12 @@
 """The node's ROS-free parts: parameters, newest-frame slot, reference tracking, statistics."""
+
 from __future__ import annotations
 
 import dataclasses
+import re
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -11,26 +14,91 @@ from scipy.spatial.transform import Rotation
 
 from kpn_core.predict import Prediction
 from kpn_ros import config
-from kpn_ros.pipeline import LatestSlot, ReferenceTracker
-from kpn_ros.stats import FrameStats
+from kpn_ros.pipeline import (
+    MIN_ROTATION_STD,
+    MIN_TRANSLATION_STD,
+    LatestSlot,
+    ReferenceTracker,
+    StampGate,
+    flip_covariance,
+    floor_covariance,
+)
+from kpn_ros.stats import FrameStats, estimate_stream_loss
 
 # ----------------------------------------------------------------------------- parameters
 
 
-def test_node_config_defaults_equal_declared_defaults(tmp_path):
+def test_node_config_defaults_are_the_declared_defaults(tmp_path):
     model = tmp_path / "m.safetensors"
     model.write_bytes(b"")
     cfg = config.parse_config({"model": str(model)})
-    declared = config.default_values()
-    field_of = {"image_qos.reliability": "image_reliability", "image_qos.depth": "image_depth",
-                "output_qos.reliability": "output_reliability", "output_qos.depth": "output_depth"}
     dataclass_defaults = {f.name: f.default for f in dataclasses.fields(config.NodeConfig)}
-    for name, default in declared.items():
-        if name == "model":
+    assert set(dataclass_defaults) == {p.field for p in config.PARAMETERS}  # one field per parameter, no more
+    for p in config.PARAMETERS:
+        if p.name == "model":
             continue
-        field = field_of.get(name, name)
-        assert getattr(cfg, field) == default == dataclass_defaults[field], name
+        assert getattr(cfg, p.field) == p.default == dataclass_defaults[p.field], p.name
+        assert type(getattr(cfg, p.field)) is type(p.default), p.name
     assert cfg.model == model
+    assert config.parse_config({}).model == config.SHIPPED_MODEL  # empty model: the shipped one
+
+
+def test_shipped_parameter_file_lists_every_parameter_with_its_default():
+    import yaml
+
+    shipped = Path(config.__file__).parent / "config" / "keypoint_node.yaml"
+    assert shipped.read_text() == config.params_yaml(), "regenerate: python -m kpn_ros.config > " + str(shipped)
+    values = yaml.safe_load(shipped.read_text())["/**"]["ros__parameters"]
+    flat = {}
+    for k, v in values.items():
+        if isinstance(v, dict):
+            flat.update({f"{k}.{kk}": vv for kk, vv in v.items()})
+        else:
+            flat[k] = v
+    assert flat == config.default_values()
+    for p in config.PARAMETERS:  # every value is preceded by its description
+        assert p.description.split()[0] in shipped.read_text()
+
+
+@pytest.mark.parametrize(
+    "name, match",
+    [
+        ("min_confidance", "unknown parameter 'min_confidance'; did you mean min_confidence?"),
+        ("modle", "did you mean model?"),
+        ("image_qos.reliabilty", "did you mean image_qos.reliability?"),
+        ("use_compressed", "use_compressed no longer exists; use transport"),
+        ("zzzz", "unknown parameter 'zzzz'; declared: model, device"),
+    ],
+)
+def test_unknown_parameters_are_one_line_errors_naming_the_closest(name, match):
+    with pytest.raises(ValueError, match=re.escape(match)) as e:
+        config.check_known([name, "model"])
+    assert "\n" not in str(e.value)
+    config.check_known(
+        ["model", "qos_overrides./image.subscription.reliability", "use_sim_time"], extra=["use_sim_time"]
+    )  # these are fine
+
+
+def test_params_file_without_a_value_is_named(tmp_path):
+    f = tmp_path / "p.yaml"
+    f.write_text("kpn:\n  ros__parameters:\n    model: m\n    image_qos:\n      depth:\n")
+    assert config.params_file_error(str(f)) == (
+        f"--params-file {f}: parameter image_qos.depth has no value (line 5); give it one or remove the line"
+    )
+    f.write_text("kpn:\n  ros__parameters:\n    model: m\n")
+    assert config.params_file_error(str(f)) is None
+    assert "no such file" in config.params_file_error(str(tmp_path / "absent.yaml")).lower()
+    assert config.ros_args_error(["--ros-args", "--params-file", str(tmp_path / "absent.yaml")]).startswith(
+        "--params-file"
+    )
+
+
+def test_empty_override_on_the_command_line_is_named():
+    assert config.empty_override_error(["x", "--ros-args", "-p", "model:="]) == (
+        "parameter model: empty value in '-p model:='; give a model path, or leave it out for the shipped model"
+    )
+    assert "parameter device: empty value" in config.empty_override_error(["--ros-args", "--param", "kpn:device:= "])
+    assert config.empty_override_error(["--ros-args", "-p", "model:=a", "-r", "image:=/x"]) is None
 
 
 @pytest.mark.parametrize(
@@ -46,6 +114,11 @@ def test_node_config_defaults_equal_declared_defaults(tmp_path):
         ("output_qos.depth", -3, "parameter output_qos.depth"),
         ("num_threads", -1, "parameter num_threads"),
         ("diagnostics_period", 0.0, "parameter diagnostics_period"),
+        ("time_jump_threshold", 0.0, "parameter time_jump_threshold: must be > 0"),
+        ("min_image_size", 0, "parameter min_image_size: must be at least 1"),
+        ("min_confidence", 1.5, "parameter min_confidence: must be <= 1"),
+        ("loss_warn_share", 0.0, "parameter loss_warn_share: must be in"),
+        ("transport", "theora", "parameter transport: expected one of raw, compressed, got 'theora'"),
         ("camera_info_matrix", "r", "parameter camera_info_matrix"),
         ("object_size", -0.5, "parameter object_size: must be >= 0 metres"),
         (
@@ -144,7 +217,8 @@ def test_reference_previous_gives_frame_to_frame_motion():
     tr = ReferenceTracker("previous")
     T, C = tr.update(prediction(P0))
     np.testing.assert_array_equal(T, np.eye(4))
-    np.testing.assert_array_equal(C, np.zeros((6, 6)))
+    floor = np.r_[np.full(3, MIN_TRANSLATION_STD**2), np.full(3, MIN_ROTATION_STD**2)]
+    np.testing.assert_allclose(C, np.diag(floor))  # the reference itself: identity, never a zero covariance
     np.testing.assert_allclose(tr.update(prediction(P1))[0], T01, atol=1e-9)
     np.testing.assert_allclose(tr.update(prediction(P2))[0], T12, atol=1e-9)
 
@@ -165,7 +239,10 @@ def test_reference_covariance_grows_with_the_residual_and_nan_is_rejected():
     _, C_exact = tr.update(prediction(P1))
     noisy = P1 + np.random.default_rng(2).normal(scale=0.05, size=P1.shape)
     _, C_noisy = tr.update(prediction(noisy))
-    assert np.abs(C_exact).max() < 1e-20 and np.all(np.diag(C_noisy) > 1e-6)
+    floor = np.r_[np.full(3, MIN_TRANSLATION_STD**2), np.full(3, MIN_ROTATION_STD**2)]
+    # An exact (or identical) pair gets the floor, not zero; noise raises it above.
+    np.testing.assert_allclose(np.diag(C_exact), floor, rtol=1e-6)
+    assert np.all(np.linalg.eigvalsh(C_exact) > 0) and np.all(np.diag(C_noisy) > 10 * floor)
     bad = P1.copy()
     bad[3, 1] = np.nan
     with pytest.raises(ValueError, match="not finite"):
@@ -173,6 +250,77 @@ def test_reference_covariance_grows_with_the_residual_and_nan_is_rejected():
     np.testing.assert_allclose(tr.update(prediction(P1))[0], T01, atol=1e-9)  # reference unchanged
     with pytest.raises(ValueError, match="'previous' or 'first'"):
         ReferenceTracker("last")
+
+
+def test_covariance_grows_with_flip_risk():
+    tr = ReferenceTracker("first")
+    tr.update(prediction(P0), flag_score=1.0)
+    noisy = P1 + np.random.default_rng(2).normal(scale=0.05, size=P1.shape)
+    _, C_sure = tr.update(prediction(noisy), flag_score=1.0)
+    _, C_risky = tr.update(prediction(noisy), flag_score=0.7)
+    rot_sure, rot_risky = np.sqrt(np.diag(C_sure)[3:]), np.sqrt(np.diag(C_risky)[3:])
+    # flip risk 0.3: a mixture with a 180-degree error, rotation std sqrt(0.3 pi^2 / 3) ~ 57 degrees per axis
+    np.testing.assert_allclose(np.diag(C_risky - C_sure)[3:], 0.3 * np.pi**2 / 3, rtol=1e-9)
+    assert np.all(rot_risky > 10 * rot_sure)
+    c = P0.mean(axis=0)
+    np.testing.assert_allclose(np.diag(C_risky - C_sure)[:3], 0.3 * 4 * c @ c / 3, rtol=1e-9)
+    # the closed form of the mixture: a 180-degree error about a uniformly random axis
+    axes = Rotation.random(20000, random_state=4).apply([0.0, 0.0, 1.0])
+    np.testing.assert_allclose(np.mean((np.pi * axes) ** 2, axis=0), np.pi**2 / 3, rtol=0.05)
+    np.testing.assert_array_equal(flip_covariance(0.0, c), np.zeros((6, 6)))
+
+
+def test_floor_covariance_scales_translation_and_keeps_symmetry():
+    A = np.random.default_rng(5).normal(size=(6, 6)) * 1e-9
+    C = floor_covariance(A @ A.T, translation_scale=0.25)
+    np.testing.assert_allclose(np.diag(C)[:3], (0.25 * MIN_TRANSLATION_STD) ** 2, rtol=1e-3)
+    np.testing.assert_allclose(C, C.T)
+    assert np.all(np.linalg.eigvalsh(C) > 0)
+
+
+# ----------------------------------------------------------------------------- time
+
+
+def test_stamp_gate_drops_older_frames_and_restarts_after_a_jump_back():
+    g = StampGate(jump_threshold=1.0)
+    for t in (10.0, 10.1):
+        assert g.classify(t).action == "process"
+        g.processed(t)
+    assert g.classify(10.1).action == "process"  # a repeated stamp is not out of order
+    d = g.classify(10.05)
+    assert (d.action, round(d.back_s, 3)) == ("drop", 0.05)
+    assert g.classify(10.2).action == "process"  # not processed yet (e.g. rejected): the gate does not move
+    assert g.classify(10.15).action == "process"
+    g.processed(10.2)
+    d = g.classify(3.0)  # a bag played again
+    assert d.action == "reset" and d.back_s == pytest.approx(7.2)
+    g.processed(3.0)
+    assert g.classify(3.1).action == "process" and g.classify(2.99).action == "drop"
+    with pytest.raises(ValueError, match="jump_threshold must be > 0"):
+        StampGate(0.0)
+
+
+# ----------------------------------------------------------------------------- transport loss
+
+
+@pytest.mark.parametrize("keep", [1.0, 0.9, 0.5, 0.25])
+def test_stream_loss_from_stamps_of_a_lossy_30_hz_camera(keep):
+    rng = np.random.default_rng(int(keep * 100))
+    stamps = np.arange(150) / 30.0 + rng.normal(0.0, 0.002, 150)  # 5 s at 30 Hz, 2 ms stamp jitter
+    arrived = rng.random(150) < keep
+    arrived[[0, -1]] = True
+    est = estimate_stream_loss(rng.permutation(stamps[arrived]))
+    assert est.camera_rate_hz == pytest.approx(30.0, rel=0.02)
+    assert est.received == arrived.sum()
+    assert est.missing_share == pytest.approx(1 - arrived.mean(), abs=0.03)
+
+
+def test_stream_loss_needs_a_regular_rate():
+    rng = np.random.default_rng(6)
+    irregular = estimate_stream_loss(np.cumsum(rng.uniform(0.01, 0.1, 100)))  # a triggered camera
+    assert np.isnan(irregular.camera_rate_hz) and np.isnan(irregular.missing_share)
+    assert np.isnan(estimate_stream_loss([0.0, 0.1, 0.2]).missing_share)  # too few frames
+    assert estimate_stream_loss(np.repeat(np.arange(20) / 10.0, 2)).missing_share == 0.0  # repeats count once
 
 
 # ----------------------------------------------------------------------------- statistics
@@ -199,3 +347,21 @@ def test_frame_stats_rates_latencies_and_counts_on_a_fake_clock():
     later = st.summary(now=10.0)  # the window has emptied; totals remain
     assert later["input_rate_hz"] == 0 and np.isnan(later["latency_p50_ms"]) and later["frames_received"] == 60
     assert later["rejected_in_window"] == 0
+
+
+def test_frame_stats_stream_loss_and_events():
+    st = FrameStats(start=0.0, window=5.0)
+    for i in range(150):  # every third frame of a 30 Hz camera is lost
+        if i % 3 != 2:
+            st.frame_received(i / 30, replaced=False, stamp=100 + i / 30)
+    st.count("frames_low_confidence", 3)
+    loss = st.stream_loss(now=5.0)
+    assert loss.camera_rate_hz == pytest.approx(30.0) and loss.missing_share == pytest.approx(1 / 3, abs=0.01)
+    assert st.summary(now=5.0)["frames_low_confidence"] == 3
+    assert np.isnan(st.stream_loss(now=20.0).missing_share)  # window empty
+
+
+def test_stream_loss_ignores_a_burst_among_long_gaps():
+    # frames stamped microseconds apart in bursts, seconds between bursts: no camera rate
+    t = np.concatenate([b + 1e-5 * np.arange(4) for b in (0.0, 1.3, 2.9, 4.2)])
+    assert np.isnan(estimate_stream_loss(t).camera_rate_hz)
