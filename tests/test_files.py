@@ -102,7 +102,7 @@ def test_write_json_is_strict(tmp_path):
 
 
 def test_ament_index_files_in_a_prefix(tmp_path, umask_027):
-    """python -m kpn_ros.ament: marker, package.xml and an executable script, idempotent."""
+    """python -m kpn_ros.ament: marker, package.xml, an executable script and the config files, idempotent."""
     with pytest.raises(FileNotFoundError, match="keypoint_node"):
         ament.install_ament_index(tmp_path)
     (tmp_path / "bin").mkdir()
@@ -112,6 +112,8 @@ def test_ament_index_files_in_a_prefix(tmp_path, umask_027):
     assert sorted(p.relative_to(tmp_path).as_posix() for p in written) == [
         "lib/kpn_ros/keypoint_node",
         "share/ament_index/resource_index/packages/kpn_ros",
+        "share/kpn_ros/config/keypoint_node.rviz",
+        "share/kpn_ros/config/keypoint_node.yaml",
         "share/kpn_ros/package.xml",
     ]
     for dest, src in ament.ament_files(tmp_path).items():
