@@ -196,7 +196,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{'setting':32s} {'bytes':>8s} {'sent':>6s} {'received':>9s} {'lost':>6s}")
     for name in args.only or SETTINGS:
         r = measure(name, args, args.domain_id)
-        print(f"{r['setting']:32s} {r['bytes']:8d} {r['sent']:6d} {r['received']:9d} {100 * r['lost']:5.0f}%", flush=True)
+        row = f"{r['setting']:32s} {r['bytes']:8d} {r['sent']:6d} {r['received']:9d} {100 * r['lost']:5.0f}%"
+        print(row, flush=True)
     print(f"load average after: {os.getloadavg()[0]:.2f}")
     return 0
 
