@@ -13,8 +13,8 @@ fragmented 640x480 frames before they reach the node). Latency is receive time m
 one clock):
 transport in, decoding, inference, packing and transport out. The first
 ``--warmup`` seconds are not counted. Printed: frames in / out, output rate, drop
-rate, latency p50 / p95 / max, and p50 in each third of the run (a queue would show
-as growth), plus the node's own /diagnostics.
+rate, latency p50 / p95 / max, and p50 and p95 in each third of the run (a queue would
+show as growth), plus the node's own /diagnostics.
 """
 
 from __future__ import annotations
@@ -227,6 +227,7 @@ def main(argv: list[str] | None = None) -> int:
         ("latency p95", f"{percentile_ms(lat_all, 95):.1f} ms"),
         ("latency max", f"{max(lat_all) * 1e3 if lat_all else float('nan'):.1f} ms"),
         ("p50 by third", " / ".join(f"{percentile_ms(t, 50):.1f}" for t in thirds) + " ms"),
+        ("p95 by third", " / ".join(f"{percentile_ms(t, 95):.1f}" for t in thirds) + " ms"),
     ]
     if diagnostics:
         d = cv.diagnostic_values(diagnostics[-1])

@@ -873,6 +873,8 @@ def test_relative_pose_of_a_known_motion_with_the_shipped_model(client, pip_pref
             "camera_info:=/trained/camera_info",
             "-r",
             "relative_pose:=/trained/pose",
+            "-r",
+            "keypoints:=/trained/kp",
         ],
         tmp_path / "trained.log",
     )
@@ -880,7 +882,8 @@ def test_relative_pose_of_a_known_motion_with_the_shipped_model(client, pip_pref
         pub = client.node.create_publisher(Image, "/trained/image", 10)
         info_pub = client.node.create_publisher(CameraInfo, "/trained/camera_info", 10)
         poses = client.listen(PoseWithCovarianceStamped, "/trained/pose")
-        connect(client, proc, pub, ["/trained/pose"])
+        client.listen(PointCloud2, "/trained/kp")
+        connect(client, proc, pub, ["/trained/kp"])  # warm-up noise frames get keypoints, not poses
         ci = CameraInfo(header=header(0), width=size, height=size)
         ci.k = K.ravel()
         info_pub.publish(ci)
