@@ -676,6 +676,64 @@ def test_compressed_transport_follows_the_remapped_image_topic_and_ignores_raw(
         stop_node(proc)
 
 
+def test_a_real_best_effort_640x480_stream_is_diagnosed_as_transport_loss(
+    client, pip_prefix, model_path, dds_env, tmp_path
+):
+    """Raw 640x480 frames at 30 Hz over best effort (the node's default QoS, UDPv4): whatever
+    share the link loses, /diagnostics estimates it from the stamps (compared with the rate that
+    did arrive), and WARNs naming transport loss when it is above loss_warn_share."""
+    import cv2
+    from skimage import data
+
+    proc = start_node(
+        pip_prefix,
+        [
+            "-r",
+            "__node:=kpn_lossy",
+            "-r",
+            "image:=/lossy/image",
+            "-r",
+            "keypoints:=/lossy/kp",
+            "-p",
+            f"model:={model_path}",
+            "-p",
+            "min_confidence:=0.0",
+            "-p",
+            "diagnostics_period:=0.5",
+        ],
+        tmp_path / "lossy.log",
+    )
+    try:
+        pub = client.node.create_publisher(Image, "/lossy/image", qos_profile_sensor_data)
+        client.listen(PointCloud2, "/lossy/kp")
+        diags = client.listen(DiagnosticArray, "/diagnostics")
+        connect(client, proc, pub, ["/lossy/kp"])
+        frame = cv2.resize(data.astronaut(), (640, 480), interpolation=cv2.INTER_AREA)
+        template = make_test_image(frame, "bgr8", header(0))
+        start, t0, i = time.monotonic(), time.time(), 0
+        while time.monotonic() - start < 8.0:  # more than the node's 5 s window
+            template.header = stamp_header(t0 + i / 30.0)
+            pub.publish(template)
+            i += 1
+            time.sleep(max(0.0, start + i / 30.0 - time.monotonic()))
+        mine = [d.status[0] for d in diags if d.status[0].name.startswith("/kpn_lossy")]
+        last = {kv.key: kv.value for kv in mine[-1].values}
+        arrived = float(last["input_rate_hz"]) / 30.0  # the share that reached the node in the window
+        estimate = float(last["input_missing_share"])
+        print(
+            f"arrived {arrived:.2f}, estimated missing {estimate:.2f}, camera {last['camera_rate_hz']} Hz: "
+            f"{mine[-1].message}"
+        )
+        if arrived > 0.2:  # enough frames for an estimate (a regular rate is visible)
+            assert float(last["camera_rate_hz"]) == pytest.approx(30.0, rel=0.1)
+            assert estimate == pytest.approx(1.0 - arrived, abs=0.12)
+        if estimate > 0.15:
+            assert mine[-1].level == b"\x01" and "transport loss" in mine[-1].message
+            assert "image_qos.reliability:=reliable" in mine[-1].message
+    finally:
+        stop_node(proc)
+
+
 # ----------------------------------------------------------------------------- lifecycle and start-up
 
 
