@@ -38,7 +38,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .files import umask_mode
+from .files import OutputLock, rename_noreplace, umask_mode
 from .photos import IMAGE_SUFFIXES, skimage_data_dir
 
 logger = logging.getLogger(__name__)
@@ -414,24 +414,50 @@ def build_pool(out: str | os.PathLike, candidates: Iterable[Candidate], overwrit
     Returns the manifest (also ``out/manifest.json``).
     """
     out = Path(out).expanduser()
-    if out.exists() and not overwrite:
-        raise FileExistsError(f"{out} already exists (pass --force to replace it)")
+    _check_replaceable(out, overwrite)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".kpn-tmp-{out.name}-", dir=out.parent))
+    lock = OutputLock(out, "background pool")  # one writer at a time
+    tmp = None
     try:
+        _check_replaceable(out, overwrite)
+        tmp = Path(tempfile.mkdtemp(prefix=f".kpn-tmp-{out.name}-", dir=out.parent))
         manifest = _fill_pool(tmp, candidates)
         os.chmod(tmp, umask_mode(0o777))
+        _check_replaceable(out, overwrite)  # something may have appeared there meanwhile
         if out.exists():
             old = out.with_name(f".kpn-old-{out.name}-{os.getpid()}")
             out.rename(old)
-            tmp.rename(out)
+            rename_noreplace(tmp, out)
             shutil.rmtree(old)
         else:
-            tmp.rename(out)
+            rename_noreplace(tmp, out)
     except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
+        if tmp is not None:
+            shutil.rmtree(tmp, ignore_errors=True)
         raise
+    finally:
+        lock.release()
     return manifest
+
+
+def _is_pool(path: Path) -> bool:
+    try:
+        return json.loads((path / "manifest.json").read_text()).get("format") == "kpn-backgrounds"
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
+def _check_replaceable(out: Path, overwrite: bool) -> None:
+    """``--force`` replaces a pool (or an empty folder), never a folder of anything else."""
+    if not os.path.lexists(out):
+        return
+    if not overwrite:
+        raise FileExistsError(f"{out} already exists (pass --force to replace it)")
+    if out.is_symlink() or not out.is_dir() or not (_is_pool(out) or not any(out.iterdir())):
+        raise FileExistsError(
+            f"{out} exists and is not a background pool (no kpn manifest.json); refusing to replace it "
+            f"even with --force: remove it yourself or choose another path"
+        )
 
 
 def _fill_pool(root: Path, candidates: Iterable[Candidate]) -> dict:
@@ -522,8 +548,7 @@ def fetch(
     records which packages it holds), else raises.
     """
     out = Path(out).expanduser()
-    if out.exists() and not overwrite:
-        raise FileExistsError(f"{out} already exists (pass --force to replace it)")
+    _check_replaceable(out, overwrite)
     with tempfile.TemporaryDirectory(prefix="kpn-debs-") as work:
         candidates = skimage_candidates() if builtin else []
         for source in sources:

@@ -520,6 +520,24 @@ def _(tmp):
     return outcome
 
 
+@case(2, "kpn backgrounds fetch --force on a folder of the user's files")
+def _(tmp):
+    user = tmp / "photos"
+    png(user / "a.png")
+    (tmp / "debs").mkdir()
+    keep = Snapshot(user)
+    run = kpn("backgrounds", "fetch", "--out", user, "--force", "--debs", tmp / "debs", "--no-builtin")
+    return judge(run, 2, r"is not a background pool .*refusing to replace it", keep=[keep])
+
+
+@case(2, "kpn predict --json naming one of its input images")
+def _(tmp):
+    img = png(tmp / "a.png")
+    keep = Snapshot(tmp)
+    run = kpn("predict", img, "--ckpt", "unused", "--json", img)
+    return judge(run, 2, r"--json would overwrite the input .*a\.png", keep=[keep])
+
+
 @case(2, "two kpn train into one --out")
 def _(tmp):
     from kpn_core.files import OutputLock

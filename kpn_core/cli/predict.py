@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -107,9 +108,23 @@ def _overlay_names(paths: list[str]) -> list[str]:
     return names
 
 
+def _check_outputs_spare_inputs(args) -> None:
+    """Refuse a --json file or an overlay that would overwrite one of the input images (or --K)."""
+    inputs = {os.path.realpath(p): p for p in [*args.images, *([args.K] if args.K else [])]}
+    outputs = []
+    if args.json and args.json != "-":
+        outputs.append(("--json", args.json))
+    if args.overlay:
+        outputs += [("--overlay", str(Path(args.overlay) / n)) for n in _overlay_names(args.images)]
+    for flag, out in outputs:
+        if os.path.realpath(out) in inputs:
+            raise ValueError(f"{flag} would overwrite the input {inputs[os.path.realpath(out)]}; choose another path")
+
+
 def run(args) -> int:
     if args.batch < 1:
         raise ValueError(f"--batch must be at least 1, got {args.batch}")
+    _check_outputs_spare_inputs(args)
     images = [read_rgb(p) for p in args.images]  # fails first, naming the unreadable file
     Ks = [intrinsics_for(args, img.shape[:2]) for img in images]
     model_path = resolve_model_path(args.ckpt)
