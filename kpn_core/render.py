@@ -28,6 +28,7 @@ The pyrender renderer is kpn_core.renderer and the background photos kpn_core.ph
 this module (about 500 lines) is the dataset generator itself: its config, the camera
 model, the per-instance jobs that worker processes run, and the preview sheet.
 """
+
 from __future__ import annotations
 
 import os
@@ -52,7 +53,7 @@ from .dataset import DatasetWriter, view_record
 from .geometry import intrinsics_from_fov, look_at, project, transform_points
 from .photos import background_files, composite, load_background, random_crop
 from .procs import die_with_parent
-from .renderer import Renderer, landmark_visibility
+from .renderer import Renderer, draw_lights, landmark_visibility
 from .shapes import (
     CATEGORIES,
     LANDMARK_NAMES,
@@ -97,6 +98,24 @@ class RenderConfig:
         workers: render processes (each with its own EGL context).
         preview: also write ``preview.png`` (a contact sheet with landmarks) in the dataset.
         png_compression: zlib level of the written PNGs (0-9); low is fast.
+
+    Domain randomisation (each view or pair draws its own; neutral values reproduce the
+    paper's camera and the original fixed light model):
+
+        fov_deg: a number, or ``(min, max)``: each view's field of view is uniform in it,
+            and its distance is then ``distance * tan(10 deg) / tan(fov / 2)``, so the
+            object fills the frame as it does at ``distance`` with a 20-degree lens.
+        scale: the object's apparent size varies by a factor U[1 - scale, 1 + scale]
+            (the camera distance is divided by it), as a detector's box varies.
+        shift: the object's centre lands U[-shift, shift] of the image side off the
+            image centre, per axis (the camera turns about its centre; K stays centred).
+        roll_deg: ``(min, max)`` in-plane camera rotation about the optical axis.
+        light_elevation_deg: ``(min, max)`` elevation of the key light (random azimuth).
+        light_intensity: ``(min, max)`` factor on both directional lights' intensities.
+        light_colour: tint of each light, up to this much off white per channel.
+        ambient: ``(min, max)`` ambient light level.
+        material_tint: per instance, colours times a tint up to this much off white.
+        roughness: ``(min, max)`` per-instance glTF roughness; metallic: ``(min, max)``.
     """
 
     category: str = "car"
@@ -115,6 +134,22 @@ class RenderConfig:
     workers: int = 1
     preview: bool = False
     png_compression: int = 1
+    scale: float = 0.15
+    shift: float = 0.1
+    roll_deg: tuple[float, float] = (0.0, 0.0)
+    light_elevation_deg: tuple[float, float] = (20.0, 80.0)
+    light_intensity: tuple[float, float] = (0.6, 1.4)
+    light_colour: float = 0.2
+    ambient: tuple[float, float] = (0.15, 0.45)
+    material_tint: float = 0.2
+    roughness: tuple[float, float] = (0.3, 1.0)
+    metallic: tuple[float, float] = (0.0, 0.3)
+
+    @property
+    def fov_range(self) -> tuple[float, float]:
+        """(min, max) field of view in degrees (equal for a fixed one)."""
+        f = self.fov_deg
+        return (float(f), float(f)) if isinstance(f, (int, float)) else (float(f[0]), float(f[1]))
 
     def validate(self) -> RenderConfig:
         """Raise ValueError naming the first bad field; returns self."""
@@ -126,12 +161,36 @@ class RenderConfig:
             raise ValueError(f"pairs_per_model must be at least 1, got {self.pairs_per_model}")
         if not 16 <= self.size <= 4096:
             raise ValueError(f"size must be in [16, 4096] pixels, got {self.size}")
-        if not 0.5 <= self.fov_deg <= 120:
-            raise ValueError(f"fov_deg must be in [0.5, 120], got {self.fov_deg}")
-        if self.distance <= 1.8:
+        f = self.fov_deg
+        if not (isinstance(f, (int, float)) or (isinstance(f, (tuple, list)) and len(f) == 2)):
+            raise ValueError(f"fov_deg must be a number or (min, max), got {f!r}")
+        lo_f, hi_f = self.fov_range
+        if not 0.5 <= lo_f <= hi_f <= 120:
+            raise ValueError(f"fov_deg must be within [0.5, 120] (min <= max), got {f}")
+        if not 0 <= self.scale < 0.5:
+            raise ValueError(f"scale must be in [0, 0.5), got {self.scale}")
+        if not 0 <= self.shift <= 0.3:
+            raise ValueError(f"shift must be in [0, 0.3] of the image side, got {self.shift}")
+        nearest = min(view_distance(self, hi_f), self.distance) / (1 + self.scale)
+        if self.distance <= 1.8 or nearest <= 1.8:
             raise ValueError(
-                f"distance must exceed 1.8 (the object's bounding radius is up to sqrt(3)), got {self.distance}"
+                f"the camera must stay farther than 1.8 from the centre (the object's bounding radius is up to "
+                f"sqrt(3)): distance {self.distance}, nearest view {nearest:.2f} (lower the fov range or scale)"
             )
+        for name, lo_b, hi_b in (
+            ("roll_deg", -180, 180),
+            ("light_elevation_deg", -90, 90),
+            ("light_intensity", 0, 10),
+            ("ambient", 0, 2),
+            ("roughness", 0, 1),
+            ("metallic", 0, 1),
+        ):
+            v = getattr(self, name)
+            if not (isinstance(v, (tuple, list)) and len(v) == 2 and lo_b <= v[0] <= v[1] <= hi_b):
+                raise ValueError(f"{name} must be (min, max) within [{lo_b}, {hi_b}], got {v!r}")
+        for name in ("light_colour", "material_tint"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
         if self.jitter < 0:
             raise ValueError(f"jitter must be non-negative, got {self.jitter}")
         lo, hi = self.elevation_deg
@@ -153,23 +212,44 @@ class RenderConfig:
 # ----------------------------------------------------------------------------- cameras
 
 
-def intrinsics(cfg: RenderConfig) -> np.ndarray:
-    """(3, 3) float64 K of the stored images (pixel-centre convention, centred)."""
-    return intrinsics_from_fov(cfg.fov_deg, cfg.size, cfg.size).numpy()
+def intrinsics(cfg: RenderConfig, fov_deg: float | None = None) -> np.ndarray:
+    """(3, 3) float64 K of the stored images (pixel-centre convention, centred), at ``fov_deg``
+    (default: the lower end of ``cfg.fov_deg``)."""
+    return intrinsics_from_fov(cfg.fov_range[0] if fov_deg is None else fov_deg, cfg.size, cfg.size).numpy()
 
 
-def jitter_scale(cfg: RenderConfig) -> float:
-    """Camera shift bound in object units: ``jitter`` rescaled from the paper's framing to ours."""
-    return cfg.jitter * cfg.distance * math.tan(math.radians(cfg.fov_deg) / 2) / PAPER_HALF_WIDTH
+def view_distance(cfg: RenderConfig, fov_deg: float) -> float:
+    """Camera distance at ``fov_deg`` before the scale draw: ``distance`` for a fixed field of view,
+    else the distance that frames the object as ``distance`` does at DEFAULT_FOV_DEG."""
+    lo, hi = cfg.fov_range
+    if lo == hi:
+        return cfg.distance
+    ref = math.tan(math.radians(kpn_config.DEFAULT_FOV_DEG) / 2)
+    return cfg.distance * ref / math.tan(math.radians(fov_deg) / 2)
 
 
-def sample_cameras(rng: np.random.Generator, n: int, cfg: RenderConfig) -> np.ndarray:
+def jitter_scale(cfg: RenderConfig, distance: float | None = None, fov_deg: float | None = None) -> float:
+    """Camera shift bound in object units: ``jitter`` rescaled from the paper's framing to ours
+    (to the view's own distance and field of view when given)."""
+    d = cfg.distance if distance is None else distance
+    f = cfg.fov_range[0] if fov_deg is None else fov_deg
+    return cfg.jitter * d * math.tan(math.radians(f) / 2) / PAPER_HALF_WIDTH
+
+
+def sample_cameras(
+    rng: np.random.Generator,
+    n: int,
+    cfg: RenderConfig,
+    distance: np.ndarray | None = None,
+    fov_deg: np.ndarray | None = None,
+) -> np.ndarray:
     """Random cam_from_world matrices, the paper's viewpoint model.
 
     The viewing direction is uniform by area on the spherical zone between the
     elevations ``cfg.elevation_deg`` (sin(elevation) uniform) with uniform azimuth;
     the camera looks at the origin with up = +z, then its centre moves by
-    U[-s, s]^3 (s = :func:`jitter_scale`) while its orientation stays.
+    U[-s, s]^3 (s = :func:`jitter_scale`) while its orientation stays. ``distance``
+    and ``fov_deg`` (n,) give each view its own distance and jitter bound.
 
     Returns:
         (n, 4, 4) float64 cam_from_world (OpenCV axes).
@@ -177,13 +257,67 @@ def sample_cameras(rng: np.random.Generator, n: int, cfg: RenderConfig) -> np.nd
     lo, hi = (math.radians(min(e, MAX_ELEVATION_DEG)) for e in cfg.elevation_deg)
     elev = np.arcsin(rng.uniform(math.sin(lo), math.sin(hi), n))
     azim = rng.uniform(0.0, 2 * math.pi, n)
-    eye = cfg.distance * np.stack([np.cos(elev) * np.cos(azim), np.cos(elev) * np.sin(azim), np.sin(elev)], -1)
-    shift = rng.uniform(-1.0, 1.0, (n, 3)) * jitter_scale(cfg)
+    d = np.full(n, cfg.distance) if distance is None else np.asarray(distance, dtype=np.float64)
+    f = np.full(n, cfg.fov_range[0]) if fov_deg is None else np.asarray(fov_deg, dtype=np.float64)
+    eye = d[:, None] * np.stack([np.cos(elev) * np.cos(azim), np.cos(elev) * np.sin(azim), np.sin(elev)], -1)
+    bound = cfg.jitter * d * np.tan(np.radians(f) / 2) / PAPER_HALF_WIDTH
+    shift = rng.uniform(-1.0, 1.0, (n, 3)) * bound[:, None]
     up = np.broadcast_to([0.0, 0.0, 1.0], (n, 3))
     # the orientation looking from eye at the origin, the centre moved by shift
     T = look_at(eye, np.zeros((n, 3)), up)
     T[:, :3, 3] = -np.einsum("nij,nj->ni", T[:, :3, :3], eye + shift)
     return T
+
+
+def _rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(3, 3) the smallest rotation taking unit vector a to unit vector b (Rodrigues)."""
+    v, c = np.cross(a, b), float(np.dot(a, b))
+    vx = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+    return np.eye(3) + vx + vx @ vx / (1.0 + c)
+
+
+def sample_views(
+    cam_rng: np.random.Generator, view_rng: np.random.Generator, n: int, cfg: RenderConfig
+) -> tuple[np.ndarray, np.ndarray]:
+    """Cameras with domain randomisation: the paper's viewpoints, then lens, size, roll, off-centre.
+
+    Per view: field of view U(cfg.fov_deg), distance :func:`view_distance` divided by
+    U[1 - scale, 1 + scale], the paper's viewpoint at that distance
+    (:func:`sample_cameras`, from ``cam_rng``); then the camera turns about its own
+    centre: a roll U(roll_deg) about the optical axis, and a turn that moves the image
+    of the point it was aimed at by U[-shift, shift] x size pixels per axis. The
+    stored K and cam_from_world are exactly those rendered with.
+
+    Returns:
+        cams (n, 4, 4) float64 cam_from_world; Ks (n, 3, 3) float64.
+    """
+    lo, hi = cfg.fov_range
+    fov = view_rng.uniform(lo, hi, n) if hi > lo else np.full(n, lo)
+    scale = view_rng.uniform(1 - cfg.scale, 1 + cfg.scale, n)
+    roll = np.radians(view_rng.uniform(*cfg.roll_deg, n))
+    off = view_rng.uniform(-cfg.shift, cfg.shift, (n, 2)) * cfg.size
+    dist = np.array([view_distance(cfg, f) for f in fov]) / scale
+    T = sample_cameras(cam_rng, n, cfg, distance=dist, fov_deg=fov)
+    Ks = np.stack([intrinsics(cfg, f) for f in fov])
+    for i in range(n):
+        c, s_ = math.cos(roll[i]), math.sin(roll[i])
+        R_roll = np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
+        target = np.linalg.inv(Ks[i]) @ np.array([Ks[i][0, 2] + off[i, 0], Ks[i][1, 2] + off[i, 1], 1.0])
+        R_turn = _rotation_between(np.array([0.0, 0.0, 1.0]), target / np.linalg.norm(target))
+        R_extra = R_turn @ R_roll
+        T[i, :3, :3] = R_extra @ T[i, :3, :3]
+        T[i, :3, 3] = R_extra @ T[i, :3, 3]
+    return T, Ks
+
+
+def draw_material(rng: np.random.Generator, cfg: RenderConfig):
+    """Per-instance surface parameters (:class:`kpn_core.renderer.Material`)."""
+    from .renderer import Material
+
+    tint = 1.0 - rng.uniform(0.0, cfg.material_tint, 3) if cfg.material_tint > 0 else np.ones(3)
+    return Material(
+        tuple(float(t) for t in tint), float(rng.uniform(*cfg.roughness)), float(rng.uniform(*cfg.metallic))
+    )
 
 
 # ----------------------------------------------------------------------------- jobs
@@ -196,6 +330,7 @@ class _Job:
     index: int
     object_id: str
     cams: np.ndarray  # (V, 4, 4)
+    Ks: np.ndarray  # (V, 3, 3)
     mesh_file: str | None = None
 
 
@@ -205,6 +340,7 @@ class _Result:
     object_id: str
     records: list[dict]
     error: str | None = None
+    landmark_names: tuple[str, ...] = ()
 
 
 _WORKER: dict = {}
@@ -241,13 +377,22 @@ def _close_worker() -> None:
 def instance_seeds(seed: int, index: int) -> dict[str, np.random.SeedSequence]:
     """The independent random streams of instance ``index`` of a dataset with ``seed``.
 
-    Keys: ``cameras``, ``shape``, ``lights``, ``backgrounds``. Deriving everything
+    Keys: ``cameras``, ``shape``, ``lights``, ``backgrounds``, ``views`` (lens, size,
+    roll, off-centre draws), ``material``. Deriving everything
     from ``SeedSequence([seed, index])`` makes a dataset independent of how
     instances are spread over workers, and lets anyone rebuild an instance.
     """
-    cams, inst = np.random.SeedSequence([seed, index]).spawn(2)
-    shape, lights, backgrounds = inst.spawn(3)
-    return {"cameras": cams, "shape": shape, "lights": lights, "backgrounds": backgrounds}
+    root = np.random.SeedSequence([seed, index])
+    cams, inst, views = root.spawn(3)  # spawn keys are positional: the first two are those of spawn(2)
+    shape, lights, backgrounds, material = inst.spawn(4)
+    return {
+        "cameras": cams,
+        "shape": shape,
+        "lights": lights,
+        "backgrounds": backgrounds,
+        "views": views,
+        "material": material,
+    }
 
 
 def procedural_instance(category: str, seed: int, index: int) -> Instance:
@@ -260,16 +405,18 @@ def procedural_instance(category: str, seed: int, index: int) -> Instance:
 def _render_job(job: _Job) -> _Result:
     """Build (or load) one instance, render and write its views; returns their records."""
     cfg: RenderConfig = _WORKER["cfg"]
-    K, root, renderer = _WORKER["K"], _WORKER["root"], _WORKER["renderer"]
+    root, renderer = _WORKER["root"], _WORKER["renderer"]
     seeds = instance_seeds(cfg.seed, job.index)
     if job.mesh_file is None:
         instance = procedural_instance(cfg.category, cfg.seed, job.index)
     else:
         try:
             instance = load_mesh_file(job.mesh_file)
+            instance = with_sidecar_landmarks(job.mesh_file, instance)
         except ValueError as e:
             return _Result(job.index, job.object_id, [], str(e))
-    renderer.set_instance(instance, np.random.default_rng(seeds["lights"]))
+    light_rng = np.random.default_rng(seeds["lights"])
+    renderer.set_instance(instance, light_rng, draw_material(np.random.default_rng(seeds["material"]), cfg))
     bg_rng = np.random.default_rng(seeds["backgrounds"])
     files, photos = _WORKER["backgrounds"], []
     if files:
@@ -288,8 +435,12 @@ def _render_job(job: _Job) -> _Result:
     (root / "masks" / job.object_id).mkdir(parents=True, exist_ok=True)
     records = []
     digits = max(3, len(str(len(job.cams) - 1)))
-    for k, T in enumerate(job.cams):
-        view = renderer.render(T)
+    for k, (T, K) in enumerate(zip(job.cams, job.Ks, strict=True)):
+        if k % 2 == 0:  # new lights for every pair; both views of a pair share them
+            renderer.set_lights(
+                draw_lights(light_rng, cfg.light_elevation_deg, cfg.light_intensity, cfg.light_colour, cfg.ambient)
+            )
+        view = renderer.render(T, K)
         mask = view.mask
         bg = random_crop(bg_rng, photos[int(bg_rng.integers(len(photos)))], cfg.size) if photos else None
         image = composite(view.rgb, view.alpha, bg)
@@ -307,7 +458,45 @@ def _render_job(job: _Job) -> _Result:
                 f"{job.object_id}-v{k:0{digits}d}", img_rel, mask_rel, K, T, job.object_id, instance.landmarks, **extra
             )
         )
-    return _Result(job.index, job.object_id, records)
+    return _Result(job.index, job.object_id, records, landmark_names=tuple(instance.landmark_names))
+
+
+def landmarks_file(mesh_file: str | os.PathLike) -> Path:
+    """Where the landmarks of a mesh file may be: ``NAME.landmarks.json`` beside ``NAME.EXT``."""
+    return Path(mesh_file).with_suffix(".landmarks.json")
+
+
+def with_sidecar_landmarks(mesh_file: str | os.PathLike, instance: Instance) -> Instance:
+    """``instance`` with the landmarks of its mesh file's ``NAME.landmarks.json``, if there is one.
+
+    The file holds ``{"names": [L names], "points": [[x, y, z], ...]}`` in the mesh
+    file's own coordinates; they get the same normalization as the mesh (rotation,
+    centring, scale to longest side 2), fitted from the file's vertices to the loaded
+    ones. Raises ValueError naming the file when it is malformed.
+    """
+    side = landmarks_file(mesh_file)
+    if not side.is_file():
+        return instance
+    import json
+
+    import trimesh
+
+    try:
+        data = json.loads(side.read_text())
+        names = [str(n) for n in data["names"]]
+        pts = np.asarray(data["points"], dtype=np.float64)
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise ValueError(f"{side}: not a landmarks file ({type(e).__name__}: {e})") from None
+    if pts.ndim != 2 or pts.shape != (len(names), 3) or not np.isfinite(pts).all() or not names:
+        raise ValueError(f"{side}: needs 'names' (L) and 'points' (L, 3) finite, got {len(names)} names, {pts.shape}")
+    raw = trimesh.load(mesh_file, force="mesh", process=False)
+    used = np.unique(raw.faces)
+    X = np.concatenate([raw.vertices[used], np.ones((len(used), 1))], 1)
+    A, *_ = np.linalg.lstsq(X, instance.mesh.vertices[used], rcond=None)  # (4, 3): the normalization
+    if np.abs(X @ A - instance.mesh.vertices[used]).max() > 1e-6:
+        raise ValueError(f"{mesh_file}: could not follow the mesh normalization for its landmarks")
+    lm = np.concatenate([pts, np.ones((len(pts), 1))], 1) @ A
+    return Instance(instance.mesh, lm, tuple(names), instance.source)
 
 
 def object_id(cfg: RenderConfig, index: int, mesh_file: Path | None = None, mesh_root: Path | None = None) -> str:
@@ -344,10 +533,11 @@ def _mesh_sources(cfg: RenderConfig) -> tuple[Path | None, list[Path | None]]:
 
 def _jobs(cfg: RenderConfig, mesh_root: Path | None, sources: list[Path | None]) -> Iterator[_Job]:
     for i, src in enumerate(sources):
-        cams = sample_cameras(
-            np.random.default_rng(instance_seeds(cfg.seed, i)["cameras"]), 2 * cfg.pairs_per_model, cfg
+        seeds = instance_seeds(cfg.seed, i)
+        cams, Ks = sample_views(
+            np.random.default_rng(seeds["cameras"]), np.random.default_rng(seeds["views"]), 2 * cfg.pairs_per_model, cfg
         )
-        yield _Job(i, object_id(cfg, i, src, mesh_root), cams, None if src is None else str(src))
+        yield _Job(i, object_id(cfg, i, src, mesh_root), cams, Ks, None if src is None else str(src))
 
 
 def _run_jobs(cfg: RenderConfig, root: Path, backgrounds: list[Path], jobs: Iterator[_Job]) -> Iterator[_Result]:
@@ -478,7 +668,18 @@ def render_dataset(
     from tqdm import tqdm
 
     cfg = RenderConfig(**{**(asdict(config) if config else {}), **fields}).validate()
-    cfg.elevation_deg = tuple(cfg.elevation_deg)
+    for name in (
+        "elevation_deg",
+        "roll_deg",
+        "light_elevation_deg",
+        "light_intensity",
+        "ambient",
+        "roughness",
+        "metallic",
+    ):
+        setattr(cfg, name, tuple(getattr(cfg, name)))
+    if not isinstance(cfg.fov_deg, (int, float)):
+        cfg.fov_deg = tuple(cfg.fov_deg)
     mesh_root, sources = _mesh_sources(cfg)  # before the writer: bad paths fail early
     backgrounds = background_files(cfg.backgrounds)
     if backgrounds and not any(load_background(p, cfg.size) is not None for p in backgrounds):
@@ -491,6 +692,7 @@ def render_dataset(
     with DatasetWriter(out, dataset_meta(cfg), overwrite=overwrite) as writer:
         failed: list[str] = []
         picked: list[dict] = []
+        names_seen: dict[str, tuple[str, ...]] = {}
         bar = tqdm(
             total=len(sources) * 2 * cfg.pairs_per_model,
             unit="img",
@@ -505,6 +707,7 @@ def render_dataset(
                     bar.total -= 2 * cfg.pairs_per_model
                     bar.refresh()
                     continue
+                names_seen[res.object_id] = res.landmark_names
                 for rec in res.records:
                     writer.add_view(rec)
                 for k in range(0, len(res.records), 2):
@@ -516,6 +719,15 @@ def render_dataset(
             logger.warning("skipped %d of %d mesh files under %s", len(failed), len(sources), mesh_root)
         if n_views == 0:
             raise ValueError(f"--meshes {mesh_root}: no loadable mesh among {len(sources)} files")
+        if mesh_root is not None:
+            kinds = set(names_seen.values())
+            if len(kinds) > 1:
+                obj = next(o for o, n in names_seen.items() if n != names_seen[next(iter(names_seen))])
+                raise ValueError(
+                    f"--meshes {mesh_root}: {obj} has other landmarks than the first file "
+                    "(every file needs the same NAME.landmarks.json names, or none has one)"
+                )
+            writer.meta["landmark_names"] = list(kinds.pop())
         writer.meta["generator"]["rendered_models"] = len(sources) - len(failed)
         writer.meta["generator"]["skipped_meshes"] = len(failed)
         if cfg.preview:

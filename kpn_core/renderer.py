@@ -45,13 +45,75 @@ def _light_pose(direction: np.ndarray) -> np.ndarray:
     return pose
 
 
-def pyrender_mesh(mesh):
+class Material(NamedTuple):
+    """Surface parameters applied to a whole instance (domain randomisation of materials).
+
+    ``tint`` multiplies the texture or vertex colours (RGB in [0, 1]); ``roughness`` and
+    ``metallic`` are glTF metallic-roughness factors.
+    """
+
+    tint: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    roughness: float = 0.7
+    metallic: float = 0.0
+
+
+class Lights(NamedTuple):
+    """The lights of a scene: ambient plus a key light and a light from above.
+
+    ``key_direction`` is the direction the key light shines along (world frame, unit);
+    intensities are pyrender's; colours are RGB multipliers in [0, 1].
+    """
+
+    ambient: tuple[float, float, float]
+    key_direction: tuple[float, float, float]
+    key_intensity: float
+    key_colour: tuple[float, float, float]
+    top_intensity: float
+    top_colour: tuple[float, float, float]
+
+
+def draw_lights(
+    rng: np.random.Generator,
+    elevation_deg: tuple[float, float] = (35.0, 75.0),
+    intensity: tuple[float, float] = (1.0, 1.0),
+    colour: float = 0.0,
+    ambient: tuple[float, float] = (0.25, 0.4),
+) -> Lights:
+    """Random lights: ambient U(ambient), a key light from a random azimuth at an elevation
+    U(elevation_deg), key intensity U(2.5, 3.5) and top light U(1.0, 1.8), both times
+    U(intensity); colours are white tinted by up to ``colour`` per channel (the brightest
+    channel stays 1). With the defaults this is the renderer's original light model.
+    """
+    amb = rng.uniform(*ambient)
+    az, el = rng.uniform(0, 2 * math.pi), math.radians(rng.uniform(*elevation_deg))
+    key = -np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
+    key_i, top_i = rng.uniform(2.5, 3.5), rng.uniform(1.0, 1.8)
+    gain = rng.uniform(*intensity)
+
+    def tint() -> tuple[float, float, float]:
+        c = 1.0 - rng.uniform(0.0, colour, 3) if colour > 0 else np.ones(3)
+        return tuple(float(x) for x in c / c.max())
+
+    key_c, top_c, amb_c = tint(), tint(), tint()
+    return Lights(
+        tuple(float(amb * c) for c in amb_c),
+        tuple(float(x) for x in key),
+        float(key_i * gain),
+        key_c,
+        float(top_i * gain),
+        top_c,
+    )
+
+
+def pyrender_mesh(mesh, material: Material | None = None):
     """A pyrender Mesh of a trimesh, flat-shaded, with its texture or colours.
 
     Vertices are duplicated per face with the face normal (flat shading: robust to
     files with missing or inconsistent normals); one-sided only for our own closed,
-    outward-oriented procedural meshes, double-sided for files.
+    outward-oriented procedural meshes, double-sided for files. ``material`` tints the
+    colours and sets roughness/metallic (default: untinted, roughness 0.7, metallic 0).
     """
+    m = material or Material()
     import pyrender
     import trimesh
 
@@ -70,7 +132,11 @@ def pyrender_mesh(mesh):
     if image is not None:
         tex = pyrender.Texture(source=np.asarray(image.convert("RGB")), source_channels="RGB")
         material = pyrender.MetallicRoughnessMaterial(
-            baseColorTexture=tex, metallicFactor=0.0, roughnessFactor=0.7, doubleSided=not procedural
+            baseColorTexture=tex,
+            baseColorFactor=[*m.tint, 1.0],
+            metallicFactor=m.metallic,
+            roughnessFactor=m.roughness,
+            doubleSided=not procedural,
         )
         prim = pyrender.Primitive(
             positions=tri, normals=normals, texcoord_0=visual.uv[mesh.faces].reshape(-1, 2), material=material
@@ -79,10 +145,11 @@ def pyrender_mesh(mesh):
         colors = None
         with contextlib.suppress(Exception):  # visuals trimesh cannot turn into colours: render grey
             colors = np.repeat(np.asarray(visual.face_colors)[:, :3], 3, axis=0).astype(np.float32) / 255.0
+        base = 1.0 if colors is not None else 0.6
         material = pyrender.MetallicRoughnessMaterial(
-            baseColorFactor=[1.0, 1.0, 1.0, 1.0] if colors is not None else [0.6, 0.6, 0.6, 1.0],
-            metallicFactor=0.0,
-            roughnessFactor=0.7,
+            baseColorFactor=[*(base * t for t in m.tint), 1.0],
+            metallicFactor=m.metallic,
+            roughnessFactor=m.roughness,
             doubleSided=True,
         )
         prim = pyrender.Primitive(positions=tri, normals=normals, color_0=colors, material=material)
@@ -149,25 +216,48 @@ class Renderer:
         self._scene = None
         self._cam_node = None
 
-    def set_instance(self, instance: Instance, rng: np.random.Generator) -> None:
-        """Build the scene of ``instance`` with lights drawn from ``rng``."""
+    def set_instance(self, instance: Instance, rng: np.random.Generator, material: Material | None = None) -> None:
+        """Build the scene of ``instance`` with lights drawn from ``rng`` (:func:`draw_lights` defaults)."""
         import pyrender
 
-        scene = pyrender.Scene(bg_color=[0.0, 0.0, 0.0, 0.0], ambient_light=np.full(3, rng.uniform(0.25, 0.4)))
-        scene.add(pyrender_mesh(instance.mesh))
-        az, el = rng.uniform(0, 2 * math.pi), math.radians(rng.uniform(35, 75))
-        key = -np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
-        scene.add(pyrender.DirectionalLight(intensity=rng.uniform(2.5, 3.5)), pose=_light_pose(key))
-        scene.add(
-            pyrender.DirectionalLight(intensity=rng.uniform(1.0, 1.8)), pose=_light_pose(np.array([0.0, 0.0, -1.0]))
-        )
+        scene = pyrender.Scene(bg_color=[0.0, 0.0, 0.0, 0.0], ambient_light=np.zeros(3))
+        scene.add(pyrender_mesh(instance.mesh, material))
         self._cam_node = scene.add(self.camera, pose=np.eye(4))
         self._scene = scene
+        self._light_nodes: list = []
+        self.set_lights(draw_lights(rng))
 
-    def render(self, cam_from_world: np.ndarray) -> Rendering:
-        """Render the current instance seen by the OpenCV camera ``cam_from_world`` (4, 4)."""
+    def set_lights(self, lights: Lights) -> None:
+        """Replace the scene's lights (e.g. new ones for every pair)."""
+        import pyrender
+
+        if self._scene is None:
+            raise RuntimeError("Renderer.set_lights called before set_instance")
+        for node in self._light_nodes:
+            self._scene.remove_node(node)
+        self._scene.ambient_light = np.asarray(lights.ambient, dtype=np.float64)
+        key = pyrender.DirectionalLight(color=np.asarray(lights.key_colour), intensity=lights.key_intensity)
+        top = pyrender.DirectionalLight(color=np.asarray(lights.top_colour), intensity=lights.top_intensity)
+        self._light_nodes = [
+            self._scene.add(key, pose=_light_pose(np.asarray(lights.key_direction))),
+            self._scene.add(top, pose=_light_pose(np.array([0.0, 0.0, -1.0]))),
+        ]
+
+    def render(self, cam_from_world: np.ndarray, K: np.ndarray | None = None) -> Rendering:
+        """Render the current instance seen by the OpenCV camera ``cam_from_world`` (4, 4).
+
+        ``K`` (3, 3), if given, replaces the renderer's intrinsics from this view on (the
+        image size stays); near and far planes follow the camera's distance to the origin.
+        """
         if self._scene is None:
             raise RuntimeError("Renderer.render called before set_instance")
+        if K is not None:
+            K = np.asarray(K, dtype=np.float64)
+            self.camera.fx, self.camera.fy = K[0, 0], K[1, 1]
+            self.camera.cx, self.camera.cy = K[0, 2] + 0.5, K[1, 2] + 0.5
+            self.K = K
+        d = float(np.linalg.norm(np.asarray(cam_from_world)[:3, 3]))
+        self.camera.znear, self.camera.zfar = max(0.05, d - 2.5), d + 3.0
         self._scene.set_pose(self._cam_node, gl_camera_pose(cam_from_world))
         rgba, depth = self._renderer.render(self._scene, flags=self._flags)
         return Rendering(rgba[..., :3], rgba[..., 3], depth)

@@ -332,8 +332,10 @@ def test_visible_landmarks_project_inside_the_silhouette(category_dataset):
         C = camera_centre(view.cam_from_world)
         d = view.landmarks - C
         t = ray_cast(np.repeat(C[None], len(d), 0), d, inst.mesh.triangles)
-        visible = t > 1 - 0.01  # nothing between the camera and the landmark (t = 1 at the landmark)
         uv = project_cv(view.landmarks, view.cam_from_world, view.K)
+        size = data.image_size[0]
+        inside = (uv >= -0.5).all(1) & (uv <= size - 0.5).all(1)  # views may cut the object (scale, shift)
+        visible = (t > 1 - 0.01) & inside  # nothing between the camera and the landmark (t = 1 at the landmark)
         mask = cv2.dilate(read_mask(view.mask).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
         for (u, v), vis in zip(uv, visible, strict=True):
             if vis and 0 <= round(u) < mask.shape[1] and 0 <= round(v) < mask.shape[0]:
@@ -570,7 +572,10 @@ def test_backgrounds_fill_only_outside_the_mask(tmp_path):
         outer = cv2.dilate(mask.astype(np.uint8), kernel) == 0
         for d in runs.values():
             np.testing.assert_array_equal(read_mask(d.views[vid].mask), mask)
-            np.testing.assert_array_equal(read_rgb(d.views[vid].image)[inner], imgs["none"][inner])  # the same object
+            # the same object; a gap between parts narrower than a pixel (coverage < 1 inside the mask)
+            # rightly lets a little photo through, so allow a few such pixels
+            same = (read_rgb(d.views[vid].image)[inner] == imgs["none"][inner]).all(-1)
+            assert same.mean() > 0.995, same.mean()
         assert (imgs["none"][outer] == 0).all()
         assert np.abs(imgs[str(photo_dir)][outer] - colour).max() <= 3  # the photo (JPEG rounding), nothing else
         outside = imgs["builtin"][outer]
@@ -627,3 +632,96 @@ def test_cli_defaults_are_the_config_defaults():
     args = build_parser().parse_args(["render", "--category", "car", "--out", "x"])
     cfg = config_from_args(args)
     assert cfg == R.RenderConfig(category="car")
+
+
+# ----------------------------------------------------------------------------- domain randomisation
+
+
+DR = dict(fov_deg=(15.0, 60.0), roll_deg=(-30.0, 30.0), scale=0.15, shift=0.1)
+
+
+def test_randomised_views_draw_lens_size_roll_and_offset():
+    """sample_views: each K and pose follows its draw (jitter off, so the aim point is the origin)."""
+    cfg = R.RenderConfig(jitter=0.0, **DR)
+    T, Ks = R.sample_views(np.random.default_rng(0), np.random.default_rng(1), 2000, cfg)
+    fov = np.degrees(2 * np.arctan((cfg.size / 2) / Ks[:, 0, 0]))
+    assert fov.min() >= 15 - 1e-9 and fov.max() <= 60 + 1e-9 and fov.min() < 17 and fov.max() > 58
+    np.testing.assert_allclose(Ks[:, 0, 2], (cfg.size - 1) / 2)  # principal point stays centred
+    for t in T:
+        np.testing.assert_allclose(t[:3, :3] @ t[:3, :3].T, np.eye(3), atol=1e-12)
+    # framing: distance x tan(fov / 2) is the 20-degree framing divided by the size draw
+    dist = np.linalg.norm(T[:, :3, 3], axis=1)
+    framing = dist * np.tan(np.radians(fov) / 2) / (cfg.distance * np.tan(np.radians(10.0)))
+    assert framing.min() >= 1 / 1.15 - 1e-9 and framing.max() <= 1 / 0.85 + 1e-9
+    assert framing.min() < 0.9 and framing.max() > 1.15
+    # the object centre projects within +-shift of the image centre, and uses the range
+    uv = np.stack([project_cv(np.zeros((1, 3)), t, k)[0] for t, k in zip(T, Ks, strict=True)])
+    off = (uv - (cfg.size - 1) / 2) / cfg.size
+    assert np.abs(off).max() <= 0.1 + 1e-9 and np.abs(off).max() > 0.09
+    # roll: the camera x axis tilts out of the horizontal by the roll angle (shift 0 to read it alone)
+    T0, _ = R.sample_views(np.random.default_rng(0), np.random.default_rng(1), 2000, R.RenderConfig(
+        jitter=0.0, fov_deg=(15.0, 60.0), roll_deg=(-30.0, 30.0), scale=0.15, shift=0.0))
+    roll = np.degrees(np.arctan2(T0[:, 0, 2], -T0[:, 1, 2]))
+    assert roll.min() >= -30 - 1e-6 and roll.max() <= 30 + 1e-6 and roll.min() < -28 and roll.max() > 28
+    # neutral settings are the paper's camera, exactly
+    neutral = R.RenderConfig(scale=0.0, shift=0.0)
+    Tn, Kn = R.sample_views(np.random.default_rng(5), np.random.default_rng(6), 10, neutral)
+    np.testing.assert_allclose(Tn, R.sample_cameras(np.random.default_rng(5), 10, neutral), atol=1e-12)
+    np.testing.assert_allclose(Kn, np.broadcast_to(R.intrinsics(neutral), (10, 3, 3)))
+
+
+@pytest.fixture(scope="module")
+def randomised_dataset(tmp_path_factory):
+    root = render_tiny(tmp_path_factory.mktemp("dr") / "cars", models=2, pairs_per_model=3, size=64, seed=2, **DR)
+    return load_dataset(root)
+
+
+def test_randomised_renders_keep_K_and_pose_exact(randomised_dataset):
+    """Masks = the mesh projected through each view's own stored K and pose; landmarks follow."""
+    data = randomised_dataset
+    ious, fxs = [], set()
+    for view, inst in _views_with_instances("car", data):
+        mask = read_mask(view.mask)
+        oracle = coverage(inst.mesh, view.cam_from_world, view.K, mask.shape[0]) >= 0.5
+        ious.append(iou(mask, oracle))
+        fxs.add(round(float(view.K[0, 0]), 6))
+        uv = project_cv(view.landmarks, view.cam_from_world, view.K)
+        grown = cv2.dilate(mask.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+        for (u, v), vis in zip(uv, view.extra["landmarks_visible"], strict=True):
+            if vis:
+                assert grown[round(v), round(u)], (view.id, u, v)
+    assert np.mean(ious) > 0.97 and min(ious) > 0.93, ious
+    assert len(fxs) == len(data.views)  # every view has its own lens
+    gen = data.meta["generator"]
+    assert gen["fov_deg"] == [15.0, 60.0] and gen["roll_deg"] == [-30.0, 30.0] and gen["scale"] == 0.15
+    for key in ("light_elevation_deg", "light_intensity", "light_colour", "ambient", "material_tint", "roughness"):
+        assert key in gen
+
+
+def test_light_and_material_draws_stay_in_their_ranges():
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        L = renderer.draw_lights(rng, (20.0, 80.0), (0.6, 1.4), 0.2, (0.15, 0.45))
+        el = np.degrees(np.arcsin(-L.key_direction[2]))
+        assert 20 - 1e-6 <= el <= 80 + 1e-6
+        assert 2.5 * 0.6 - 1e-9 <= L.key_intensity <= 3.5 * 1.4 + 1e-9
+        for c in (L.key_colour, L.top_colour):
+            assert max(c) == pytest.approx(1.0) and min(c) >= 0.8 / 1.0 - 1e-9
+        assert min(L.ambient) >= 0.15 * 0.8 - 1e-9 and max(L.ambient) <= 0.45 + 1e-9
+        m = R.draw_material(rng, R.RenderConfig())
+        assert 0.3 <= m.roughness <= 1.0 and 0.0 <= m.metallic <= 0.3 and min(m.tint) >= 0.8
+    # the default light draw is the original model (ambient, key at 35-75 degrees, white)
+    L = renderer.draw_lights(np.random.default_rng(1))
+    assert L.key_colour == (1.0, 1.0, 1.0) and 0.25 <= L.ambient[0] <= 0.4
+
+
+def test_randomisation_flags_reach_the_config(tmp_path):
+    args = build_parser().parse_args(
+        ["render", "--category", "car", "--out", "x", "--fov-deg", "15-60", "--roll-deg", "-20", "20", "--shift", "0"]
+    )
+    cfg = config_from_args(args)
+    assert cfg.fov_deg == (15.0, 60.0) and cfg.roll_deg == (-20.0, 20.0) and cfg.shift == 0.0
+    with pytest.raises(ValueError, match="farther than 1.8"):
+        R.render_dataset(tmp_path / "x", fov_deg=(15.0, 100.0), scale=0.3)
+    with pytest.raises(ValueError, match="roll_deg"):
+        R.render_dataset(tmp_path / "x", roll_deg=(30.0, -30.0))

@@ -1,4 +1,5 @@
 """``kpn render``: make a training (or test) dataset of rendered view pairs."""
+
 from __future__ import annotations
 
 import argparse
@@ -71,7 +72,12 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         "(default: %(default)s)",
     )
     p.add_argument(
-        "--fov-deg", type=float, default=d.fov_deg, help="horizontal field of view in degrees (default: %(default)s)"
+        "--fov-deg",
+        type=fov_arg,
+        default=d.fov_deg,
+        metavar="DEG|MIN-MAX",
+        help="horizontal field of view in degrees, or a range per view, e.g. 15-60 (the distance then keeps "
+        "the object's framing at 20 degrees) (default: %(default)s)",
     )
     p.add_argument(
         "--distance",
@@ -90,6 +96,41 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         default=list(d.elevation_deg),
         help="camera elevation range in degrees (default: %(default)s = upper hemisphere)",
     )
+    r = p.add_argument_group("domain randomisation (recorded in meta.json)")
+    r.add_argument(
+        "--scale", type=float, default=d.scale, help="object size varies by 1 +- SCALE (default: %(default)s)"
+    )
+    r.add_argument(
+        "--shift",
+        type=float,
+        default=d.shift,
+        help="object centre off the image centre by up to SHIFT of the side (default: %(default)s)",
+    )
+    for name, metavar, what in (
+        ("roll_deg", ("MIN", "MAX"), "in-plane camera roll range, degrees"),
+        ("light_elevation_deg", ("MIN", "MAX"), "key light elevation range, degrees"),
+        ("light_intensity", ("MIN", "MAX"), "factor on the directional lights"),
+        ("ambient", ("MIN", "MAX"), "ambient light range"),
+        ("roughness", ("MIN", "MAX"), "material roughness range"),
+        ("metallic", ("MIN", "MAX"), "material metallic range"),
+    ):
+        r.add_argument(
+            "--" + name.replace("_", "-"),
+            type=float,
+            nargs=2,
+            metavar=metavar,
+            default=list(getattr(d, name)),
+            help=f"{what} (default: %(default)s)",
+        )
+    r.add_argument(
+        "--light-colour", type=float, default=d.light_colour, help="light tint off white, 0-1 (default: %(default)s)"
+    )
+    r.add_argument(
+        "--material-tint",
+        type=float,
+        default=d.material_tint,
+        help="per-instance colour tint, 0-1 (default: %(default)s)",
+    )
     p.add_argument("--workers", type=int, default=d.workers, help="render processes (default: %(default)s)")
     p.add_argument(
         "--preview", action="store_true", help="also write OUT/preview.png: sample views with landmarks drawn"
@@ -100,11 +141,26 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     return p
 
 
+def fov_arg(text: str) -> float | tuple[float, float]:
+    """``20`` -> 20.0; ``15-60`` -> (15.0, 60.0) (fields of view are positive, so '-' separates)."""
+    try:
+        if "-" in text:
+            lo, hi = text.split("-", 1)
+            return (float(lo), float(hi))
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected DEG or MIN-MAX, got {text!r}") from None
+
+
+RANGES = ("elevation_deg", "roll_deg", "light_elevation_deg", "light_intensity", "ambient", "roughness", "metallic")
+
+
 def config_from_args(args: argparse.Namespace) -> RenderConfig:
     """The RenderConfig the flags describe (every field has a flag of the same name)."""
     names = {f.name for f in dataclasses.fields(RenderConfig)}
     values = {k: v for k, v in vars(args).items() if k in names}
-    values["elevation_deg"] = tuple(values["elevation_deg"])
+    for name in RANGES:
+        values[name] = tuple(values[name])
     return RenderConfig(**values)
 
 
