@@ -5,7 +5,7 @@ Renders a small car dataset on black (unless ``--data`` names one), then times
 without ``AugmentConfig()`` (the defaults), for 0 and 2 workers. Prints one JSON
 object per setting with ``pairs_per_s`` and ``images_per_s`` (two views a pair),
 plus the machine's load: the figures are wall clock, so other jobs on the machine
-lower them. ``--sheet PNG`` also writes a contact sheet: each row is one view in
+lower them; ``cpu_ms_per_pair`` (one process, after warm-up) is the load-robust cost. ``--sheet PNG`` also writes a contact sheet: each row is one view in
 eight consecutive epochs (the first column is the stored image).
 
     .venv/bin/python benchmarks/augment.py                      # 64 px training from 128 px renders
@@ -44,6 +44,16 @@ def throughput(ds: PairDataset, workers: int, batch: int, batches: int) -> float
     for _ in range(batches):
         next(it)
     return batches * batch / (time.perf_counter() - t0)
+
+
+def cpu_ms_per_pair(ds: PairDataset, warm: int = 300, n: int = 600) -> float:
+    """CPU milliseconds of this process per pair (ds[i] for n pairs after warm ones): robust to other load."""
+    for i in range(warm):
+        ds[i]
+    t0 = time.process_time()
+    for i in range(warm, warm + n):
+        ds[i]
+    return (time.process_time() - t0) / n * 1e3
 
 
 def sheet(ds: PairDataset, rows: int, epochs: int = 8) -> np.ndarray:
@@ -85,6 +95,7 @@ def main() -> None:
         aug = dataclasses.replace(AugmentConfig(), backgrounds=args.backgrounds)
         for name, cfg in (("stored", None), ("augment", aug)):
             ds = PairDataset(data, size=args.size, augment=cfg, seed=0)
+            print(json.dumps({"images": name, "cpu_ms_per_pair": round(cpu_ms_per_pair(ds), 2), **run_facts()}))
             for w in args.workers:
                 pps = throughput(ds, w, args.batch, args.batches)
                 print(json.dumps({

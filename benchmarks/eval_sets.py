@@ -1,0 +1,166 @@
+"""Evaluation sets that speak for real images (issue 14, item 4), built in one command.
+
+    .venv/bin/python benchmarks/eval_sets.py --out data/eval14              # all sets, 64 px
+    .venv/bin/python benchmarks/eval_sets.py --out data/eval14 --trigger    # plus Trigger Rally's car meshes
+    kpn eval --ckpt RUN --data data/eval14/a-heldout --out reports/a        # then, per set
+
+Sets (every one on the *held-out* part of the background pool, never seen in training):
+
+* ``a-heldout``: procedural cars of a seed no training set uses (``--seed``, default 1014), the
+  render defaults (20-degree lens, size +-15%, off-centre +-10%, random lights and materials).
+* ``b-fov40``, ``b-fov15-60``, ``b-roll30``: the same cars at a 40-degree lens, at a lens drawn
+  per view in 15-60 degrees, and with +-30 degrees of camera roll.
+* ``c-profile-cars``: cars the generator did not make: extruded side silhouettes of six real body
+  types in two colours (:mod:`kpn_core.profile_cars`), with the twelve car landmarks.
+* ``c-trigger-cars`` (``--trigger``): the nine rally car meshes of Debian's ``trigger-rally-data``
+  (GPL-2+; body and wheels assembled as the game places them), without landmarks (poses only).
+* ``d-real-car-photos``: real photographs of cars shipped by ``opencv-doc`` (Apache-2.0 AND
+  BSD-3-Clause), whole and cropped around the car as a detector would, for ``kpn predict``.
+
+The pool is fetched into ``--pool`` first if it is missing (``kpn backgrounds fetch``). Nothing
+here is committed: the sets go to ``--out``. Prints one JSON line per set.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+import tempfile
+import xml.etree.ElementTree as ET
+import zipfile
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from kpn_core.backgrounds import DEFAULT_CACHE, download_package, fetch, pool_files
+from kpn_core.profile_cars import write_profile_cars
+from kpn_core.render import render_dataset
+
+# Real car photographs in opencv-doc: (path in the package, square box (x0, y0, side) around the car).
+REAL_CAR_PHOTOS = (
+    ("usr/share/doc/opencv-doc/examples/data/licenseplate_motion.jpg", (59, 0, 482), "a car's rear, motion-blurred"),
+    ("usr/share/doc/opencv-doc/examples/text/scenetext01.jpg", (398, 300, 300), "a silver hatchback behind a sign"),
+    ("usr/share/doc/opencv-doc/examples/text/scenetext06.jpg", (77, 330, 150), "a small red car in a street"),
+)
+OPENCV_LICENCE = "Apache-2.0 AND BSD-3-Clause (opencv-doc copyright)"
+# Trigger Rally's axes: +y front, +x the car's right, +z up -> canonical +x front, +y left, +z up.
+TRIGGER_TO_CANONICAL = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+
+
+def trigger_rally_cars(out: Path, debs: Path | None) -> list[Path]:
+    """Assemble the cars of trigger-rally-data (body + four wheels, as the .vehicle files place them) as PLY."""
+    import trimesh
+
+    with tempfile.TemporaryDirectory() as tmp:
+        pkg = download_package("trigger-rally-data", Path(tmp), debs)
+        with zipfile.ZipFile(pkg / "usr/share/games/trigger-rally/data.zip") as z:
+            z.extractall(Path(tmp) / "data", members=[n for n in z.namelist() if n.startswith("vehicles/")])
+        out.mkdir(parents=True, exist_ok=True)
+        files = []
+        for d in sorted((Path(tmp) / "data/vehicles").iterdir()):
+            spec = ET.parse(d / f"{d.name}.vehicle").getroot()
+            part, gen = spec.find("part"), spec.find("genparams")
+            body = trimesh.load(d / part.get("model"), force="mesh")
+            body.apply_scale(float(part.get("scale", "1")))
+            body.apply_translation([float(x) for x in part.get("pos", "0, 0, 0").split(",")])
+            body.visual = body.visual.to_color()  # texture sampled at the vertices: PLY keeps colours
+            wheel = trimesh.load(d / gen.get("wheelmodel"), force="mesh")
+            wheel.visual = wheel.visual.to_color()
+            parts = [body]
+            for w in part.findall("wheel"):
+                m = wheel.copy()
+                m.apply_scale(float(w.get("radius")) / (max(m.extents[1], m.extents[2]) / 2))
+                m.apply_translation(np.array([float(x) for x in w.get("pos").split(",")]) - m.bounds.mean(0))
+                parts.append(m)
+            car = trimesh.util.concatenate(parts)
+            T = np.eye(4)
+            T[:3, :3] = TRIGGER_TO_CANONICAL
+            car.apply_transform(T)
+            path = out / f"{d.name}.ply"
+            car.export(path)
+            files.append(path)
+    return files
+
+
+def real_car_photos(out: Path, debs: Path | None) -> list[dict]:
+    """Copy opencv-doc's car photographs to ``out`` whole and as a square crop around the car."""
+    out.mkdir(parents=True, exist_ok=True)
+    entries = []
+    with tempfile.TemporaryDirectory() as tmp:
+        pkg = download_package("opencv-doc", Path(tmp), debs)
+        for rel, (x0, y0, side), what in REAL_CAR_PHOTOS:
+            src = pkg / rel
+            img = cv2.imread(str(src))
+            if img is None:
+                raise FileNotFoundError(f"opencv-doc: {rel} missing or unreadable")
+            name = Path(rel).stem
+            shutil.copy(src, out / f"{name}.jpg")
+            crop = img[y0 : y0 + side, x0 : x0 + side]
+            cv2.imwrite(str(out / f"{name}-crop.png"), crop)
+            entries.append(
+                {
+                    "photo": f"{name}.jpg",
+                    "crop": f"{name}-crop.png",
+                    "box_xy_side": [x0, y0, side],
+                    "what": what,
+                    "package": "opencv-doc",
+                    "path": rel,
+                    "licence": OPENCV_LICENCE,
+                }
+            )
+    (out / "manifest.json").write_text(json.dumps(entries, indent=2) + "\n")
+    return entries
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--pool", type=Path, default=DEFAULT_CACHE, help="background pool (fetched if missing)")
+    ap.add_argument("--debs", type=Path, help="take .deb files from here instead of apt-get download")
+    ap.add_argument("--models", type=int, default=40, help="procedural cars per set (default: 40)")
+    ap.add_argument("--pairs", type=int, default=10, help="pairs per car (default: 10)")
+    ap.add_argument("--size", type=int, default=64)
+    ap.add_argument("--seed", type=int, default=1014, help="procedural seed; must differ from training's")
+    ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--trigger", action="store_true", help="also the Trigger Rally car meshes (118 MB download)")
+    ap.add_argument("--force", action="store_true", help="replace existing sets")
+    args = ap.parse_args()
+    pool = args.pool.expanduser()
+    if not (pool / "manifest.json").is_file():
+        fetch(pool, debs=args.debs)
+    heldout = pool / "heldout"
+    assert pool_files(pool, "heldout"), f"{pool}: no held-out photos"
+    common = dict(
+        category="car", size=args.size, backgrounds=str(heldout), workers=args.workers, preview=True, progress=False
+    )
+    procedural = dict(common, models=args.models, pairs_per_model=args.pairs, seed=args.seed)
+    sets = {
+        "a-heldout": procedural,
+        "b-fov40": dict(procedural, fov_deg=40.0),
+        "b-fov15-60": dict(procedural, fov_deg=(15.0, 60.0)),
+        "b-roll30": dict(procedural, roll_deg=(-30.0, 30.0)),
+    }
+    meshes = args.out / "meshes"
+    write_profile_cars(meshes / "profile")
+    sets["c-profile-cars"] = dict(common, meshes=str(meshes / "profile"), pairs_per_model=args.pairs * 3)
+    if args.trigger:
+        trigger_rally_cars(meshes / "trigger", args.debs)
+        sets["c-trigger-cars"] = dict(common, meshes=str(meshes / "trigger"), pairs_per_model=args.pairs * 4)
+    for name, kw in sets.items():
+        out = args.out / name
+        if out.exists() and not args.force:
+            print(json.dumps({"set": name, "out": str(out), "skipped": "exists (--force replaces it)"}))
+            continue
+        render_dataset(out, overwrite=args.force, **kw)
+        n = sum(1 for _ in (out / "pairs.jsonl").open())
+        print(json.dumps({"set": name, "out": str(out), "pairs": n, "eval": f"kpn eval --ckpt RUN --data {out}"}))
+    photos = real_car_photos(args.out / "d-real-car-photos", args.debs)
+    print(json.dumps({"set": "d-real-car-photos", "out": str(args.out / "d-real-car-photos"), "photos": len(photos)}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
