@@ -23,7 +23,7 @@ import time
 from pathlib import Path
 
 from .files import write_json
-from .render import RenderConfig, render_dataset
+from .render import PLAIN_LOOK, RenderConfig, render_dataset
 from .shapes import LANDMARK_NAMES
 
 SHIPPED_MODEL = Path(__file__).parent / "models" / "default.safetensors"
@@ -34,8 +34,8 @@ logger = logging.getLogger(__name__)
 # black backgrounds are its training domain (as the authors' released data): on photo
 # backgrounds it has not been trained (docs/results.md) and errs like an untrained net.
 DEMO_RENDER = RenderConfig(
-    category="car", models=10, pairs_per_model=10, size=128, seed=7, backgrounds="none", preview=True
-)
+    category="car", models=10, pairs_per_model=10, size=128, seed=7, backgrounds="none", preview=True, **PLAIN_LOOK
+)  # PLAIN_LOOK: no domain randomisation, as the shipped model's training data
 
 
 def render_step(out: Path, cfg: RenderConfig = DEMO_RENDER) -> dict:

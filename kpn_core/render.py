@@ -209,6 +209,22 @@ class RenderConfig:
         return self
 
 
+# The renderer before domain randomisation: paper cameras at one framing, the original light
+# model (now drawn per pair) and untinted materials. render_dataset(..., **PLAIN_LOOK).
+PLAIN_LOOK = dict(
+    scale=0.0,
+    shift=0.0,
+    roll_deg=(0.0, 0.0),
+    light_elevation_deg=(35.0, 75.0),
+    light_intensity=(1.0, 1.0),
+    light_colour=0.0,
+    ambient=(0.25, 0.4),
+    material_tint=0.0,
+    roughness=(0.7, 0.7),
+    metallic=(0.0, 0.0),
+)
+
+
 # ----------------------------------------------------------------------------- cameras
 
 

@@ -341,11 +341,14 @@ def test_cli_trains_and_resumes(tiny, tmp_path, capsys):
 
 @pytest.fixture(scope="session")
 def cars(tmp_path_factory) -> tuple[Path, Path]:
-    """Procedural cars at 32 px: 40 training models, 20 held-out models from another seed."""
-    from kpn_core.render import render_dataset
+    """Procedural cars at 32 px: 40 training models, 20 held-out models from another seed.
+
+    Rendered with PLAIN_LOOK (no domain randomisation), the data the learning test was calibrated on.
+    """
+    from kpn_core.render import PLAIN_LOOK, render_dataset
 
     root = tmp_path_factory.mktemp("cars")
-    common = dict(category="car", size=32, backgrounds="none", progress=False)
+    common = dict(category="car", size=32, backgrounds="none", progress=False, **PLAIN_LOOK)
     train_dir = render_dataset(root / "train", models=40, pairs_per_model=16, seed=1, **common)
     test_dir = render_dataset(root / "test", models=20, pairs_per_model=10, seed=1001, **common)
     return train_dir, test_dir

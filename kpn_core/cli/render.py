@@ -15,6 +15,8 @@ examples:
   kpn render --category car --out data/cars --models 200 --pairs-per-model 100 --workers 2 --preview
   kpn render --category car --out data/cars_test --models 20 --seed 1        # held-out instances
   kpn render --category chair --out data/chairs --meshes ShapeNetCore.v2/03001627 --split train
+  kpn render --category car --out data/cars-black --backgrounds none --fov-deg 15-60 --roll-deg -15 15
+      # training data for load-time compositing (AugmentConfig); evaluation sets: benchmarks/eval_sets.py
 
 Each model gets P pairs of two independent random views from the upper hemisphere.
 Images go to OUT/images/<object>/vNNN.png, silhouette masks to OUT/masks/...,
