@@ -5,8 +5,9 @@ Renders a small car dataset on black (unless ``--data`` names one), then times
 without ``AugmentConfig()`` (the defaults), for 0 and 2 workers. Prints one JSON
 object per setting with ``pairs_per_s`` and ``images_per_s`` (two views a pair),
 plus the machine's load: the figures are wall clock, so other jobs on the machine
-lower them; ``cpu_ms_per_pair`` (one process, after warm-up) is the load-robust cost. ``--sheet PNG`` also writes a contact sheet: each row is one view in
-eight consecutive epochs (the first column is the stored image).
+lower them; ``cpu_ms_per_pair`` (one process, after warm-up) is the load-robust cost.
+``--sheet PNG`` also writes a contact sheet: each row is one view in eight consecutive
+epochs (the first column is the stored image).
 
     .venv/bin/python benchmarks/augment.py                      # 64 px training from 128 px renders
     .venv/bin/python benchmarks/augment.py --backgrounds ~/.cache/kpn/backgrounds/train --sheet aug.png
