@@ -156,7 +156,7 @@ class KeypointNode(LifecycleNode):
         self._errors_reported = 0
         self._last_confidence = float("nan")
         self.stats = FrameStats(start=time.monotonic())
-        self.tracker = ReferenceTracker(self.get_parameter("reference").value)
+        self.tracker = ReferenceTracker()  # replaced at configure, with the validated parameters
         self.gate = StampGate()
 
     # ------------------------------------------------------------------ lifecycle transitions
