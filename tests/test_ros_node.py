@@ -359,6 +359,27 @@ def send_best_effort(client: Client, pub, msg, outputs: list, tries: int = 4) ->
     raise AssertionError(f"no output for frame {key} after {tries} tries")
 
 
+def send_camera_info(client: Client, info_pub, info: CameraInfo, node: str, timeout: float = 45.0) -> None:
+    """Publish ``info`` until the node's /diagnostics say it uses CameraInfo intrinsics
+    (the node only stores it: there is no output of its own to wait on)."""
+    diags = client.listen(DiagnosticArray, "/diagnostics")
+
+    def uses_it():
+        return any(
+            d.status[0].name.startswith(node + ":") and cv.diagnostic_values(d).get("intrinsics") == "camera_info"
+            for d in list(diags)
+        )
+
+    deadline = time.monotonic() + timeout
+    while not uses_it():
+        assert time.monotonic() < deadline, f"{node} never took the CameraInfo"
+        info_pub.publish(info)
+        try:
+            client.wait_for(uses_it, 2.0, "")
+        except AssertionError:
+            continue
+
+
 def by_stamp(msgs) -> dict:
     return {cv.header_key(m.header): m for m in msgs}
 
@@ -420,8 +441,7 @@ def test_camera_info_gives_the_points_its_intrinsics(client, nodes):
     K = np.array([[150.0, 0.0, 60.0], [0.0, 140.0, 50.0], [0.0, 0.0, 1.0]])
     info = CameraInfo(header=header(0), width=128, height=96)
     info.k = K.ravel()
-    info_pub.publish(info)
-    time.sleep(0.3)  # the node stores the newest CameraInfo; no output to wait on
+    send_camera_info(client, info_pub, info, "/keypoint_node")
     msg = image(20)
     pub.publish(msg)
     client.wait_for(lambda: cv.header_key(msg.header) in by_stamp(kps), 10, "keypoints")
@@ -944,8 +964,7 @@ def test_relative_pose_of_a_known_motion_with_the_shipped_model(client, pip_pref
         connect(client, proc, pub, ["/trained/kp"])  # warm-up noise frames get keypoints, not poses
         ci = CameraInfo(header=header(0), width=size, height=size)
         ci.k = K.ravel()
-        info_pub.publish(ci)
-        time.sleep(0.3)
+        send_camera_info(client, info_pub, ci, "/kpn_trained")
         frames = [make_test_image(rgb[i], "rgb8", header(700 + i)) for i in range(2)]
         for msg in frames:
             send_best_effort(client, pub, msg, poses)
