@@ -219,15 +219,22 @@ def build(cfg: BuildConfig) -> tuple[Path, dict]:
         _remove_stale_work(out)
         if cfg.work:
             work = Path(cfg.work)
+            if work.is_dir() and any(work.iterdir()) and not (work / WORK_MARKER).is_file():
+                # its database.db, images/ and sparse/ would be replaced: a COLMAP project of the user's?
+                raise I.InputError(
+                    f"--work {work} holds other files; give a new or empty folder (or one sfm-labels made)"
+                )
         else:  # next to --out, where a run killed outright leaves it for the next run to remove
             work = Path(tempfile.mkdtemp(prefix=f"{WORK_PREFIX}{out.name}.", dir=out.parent))
         work.mkdir(parents=True, exist_ok=True)
+        (work / WORK_MARKER).write_text("an sfm-labels workspace: its files are replaced by the next run\n")
         return _build_in(cfg, work, threads, pairs_mode, t_start)
     finally:
         lock.release()
 
 
 WORK_PREFIX = ".sfm-labels-work-"
+WORK_MARKER = ".sfm-labels-workspace"  # marks a --work folder as ours (a later run may replace its files)
 
 
 def _remove_stale_work(out: Path) -> None:

@@ -441,6 +441,19 @@ def _(tmp):
     return judge(run, 2, r"--report .* overlaps --images", keep=[keep])
 
 
+@case(1, "sfm-labels --work: a COLMAP project of the user's elsewhere")
+def _(tmp):
+    for i in range(3):
+        png(tmp / "images" / f"{i}.png", seed=i)
+    project = tmp / "project"
+    (project / "sparse" / "0").mkdir(parents=True)
+    (project / "database.db").write_bytes(b"SQLite format 3\0 the user's matches")
+    (project / "sparse" / "0" / "cameras.bin").write_bytes(b"\x01\x02")
+    keep = Snapshot(project)
+    run = sfm("build", "--images", tmp / "images", "--work", project, "--out", tmp / "out")
+    return judge(run, 2, r"--work .*project holds other files", keep=[keep], absent=[tmp / "out"])
+
+
 @case(1, "sfm-labels --out is the masks folder")
 def _(tmp):
     for i in range(3):
