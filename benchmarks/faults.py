@@ -22,6 +22,10 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "tests"))
+if "--tree" in sys.argv:  # judge another checkout (e.g. before issue 13) with this catalogue
+    _tree = Path(sys.argv[sys.argv.index("--tree") + 1]).resolve()
+    sys.path.insert(0, str(_tree))
+    sys.path.insert(1, str(_tree / "tests"))
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
@@ -31,6 +35,7 @@ import fault_cases as F  # noqa: E402
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("-k", default="", help="only cases whose name contains this text")
+    ap.add_argument("--tree", help="run the cases against the kpn_core/sfm_labels of this checkout instead")
     args = ap.parse_args()
     import logging
 
@@ -54,6 +59,8 @@ def main() -> int:
     print(f"\n{total} cases in {time.perf_counter() - t0:.0f} s (load {load:.1f} on {os.cpu_count()} cores)")
     for klass in F.CLASSES:
         print(f"  {klass:18s} {counts.get(klass, 0)}")
+    if counts.get("not applicable"):  # the catalogue run against an older tree (--tree)
+        print(f"  {'not applicable':18s} {counts['not applicable']}")
     return 0 if counts.get("clean refusal", 0) == total else 1
 
 

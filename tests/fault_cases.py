@@ -7,11 +7,13 @@ benchmarks/faults.py (counts by class, for docs/reliability.md). A case is a fun
 
 * ``hang``: the command did not finish within its time limit;
 * ``traceback``: an exception escaped, or a traceback reached stderr;
-* ``data lost``: a user's file changed or vanished, something was left behind that
-  must not be (a temporary folder, a lock), or a child process outlived the command;
+* ``data lost``: a user's file changed or vanished, or a child process outlived the
+  command;
 * ``outside access``: a file outside the given folders was opened (inotify watches a
   canary folder next to the data, so C-level reads by OpenCV count too);
 * ``silent acceptance``: exit status 0 where a refusal was due;
+* ``data lost`` also: something was left behind that must not be (an output of a
+  refused run, a temporary folder, a lock);
 * ``unclear refusal``: non-zero, but the message does not name the culprit;
 * ``clean refusal``: the expected exit status and a message naming the culprit (or,
   for the cases where the right answer is to go on, e.g. skip-and-report, exactly
@@ -46,6 +48,8 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
+if "--tree" in sys.argv:  # benchmarks/faults.py --tree OLD: child processes import OLD's packages
+    REPO = Path(sys.argv[sys.argv.index("--tree") + 1]).resolve()
 CLASSES = ("clean refusal", "traceback", "silent acceptance", "hang", "data lost", "outside access", "unclear refusal")
 
 
@@ -310,18 +314,17 @@ def judge(
         return Outcome("hang", run.last_line)
     if run.raised is not None or "Traceback (most recent call last)" in run.err:
         return Outcome("traceback", (run.raised or run.err).strip().splitlines()[-1])
-    lost = [c for s in keep for c in s.changes()]
-    for pattern in absent:
-        pattern = Path(pattern)
-        lost += [f"{p}: left behind" for p in pattern.parent.glob(pattern.name)]
-    lost += [f"process {s} outlived the command" for s in survivors]
+    lost = [c for s in keep for c in s.changes()] + [f"process {s} outlived the command" for s in survivors]
     if lost:
         return Outcome("data lost", "; ".join(lost[:3]))
     touched = [f"{c.folder / n}" for c in canaries for n in c.events()]
     if touched:
         return Outcome("outside access", "; ".join(sorted(set(touched))[:3]))
     if code != 0 and run.code == 0:
-        return Outcome("silent acceptance", run.out.strip()[-200:])
+        return Outcome("silent acceptance", run.out.strip()[-200:] or run.last_line)
+    left = [f"{p}: left behind" for pattern in map(Path, absent) for p in pattern.parent.glob(pattern.name)]
+    if left:
+        return Outcome("data lost", "; ".join(left[:3]))
     if run.code != code:
         return Outcome("unclear refusal", f"exit {run.code}, expected {code}: {run.last_line}")
     if culprit is not None and not re.search(culprit, run.last_line):
@@ -1000,7 +1003,7 @@ def _(tmp):
     out = tmp / "out"
     pr = Proc(["-m", "kpn_core.cli", "render", "--category", "car", "--out", str(out), "--models", "40",
                "--pairs-per-model", "4", "--size", "48", "--workers", "2", "--backgrounds", "none", "--no-progress"])
-    started = pr.wait_for(lambda: any(tmp.glob(".kpn-tmp-out.*/images/*/v001.png")), timeout=180)
+    started = pr.wait_for(lambda: any(tmp.glob(".kpn-tmp-out*/images/*/v001.png")), timeout=180)
     if not started:
         pr.kill_tree()
         run = pr.finish(5)
@@ -1046,7 +1049,10 @@ def _sfm_signal(tmp: Path, sig: int) -> tuple[Run, list[str], list[Path], Snapsh
         pr.kill_tree()
         return pr.finish(5), pr.survivors(1.0), [], keep
     time.sleep(0.3)
-    workspaces = list(tmp.glob(".sfm-labels-work-out.*"))
+    # the workspace: next to --out (or, before issue 13, wherever the worker's spec file lies)
+    workspaces = list(tmp.glob(".sfm-labels-work-out.*")) or [
+        Path(a).parent for p in pr.seen for a in cmdline(p).split() if a.endswith(".json") and "sfm-labels" in a
+    ][:1]
     os.kill(pr.p.pid, sig)
     run = pr.finish(60)
     return run, pr.survivors(10.0), workspaces, keep
@@ -1055,23 +1061,23 @@ def _sfm_signal(tmp: Path, sig: int) -> tuple[Run, list[str], list[Path], Snapsh
 @case(10, "SIGTERM of sfm-labels during COLMAP")
 def _(tmp):
     run, left, workspaces, keep = _sfm_signal(tmp, signal.SIGTERM)
-    if not workspaces:
+    if not workspaces and not left:
         return Outcome("unclear refusal", f"no workspace was seen while COLMAP ran (exit {run.code})")
     return judge(run, 143, r"sfm-labels: terminated", keep=[keep], survivors=left,
-                 absent=[tmp / ".sfm-labels-work-out.*", tmp / "out", tmp / ".out.sfm-lock"])
+                 absent=[*workspaces, tmp / ".sfm-labels-work-out.*", tmp / "out", tmp / ".out.sfm-lock"])
 
 
 @case(10, "Ctrl-C (SIGINT) of sfm-labels during COLMAP")
 def _(tmp):
     run, left, workspaces, keep = _sfm_signal(tmp, signal.SIGINT)
     return judge(run, 130, r"sfm-labels: interrupted", keep=[keep], survivors=left,
-                 absent=[tmp / ".sfm-labels-work-out.*", tmp / "out"])
+                 absent=[*workspaces, tmp / ".sfm-labels-work-out.*", tmp / "out"])
 
 
 @case(10, "SIGKILL of sfm-labels during COLMAP; the next run removes the workspace")
 def _(tmp):
     run, left, workspaces, keep = _sfm_signal(tmp, signal.SIGKILL)
-    if run.code != -signal.SIGKILL:
+    if run.code != -signal.SIGKILL or left:
         return judge(run, -9, None, survivors=left)
     if not workspaces:
         return Outcome("unclear refusal", "no workspace was seen while COLMAP ran")
@@ -1087,6 +1093,8 @@ def run_case(fn: Callable[[Path], Outcome], tmp: Path) -> Outcome:
     tmp.mkdir(parents=True, exist_ok=True)
     try:
         return fn(tmp)
+    except (ImportError, AttributeError) as e:  # run against an older tree without the API a case needs
+        return Outcome("not applicable", f"{type(e).__name__}: {e}")
     except BaseException as e:  # noqa: BLE001
         if isinstance(e, KeyboardInterrupt):
             raise
