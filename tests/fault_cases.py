@@ -1011,7 +1011,7 @@ def _(tmp):
     workers = {p for p in pr.seen if alive(p)}
     os.kill(pr.p.pid, signal.SIGKILL)
     pr.finish(30)
-    left = pr.survivors(10.0)
+    left = pr.survivors(3.0)  # dying with the parent is immediate; an orphan may finish its job later
     if len(workers) < 3:  # forkserver + 2 workers (+ their resource tracker)
         return Outcome("unclear refusal", f"only {len(workers)} child processes were seen")
     # the next writer of the same --out removes what the killed one left
@@ -1055,7 +1055,7 @@ def _sfm_signal(tmp: Path, sig: int) -> tuple[Run, list[str], list[Path], Snapsh
     ][:1]
     os.kill(pr.p.pid, sig)
     run = pr.finish(60)
-    return run, pr.survivors(10.0), workspaces, keep
+    return run, pr.survivors(3.0), workspaces, keep  # children die at once with the parent
 
 
 @case(10, "SIGTERM of sfm-labels during COLMAP")
