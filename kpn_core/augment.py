@@ -42,7 +42,9 @@ class AugmentConfig:
     """
 
     # background behind the object (outside its mask)
-    backgrounds: str = "builtin"  # "none" | "builtin" | a folder of photos (the training part of a pool)
+    # "none" | "builtin-train" (scikit-image's photos less the pool's held-out ones) | "builtin" | a folder
+    # of photos (the training part of a pool: POOL/train)
+    backgrounds: str = "builtin-train"
     background_prob: float = 0.95  # else the render's own background stays (black for --backgrounds none)
     background_scale: tuple[float, float] = (0.25, 1.0)  # crop side, as a fraction of the photo's short side
     background_colour: float = 0.3  # strength of the background's own brightness/contrast/saturation change

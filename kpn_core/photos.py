@@ -66,15 +66,30 @@ def builtin_background_files() -> list[Path]:
     return files
 
 
+def builtin_training_files() -> list[Path]:
+    """The builtin photos less those the background pool holds out (chelsea, rocket).
+
+    The pool's held-out rule is a function of names (:func:`kpn_core.backgrounds.is_heldout`),
+    so training on these never shows a photo of the pool's ``heldout/`` part.
+    """
+    from .backgrounds import group_key, is_heldout  # backgrounds imports this module
+
+    files = builtin_background_files()
+    return [f for f in files if not is_heldout(group_key("scikit-image", f"skimage/data/{f.name}"))]
+
+
 def background_files(spec: str) -> list[Path]:
-    """Background image files of ``builtin``, ``none`` (empty list) or a directory."""
+    """Background image files of ``builtin``, ``builtin-train`` (:func:`builtin_training_files`),
+    ``none`` (empty list) or a directory."""
     if spec == "none":
         return []
     if spec == "builtin":
         return builtin_background_files()
+    if spec == "builtin-train":
+        return builtin_training_files()
     root = Path(spec).expanduser()
     if not root.is_dir():
-        raise FileNotFoundError(f"--backgrounds {spec}: not a directory (or 'builtin' / 'none')")
+        raise FileNotFoundError(f"--backgrounds {spec}: not a directory (or 'builtin' / 'builtin-train' / 'none')")
     if (root / "manifest.json").is_file() and (root / "train").is_dir() and (root / "heldout").is_dir():
         # a pool from `kpn backgrounds fetch`: taking all of it would mix held-out photos into training
         raise ValueError(f"--backgrounds {spec}: a background pool; use {root / 'train'} or {root / 'heldout'}")

@@ -18,7 +18,7 @@ from kpn_core.dataset import load_dataset
 from kpn_core.photos import builtin_background_files
 
 # compositing only: every view gets a photo, no camera effects
-COMPOSITE_ONLY = dataclasses.replace(AugmentConfig.none(), backgrounds="builtin", background_prob=1.0)
+COMPOSITE_ONLY = dataclasses.replace(AugmentConfig.none(), backgrounds="builtin-train", background_prob=1.0)
 
 
 def _u8(t: torch.Tensor) -> np.ndarray:

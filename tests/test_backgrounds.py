@@ -180,3 +180,13 @@ def test_a_whole_pool_is_not_taken_as_backgrounds(pool):
     with pytest.raises(ValueError, match="heldout"):
         background_files(str(root))
     assert len(background_files(str(root / "train"))) == manifest["counts"]["train"]
+
+
+def test_builtin_training_photos_leave_out_the_pools_held_out_ones(pool):
+    from kpn_core.photos import background_files
+
+    _, manifest, _ = pool
+    held = {f["path"].split("/")[-1] for f in manifest["files"] if f["split"] == "heldout"}
+    train = {p.name for p in background_files("builtin-train")}
+    assert train and not train & held
+    assert {p.name for p in background_files("builtin")} - train == held & {p.name for p in background_files("builtin")}
