@@ -332,27 +332,6 @@ def rotation_matrix_to_quaternion(R: np.ndarray) -> np.ndarray:
     return -q if q[3] < 0 else q
 
 
-#: kpn_core's pose covariances are over (rotation vector, translation); ROS's over
-#: (translation, rotation). ``C_ros = C_core[ROS_FROM_CORE][:, ROS_FROM_CORE]``.
-ROS_FROM_CORE = np.array([3, 4, 5, 0, 1, 2])
-
-
-def core_to_ros_covariance(cov_rt: np.ndarray, translation_scale: float = 1.0) -> np.ndarray:
-    """A (6, 6) covariance over (rotation vector, translation) in ROS order (t, r).
-
-    Args:
-        cov_rt: kpn_core order, translation in object units.
-        translation_scale: output units per object unit (``object_size / 2`` for metres):
-            translation rows and columns are multiplied by it.
-    """
-    C = np.asarray(cov_rt, dtype=np.float64)
-    if C.shape != (6, 6):
-        raise ValueError(f"covariance must be 6x6, got {C.shape}")
-    C = C[ROS_FROM_CORE][:, ROS_FROM_CORE]
-    s = np.r_[np.full(3, float(translation_scale)), np.ones(3)]
-    return C * s[:, None] * s[None, :]
-
-
 def pose_to_msg(T_b_a: np.ndarray, covariance: np.ndarray, header: Header) -> PoseWithCovarianceStamped:
     """The ``relative_pose`` message from a rigid transform and its covariance.
 

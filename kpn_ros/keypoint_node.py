@@ -483,7 +483,12 @@ class KeypointNode(LifecycleNode):
             if trust.object_pose is not None and trust.object_pose_cov is not None:
                 object_T = np.array(trust.object_pose, dtype=np.float64)
                 object_T[:3, 3] *= scale
-                cov = floor_covariance(conv.core_to_ros_covariance(trust.object_pose_cov, scale), scale)
+                # (tx, ty, tz, rx, ry, rz), as kpn_core's Prediction.object_pose_cov is built on
+                # branch sci (API-issue9.md says rotation first; the implementation is ROS order).
+                cov = np.array(trust.object_pose_cov, dtype=np.float64)
+                cov[:3, :] *= scale
+                cov[:, :3] *= scale
+                cov = floor_covariance(cov, scale)
                 self.pub_object_pose.publish(conv.pose_to_msg(object_T, cov, header))
         if cfg.publish_markers:
             self.pub_markers.publish(self._markers(out, header, confident, confidence, object_T, scale))

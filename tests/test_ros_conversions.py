@@ -332,19 +332,6 @@ def test_pose_to_msg():
         cv.pose_to_msg(bad, C, header())
 
 
-def test_core_to_ros_covariance_reorders_and_scales():
-    A = RNG.normal(size=(6, 6))
-    C_rt = A @ A.T  # kpn_core order: (rx, ry, rz, tx, ty, tz)
-    C = cv.core_to_ros_covariance(C_rt, translation_scale=0.5)
-    # var(tx) in ROS is var(tx) of kpn_core times 0.5^2; cov(tx, rx) times 0.5; rotations unchanged.
-    assert C[0, 0] == pytest.approx(0.25 * C_rt[3, 3]) and C[3, 3] == pytest.approx(C_rt[0, 0])
-    assert C[0, 3] == pytest.approx(0.5 * C_rt[3, 0]) and C[4, 5] == pytest.approx(C_rt[1, 2])
-    # The same as propagating samples: x_ros = S P x_core.
-    x = RNG.multivariate_normal(np.zeros(6), C_rt, size=200000)
-    y = x[:, cv.ROS_FROM_CORE] * np.r_[np.full(3, 0.5), np.ones(3)]
-    np.testing.assert_allclose(np.cov(y.T), C, atol=0.05 * np.abs(C).max())
-
-
 def test_object_axes_markers_point_along_the_rotation_columns():
     T = np.eye(4)
     T[:3, :3] = Rotation.from_euler("zyx", [0.3, -0.2, 1.0]).as_matrix()
