@@ -335,8 +335,14 @@ def judge(
 # ----------------------------------------------------------------------------- builders
 
 
+def _tests_on_path() -> None:
+    """tests/ importable (helpers.py), once: the forkserver copies sys.path into every worker."""
+    if str(REPO / "tests") not in sys.path:
+        sys.path.insert(0, str(REPO / "tests"))
+
+
 def tiny_dataset(root: Path, **kw) -> Path:
-    sys.path.insert(0, str(REPO / "tests"))
+    _tests_on_path()
     from helpers import write_tiny_dataset
 
     return write_tiny_dataset(root, **kw)
@@ -346,7 +352,7 @@ def model_file(root: Path, nan: bool = False) -> Path:
     """A 32 px model file (an untrained network whose keypoints depend on the image)."""
     import torch
 
-    sys.path.insert(0, str(REPO / "tests"))
+    _tests_on_path()
     from helpers import small_model
 
     from kpn_core.checkpoint import save_model
