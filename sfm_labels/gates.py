@@ -44,6 +44,9 @@ class GateConfig:
     static_px: float = 1.0  # a raw match that moved less than this did not move
     max_static_match_fraction: float = 0.5  # a pair with more static matches is a static pair
     max_static_pair_fraction: float = 0.5  # sequences with more static pairs are refused
+    moving_px: float = 3.0  # a raw match that moved more than this moved
+    min_motion_group: float = 0.2  # a pair is mixed when both its static and moving matches are this common
+    max_mixed_pair_fraction: float = 0.5  # sequences with more mixed pairs (among moving ones) are refused
 
     def override(self, assignments: list[str]) -> GateConfig:
         """A copy with ``name=value`` assignments applied (values parsed by the field's type).
@@ -130,6 +133,53 @@ def motion_gate(motions: list[PairMotion], cfg: GateConfig) -> Gate:
         cfg.max_static_pair_fraction,
         f"the camera did not move: in {round(frac * n)} of {n} matched image pairs most features stayed "
         f"within {cfg.static_px:g} px (static camera, or only the object moved in front of it)",
+    )
+
+
+def mixed_motion(motions: list[PairMotion], cfg: GateConfig) -> dict:
+    """Two motions in one sequence: a still background and something moving before it.
+
+    Among the *moving* pairs (at least ``min_motion_group`` of their raw matches moved
+    more than ``moving_px``), a pair is *mixed* when at least ``min_motion_group`` of
+    its matches also stayed within ``static_px``: a fixed camera's background, while
+    the object in front of it moved. A moving camera leaves almost no raw match in
+    place (measured: 2 % of the castle's moving pairs are mixed with object masks, all
+    of them without), so the two groups' motions are compared pair by pair.
+
+    Returns:
+        ``moving_pairs``, ``mixed_pairs``, ``mixed_pair_fraction`` (of the moving pairs),
+        ``static_fraction_median`` (static share of the matches in moving pairs) and
+        ``moving_motion_median_px`` (median displacement of their moving matches).
+    """
+    moving = [m for m in motions if m.moving_fraction >= cfg.min_motion_group]
+    mixed = [m for m in moving if m.static_fraction >= cfg.min_motion_group]
+    return {
+        "moving_pairs": len(moving),
+        "mixed_pairs": len(mixed),
+        "mixed_pair_fraction": len(mixed) / len(moving) if moving else 0.0,
+        "static_fraction_median": float(np.median([m.static_fraction for m in moving])) if moving else 0.0,
+        "moving_motion_median_px": float(np.median([m.moving_motion for m in moving])) if moving else 0.0,
+    }
+
+
+def mixed_motion_gate(motions: list[PairMotion], cfg: GateConfig, masked: bool = False) -> Gate:
+    """Refuse a sequence whose background stayed put while the object moved (before mapping).
+
+    SfM on such a sequence mixes the background's stillness with the object's motion
+    and returns poses that are neither (the castel sequence without masks: 17 % lens
+    distortion, or poses degrees off); features restricted to the object (``--masks``)
+    reconstruct the object's motion instead.
+    """
+    mm = mixed_motion(motions, cfg)
+    frac = mm["mixed_pair_fraction"]
+    hint = ("the masks let in too much static background" if masked else
+            "pass --masks with the object's masks (sfm-labels masks can make them)")
+    return at_most(
+        "mixed_pair_fraction", frac, cfg.max_mixed_pair_fraction,
+        f"two motions: in {mm['mixed_pairs']} of {mm['moving_pairs']} moving image pairs "
+        f"{100 * mm['static_fraction_median']:.0f}% of the features stayed within {cfg.static_px:g} px while others "
+        f"moved {mm['moving_motion_median_px']:.0f} px (an object moved in front of a fixed camera and background): "
+        + hint,
     )
 
 

@@ -73,6 +73,8 @@ class BuildConfig:
         work: keep COLMAP's workspace here (default: a temporary folder, deleted).
         force: replace an existing ``out`` (only once the new dataset is complete).
         margin: crop padding around the object, fraction of its size per side.
+        mask_erode_px: with masks, features are extracted only inside the masks shrunk
+            by this many staged pixels (keypoints on the silhouette mix in the background).
     """
 
     out: Path
@@ -94,6 +96,7 @@ class BuildConfig:
     force: bool = False
     margin: float = V.DEFAULT_MARGIN
     seed: int = 0
+    mask_erode_px: int = 2
     gates: G.GateConfig = field(default_factory=G.GateConfig)
 
     def validate(self) -> None:
@@ -304,19 +307,28 @@ def _build(cfg, work, threads, pairs_mode, timer, report, t_start):
     focal = cfg.focal or staged.exif_focal  # EXIF: only a starting point, refined by bundle adjustment
     report["input"]["focal_prior"] = {"source": "--focal" if cfg.focal else "exif" if staged.exif_focal else None,
                                       "px": focal * scale if focal else None}
+    masks = None
+    feature_masks = None
+    if cfg.masks is not None:
+        masks = {im.name: cv2.imread(str(im.mask), cv2.IMREAD_GRAYSCALE) > 0 for im in staged.images}
+        # features only on the object: the object's motion, not a static background's, is reconstructed
+        feature_masks = R.write_feature_masks(masks, work / "feature_masks", cfg.mask_erode_px)
+    report["input"]["feature_masks"] = feature_masks is not None
     with timer.stage("features"):
         R.extract_features(db, staged_dir, staged.names, staged.size, cfg.camera_model,
                            focal * scale if focal else None, max(staged.size), threads=threads,
-                           timeout=cfg.timeout)
+                           timeout=cfg.timeout, mask_dir=feature_masks)
     method = "sequential" if (
         (staged.video is not None and n_in > SEQUENTIAL_MIN_FRAMES) or n_in > R.EXHAUSTIVE_MAX_IMAGES
     ) else "exhaustive"
     with timer.stage("matching"):
         R.match_features(db, method, threads, cfg.timeout)
-        motions = R.pair_motions(db, cfg.gates.static_px)
+        motions = R.pair_motions(db, cfg.gates.static_px, moving_px=cfg.gates.moving_px)
     frac, n_pairs = G.static_pair_fraction(motions, cfg.gates)
-    report["matching"] = {"method": method, "matched_pairs": n_pairs, "static_pair_fraction": round(frac, 4)}
+    report["matching"] = {"method": method, "matched_pairs": n_pairs, "static_pair_fraction": round(frac, 4),
+                          "motion_groups": G.mixed_motion(motions, cfg.gates)}
     _refuse_if_failed([G.motion_gate(motions, cfg.gates)], report)
+    _refuse_if_failed([G.mixed_motion_gate(motions, cfg.gates, masked=masks is not None)], report)
 
     with timer.stage("mapping"):
         best = R.map_images(db, staged_dir, work / "sparse", cfg.mapper, cfg.focal is not None, threads, cfg.seed,
@@ -331,9 +343,6 @@ def _build(cfg, work, threads, pairs_mode, timer, report, t_start):
         gates = G.model_gates(model, n_in, cfg.gates, focal_fixed=cfg.focal is not None)
         report["reconstruction"] = _model_summary(model, staged)
         _refuse_if_failed(gates, report)
-        masks = None
-        if cfg.masks is not None:
-            masks = {im.name: cv2.imread(str(im.mask), cv2.IMREAD_GRAYSCALE) > 0 for im in staged.images}
         try:
             model, sim, obj = N.normalize(model, masks, DEFAULT_CAMERA_DISTANCE)
         except ValueError as e:

@@ -95,6 +95,7 @@ def extract_features(
     max_num_features: int = 8192,
     threads: int = 2,
     timeout: float = DEFAULT_TIMEOUT_S,
+    mask_dir: Path | None = None,
 ) -> Path:
     """SIFT features of the staged images into a fresh database with one shared camera.
 
@@ -102,6 +103,9 @@ def extract_features(
         image_size: (H, W) of the staged images (for a known ``focal``).
         focal: initial focal length in staged pixels (known, or an EXIF prior; whether it
             is refined is decided at mapping), or None for COLMAP's default guess.
+        mask_dir: COLMAP feature masks (:func:`write_feature_masks`): features only where
+            the mask is nonzero, so an object moved in front of a fixed camera is
+            reconstructed as the object's motion, not the background's stillness.
     Returns:
         the database path.
     """
@@ -113,9 +117,36 @@ def extract_features(
         "camera_model": camera_model, "threads": threads, "max_image_size": max_image_size,
         "max_num_features": max_num_features,
         "camera_params": colmap_params_string(camera_model, w, h, focal) if focal else "",
+        "mask_dir": str(mask_dir) if mask_dir is not None else "",
     }
     run_stage("features", params, database.parent, timeout)
     return database
+
+
+def write_feature_masks(masks: dict[str, np.ndarray], out_dir: Path, erode_px: int = 0) -> Path:
+    """Write object masks the way COLMAP's feature extraction reads them.
+
+    COLMAP takes ``out_dir / (image_name + ".png")`` for each image (``a.png`` ->
+    ``a.png.png``) and extracts no feature where it is 0.
+
+    Args:
+        masks: image name -> (H, W) bool object mask of the staged image.
+        erode_px: shrink each mask by this many pixels first, so that keypoints on the
+            silhouette, whose descriptors mix object and background, are left out.
+    Returns:
+        ``out_dir``.
+    """
+    import cv2
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * erode_px + 1, 2 * erode_px + 1)) if erode_px > 0 else None
+    for name, m in masks.items():
+        m = m.astype(np.uint8) * 255
+        if kernel is not None:
+            m = cv2.erode(m, kernel)
+        if not cv2.imwrite(str(out_dir / f"{name}.png"), m):
+            raise OSError(f"could not write the feature mask of {name} in {out_dir}")
+    return out_dir
 
 
 def match_features(
@@ -243,6 +274,8 @@ class PairMotion:
         matches: number of raw (not geometrically verified) matches.
         static_fraction: fraction of matches that moved at most ``static_px`` pixels.
         median_motion: median displacement of the matches, in pixels.
+        moving_fraction: fraction of matches that moved more than ``moving_px`` pixels.
+        moving_motion: median displacement of those moving matches, in pixels (0 if none).
     """
 
     a: str
@@ -250,9 +283,11 @@ class PairMotion:
     matches: int
     static_fraction: float
     median_motion: float
+    moving_fraction: float = 0.0
+    moving_motion: float = 0.0
 
 
-def pair_motions(database: Path, static_px: float = 1.0, min_matches: int = 15) -> list[PairMotion]:
+def pair_motions(database: Path, static_px: float = 1.0, min_matches: int = 15, moving_px: float = 3.0) -> list[PairMotion]:
     """Displacement statistics of the raw matches of every matched pair in the database.
 
     Raw matches are used on purpose: when only the object moves in front of a static
@@ -275,5 +310,7 @@ def pair_motions(database: Path, static_px: float = 1.0, min_matches: int = 15) 
             continue
         ia, ib = pycolmap.pair_id_to_image_pair(int(pair_id))
         d = np.linalg.norm(keypoints[ia][m[:, 0]] - keypoints[ib][m[:, 1]], axis=1)
-        out.append(PairMotion(names[ia], names[ib], len(m), float(np.mean(d <= static_px)), float(np.median(d))))
+        moving = d > moving_px
+        out.append(PairMotion(names[ia], names[ib], len(m), float(np.mean(d <= static_px)), float(np.median(d)),
+                              float(np.mean(moving)), float(np.median(d[moving])) if moving.any() else 0.0))
     return out

@@ -24,6 +24,8 @@ def features(p: dict) -> None:
     reader.camera_model = p["camera_model"]
     if p.get("camera_params"):
         reader.camera_params = p["camera_params"]
+    if p.get("mask_dir"):  # COLMAP reads MASK_DIR/<image name>.png; no features where it is 0
+        reader.mask_path = p["mask_dir"]
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.num_threads = p["threads"]
     extraction.max_image_size = p["max_image_size"]
