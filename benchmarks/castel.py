@@ -6,7 +6,8 @@ reference relative rotations from the depth images alone (sfm_labels.castel: dep
 that moved, ICP), then runs ``sfm-labels build`` with the masks and without them and
 compares the relative rotations of every pair of registered frames with the reference.
 
-    python benchmarks/castel.py --threads 2 [--every 2] [--runs masks,nomasks,auto] [--picture docs/images/castel_trajectory.png]
+    python benchmarks/castel.py --threads 2 [--every 2] [--runs masks,nomasks,blackout,grabcut] \
+        [--picture docs/images/castel_trajectory.png]
 """
 from __future__ import annotations
 
@@ -32,7 +33,10 @@ def main(argv=None) -> int:
     ap.add_argument("--work", type=Path, default=Path("/tmp/kpn-castel"), help="scratch folder (replaced)")
     ap.add_argument("--every", type=int, default=1, help="use every N-th of the 30 frames")
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--runs", default="masks,nomasks", help="comma list of masks, nomasks, blackout, auto")
+    ap.add_argument("--runs", default="masks,nomasks",
+                    help="comma list of masks (depth-derived), nomasks, blackout (background blacked out by the "
+                         "masks), grabcut (masks from sfm_labels.masks and --box)")
+    ap.add_argument("--box", default="30,20,640,480", help="first-frame box for the grabcut run (x0,y0,x1,y1)")
     ap.add_argument("--picture", type=Path, help="copy the masked run's trajectory.png here")
     ap.add_argument("--masks-picture", type=Path, help="write a contact sheet of the depth-derived masks here")
     ap.add_argument("--json", type=Path, help="write the figures here")
@@ -64,14 +68,22 @@ def main(argv=None) -> int:
     focal = f"{castel.K_COLOR[0, 0]:.4f}"
     for run in args.runs.split(","):
         inp = args.work / f"in_{run}"
-        img_dir, mask_dir = castel.write_inputs(seq, inp, masks, blackout=(run == "blackout"))
+        run_masks = masks
+        if run == "grabcut":
+            from sfm_labels.masks import propagate
+
+            t = time.perf_counter()
+            run_masks = np.stack(propagate(list(seq.images), tuple(int(v) for v in args.box.split(","))))
+            iou = [(a & b).sum() / (a | b).sum() for a, b in zip(run_masks, masks, strict=True)]
+            print(f"grabcut masks: IoU with the depth masks median {np.median(iou):.2f} (min {min(iou):.2f}), "
+                  f"{time.perf_counter() - t:.0f} s")
+            result["grabcut_iou"] = {"median": float(np.median(iou)), "min": float(min(iou))}
+        img_dir, mask_dir = castel.write_inputs(seq, inp, run_masks, blackout=(run == "blackout"))
         out, report = args.work / f"out_{run}", args.work / f"report_{run}.json"
         cmd = ["build", "--images", str(img_dir), "--out", str(out), "--focal", focal,
                "--threads", str(args.threads), "--report", str(report), "--category", "castle"]
-        if run == "masks":
+        if run in ("masks", "grabcut"):
             cmd += ["--masks", str(mask_dir)]
-        if run == "auto":
-            cmd += ["--auto-mask"]
         t = time.perf_counter()
         rc = cli.main(cmd)
         entry = {"exit": rc, "seconds": round(time.perf_counter() - t, 1)}

@@ -88,6 +88,8 @@ class TrainConfig:
     checkpoint_every: int = 1000
     val_every: int = 1000
     val_pairs: int = 256
+    # fine-tuning: all | heads (keypoint and depth heads; backbone and its BN statistics frozen) | bn (BN layers only)
+    trainable: str = "all"
 
 
 def to_dict(cfg: Any) -> dict:
@@ -160,6 +162,8 @@ def validate_config(cfg: TrainConfig) -> None:
         raise ValueError(f"flag_switch_fraction must be in [0, 1], got {cfg.flag_switch_fraction}")
     if cfg.num_workers < 0:
         raise ValueError(f"num_workers must be >= 0, got {cfg.num_workers}")
+    if cfg.trainable not in ("all", "heads", "bn"):
+        raise ValueError(f"trainable must be all, heads or bn, got {cfg.trainable!r}")
     if not cfg.supervised and cfg.model.num_keypoints < 3:
         raise ValueError(f"the pose loss needs at least 3 keypoints, got num_keypoints={cfg.model.num_keypoints}")
 

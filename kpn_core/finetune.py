@@ -21,6 +21,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import os
+from pathlib import Path
 
 from .checkpoint import read_header
 from .config import TrainConfig, from_dict
@@ -96,3 +97,47 @@ def finetune(
     if not data.pairs:
         raise ValueError(f"{real_dir}: the dataset has no pairs to fine-tune on")
     return train(cfg, real_dir, out_dir, val_dir=val_dir, **train_kwargs)
+
+
+def adapt_batchnorm(
+    model_path: str | os.PathLike,
+    data_dir: str | os.PathLike,
+    out_path: str | os.PathLike,
+    batches: int = 50,
+    batch_size: int = 16,
+    seed: int = 0,
+) -> Path:
+    """BatchNorm statistics only (AdaBN): re-estimate the keypoint net's BN statistics on new images.
+
+    No weight changes: the keypoint net runs in training mode (the O-Net in eval mode, as
+    at inference) over ``batches`` random batches of views of ``data_dir`` with a
+    cumulative average (``momentum=None``), and the model is saved with the new
+    statistics at ``out_path``.
+    """
+    import torch
+
+    from .checkpoint import load_model, resolve_model_path, save_model
+    from .data import PairDataset
+
+    model_path = resolve_model_path(model_path)
+    model, info = load_model(model_path)
+    data = PairDataset(data_dir, size=model.cfg.image_size)
+    norms = [m for m in model.backbone.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+    for m in norms:
+        m.reset_running_stats()
+        m.momentum = None  # cumulative average over all batches
+    model.train()
+    if model.onet is not None:
+        model.onet.eval()
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for _ in range(batches):
+            idx = torch.randint(len(data), (batch_size,), generator=g).tolist()
+            items = [data[i] for i in idx]
+            images = torch.stack([it["image_a"] for it in items] + [it["image_b"] for it in items])
+            model(images)
+    for m in norms:
+        m.momentum = model.cfg.bn_momentum
+    model.eval()
+    info = {**info, "adapted_batchnorm": {"data": str(data_dir), "batches": batches, "batch_size": batch_size}}
+    return save_model(out_path, model, info)

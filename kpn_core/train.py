@@ -95,11 +95,36 @@ def load_initial_weights(model: KeypointNet, path: str | os.PathLike) -> None:
     model.load_state_dict(source.state_dict())
 
 
+TRAINABLE = ("all", "heads", "bn")
+
+
+def apply_trainable(model: KeypointNet, trainable: str) -> None:
+    """Freeze the keypoint network's parameters that ``trainable`` leaves out (fine-tuning).
+
+    ``all``: every keypoint-net parameter trains; ``heads``: only the keypoint and depth
+    heads (the backbone is frozen and keeps its batch-norm statistics); ``bn``: only
+    the batch-norm layers (their scales and shifts train, their statistics adapt).
+    """
+    if trainable not in TRAINABLE:
+        raise ValueError(f"trainable must be one of {list(TRAINABLE)}, got {trainable!r}")
+    if trainable == "heads":
+        model.backbone.requires_grad_(False)
+    elif trainable == "bn":
+        for name, p in model.named_parameters():
+            if not name.startswith("onet."):
+                p.requires_grad_(False)
+        for m in model.backbone.modules():
+            if isinstance(m, nn.modules.batchnorm._BatchNorm):
+                m.requires_grad_(True)
+
+
 def set_train_mode(model: KeypointNet, cfg: TrainConfig) -> None:
-    """model.train(), except that a frozen O-Net keeps its batch-norm statistics."""
+    """model.train(), except that frozen parts (a pretrained O-Net, a frozen backbone) keep their BN statistics."""
     model.train()
     if cfg.onet_mode == "pretrained" and model.onet is not None:
         model.onet.eval()
+    if cfg.trainable == "heads":
+        model.backbone.eval()
 
 
 def uses_true_flag(step: int, cfg: TrainConfig) -> bool:
@@ -337,6 +362,7 @@ def _train(
         load_initial_weights(model, cfg.init_checkpoint)
     if cfg.onet_mode == "pretrained":
         load_pretrained_onet(model, cfg.onet_checkpoint)
+    apply_trainable(model, cfg.trainable)
     model.to(dev)
     if cfg.channels_last:
         model.to(memory_format=torch.channels_last)

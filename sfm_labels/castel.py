@@ -174,7 +174,9 @@ def reference_motion(
     return rgbd.object_motion(clouds, pairs, seq.color_from_depth)
 
 
-def write_inputs(seq: Sequence, out: Path, masks: np.ndarray | None = None, blackout: bool = False) -> tuple[Path, Path | None]:
+def write_inputs(
+    seq: Sequence, out: Path, masks: np.ndarray | None = None, blackout: bool = False
+) -> tuple[Path, Path | None]:
     """Write the frames as PNGs (``out/images``) and the masks (``out/masks``) for sfm-labels.
 
     Args:

@@ -99,7 +99,73 @@ def build_parser() -> argparse.ArgumentParser:
     )
     out.add_argument("-v", "--verbose", action="store_true", help="log every stage")
     b.set_defaults(func=cmd_build)
+
+    m = sub.add_parser("masks", help="make object masks for a sequence from a box on its first image (GrabCut)",
+                       description="Make object masks for --masks: GrabCut on the first image (sorted by name) inside "
+                       "--box, then propagated image by image. Writes MASKS/<image stem>.png (255 = object) and a "
+                       "contact sheet to check them by eye (default MASKS/preview.png).")
+    m.add_argument("--images", type=Path, required=True, help="folder of images, in capture order by name")
+    m.add_argument("--box", required=True, metavar="X0,Y0,X1,Y1",
+                   help="box around the object in the first image, in its pixels (x0,y0 top-left; x1,y1 exclusive)")
+    m.add_argument("--out", type=Path, required=True, help="folder for the masks (must not exist unless --force)")
+    m.add_argument("--search", type=int, default=None, metavar="PX",
+                   help="how far the object may move between two images, in pixels (default: 5%% of the longer side)")
+    m.add_argument("--static", action="store_true",
+                   help="fixed camera: pixels that never change are probable background")
+    m.add_argument("--preview", type=Path, help="contact sheet PNG (default: OUT/preview.png)")
+    m.add_argument("--force", action="store_true", help="write into an existing --out (its masks are replaced)")
+    m.set_defaults(func=cmd_masks)
     return parser
+
+
+def _parse_box(text: str) -> tuple[int, int, int, int]:
+    try:
+        x0, y0, x1, y1 = (int(round(float(v))) for v in text.split(","))
+    except ValueError:
+        raise InputError(f"--box {text!r}: expected X0,Y0,X1,Y1 (four numbers)") from None
+    return x0, y0, x1, y1
+
+
+def cmd_masks(args: argparse.Namespace) -> int:
+    import cv2
+
+    from .images import IMAGE_SUFFIXES
+    from .masks import contact_sheet, propagate
+
+    try:
+        if not args.images.is_dir():
+            raise InputError(f"--images {args.images}: not a directory")
+        if args.out.exists() and not args.force:
+            raise FileExistsError(f"{args.out} already exists (pass --force to write into it)")
+        box = _parse_box(args.box)
+        files = sorted(p for p in args.images.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+        images, names = [], []
+        for f in files:
+            im = cv2.imread(str(f), cv2.IMREAD_COLOR)
+            if im is None:
+                print(f"sfm-labels: skipping {f.name}: not a readable image", file=sys.stderr)
+                continue
+            images.append(im)
+            names.append(f.stem)
+        if not images:
+            raise InputError(f"{args.images}: no readable image")
+        masks = propagate(images, box, search_px=args.search, use_static=args.static)
+    except (InputError, FileExistsError, ValueError) as e:
+        return _fail(EXIT_INPUT, str(e))
+    args.out.mkdir(parents=True, exist_ok=True)
+    for name, mk in zip(names, masks, strict=True):
+        tmp = args.out / f".{name}.tmp.png"
+        cv2.imwrite(str(tmp), mk.astype("uint8") * 255)
+        tmp.replace(args.out / f"{name}.png")
+    preview = contact_sheet(args.preview or args.out / "preview.png", images, masks, names)
+    empty = [n for n, mk in zip(names, masks, strict=True) if not mk.any()]
+    if empty:
+        print(f"sfm-labels: warning: empty mask for {', '.join(empty[:5])}{' ...' if len(empty) > 5 else ''}",
+              file=sys.stderr)
+    share = 100 * sum(mk.mean() for mk in masks) / len(masks)
+    print(f"sfm-labels: wrote {len(masks)} masks to {args.out} (object {share:.0f}% "
+          f"of the image on average); check them: {preview}", file=sys.stderr)
+    return EXIT_OK
 
 
 def config_from_args(args: argparse.Namespace) -> BuildConfig:

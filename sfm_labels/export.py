@@ -38,6 +38,24 @@ def select_pairs(names: list[str], mode: str | int) -> list[tuple[str, str]]:
     return [(names[i], names[j]) for i in range(len(names)) for j in range(i + 1, min(i + gap + 1, len(names)))]
 
 
+def sfm_meta(size: int, category: str) -> dict:
+    """meta.json fields of an SfM-labelled dataset (besides format and version).
+
+    SfM labels have no landmarks and no canonical object frame: the world frame is
+    whatever the normalization made of the reconstruction (docs/sfm.md).
+    """
+    from kpn_core.config import DEFAULT_CAMERA_DISTANCE
+
+    return {
+        "image_size": [size, size],
+        "category": category,
+        "source": "sfm",
+        "landmark_names": [],
+        "canonical_frame": False,
+        "camera_distance": DEFAULT_CAMERA_DISTANCE,
+    }
+
+
 def write_json(path: str | os.PathLike, data: dict) -> Path:
     """Write strict JSON atomically (kpn_core.files), numpy scalars and arrays as numbers and
     lists, non-finite numbers (e.g. the reprojection error of a model without points) as null."""

@@ -86,8 +86,9 @@ def propagate(
 
     Args:
         images: (H, W, 3) BGR or (H, W) grey uint8 frames of one size, in capture order.
-        box: (x0, y0, x1, y1) around the object in the first frame, in its pixels.
-        search_px: how far the object may move between two frames (default 3 % of the
+        box: (x0, y0, x1, y1) around the object in the first frame, in its pixels
+            (clipped to the image).
+        search_px: how far the object may move between two frames (default 5 % of the
             longer side).
         use_static: mark never-changing pixels as probable background (fixed camera).
     Returns:
@@ -98,12 +99,13 @@ def propagate(
     h, w = images[0].shape[:2]
     if any(im.shape[:2] != (h, w) for im in images):
         raise ValueError("all images must have the same size")
-    x0, y0, x1, y1 = (int(round(v)) for v in box)
-    if not (0 <= x0 < x1 <= w and 0 <= y0 < y1 <= h):
-        raise ValueError(f"--box {x0},{y0},{x1},{y1} is not inside the {w}x{h} first image (x0,y0,x1,y1)")
+    bx0, by0, bx1, by1 = (int(round(v)) for v in box)
+    x0, y0, x1, y1 = max(bx0, 0), max(by0, 0), min(bx1, w), min(by1, h)  # a box over the border is clipped
+    if not (x0 < x1 and y0 < y1):
+        raise ValueError(f"--box {bx0},{by0},{bx1},{by1} is not inside the {w}x{h} first image (x0,y0,x1,y1)")
     if (x1 - x0) * (y1 - y0) >= 0.98 * w * h:
         raise ValueError("--box covers the whole image: GrabCut needs some background outside it")
-    search_px = search_px or max(4, round(0.03 * max(h, w)))
+    search_px = search_px or max(4, round(0.05 * max(h, w)))
     static = static_pixels(images) if use_static and len(images) > 2 else None
     masks = [grabcut_box(images[0], (x0, y0, x1, y1))]
     for im in images[1:]:
@@ -121,7 +123,7 @@ def contact_sheet(
         images: (H, W, 3) BGR or (H, W) grey uint8; masks: (H, W) bool; labels: text per tile.
     """
     tiles = []
-    for k, (im, m) in enumerate(zip(images, masks)):
+    for k, (im, m) in enumerate(zip(images, masks, strict=True)):
         img = cv2.cvtColor(im, cv2.COLOR_GRAY2BGR) if im.ndim == 2 else im.copy()
         img[~m] = (img[~m] * 0.3).astype(np.uint8)
         cnts, _ = cv2.findContours(m.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)

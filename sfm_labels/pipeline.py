@@ -420,14 +420,7 @@ def _write(cfg, staged, model, obj, masks, pairs, report, timer, t_start) -> Pat
                 extra["source_video"] = staged.video
             yield _stem(name), out_rgb, out_mask, K, model.cam_from_world[k], object_id, extra
 
-    meta = {
-        "image_size": [cfg.size, cfg.size],
-        "category": cfg.category,
-        "source": "sfm",
-        "landmark_names": [],
-        "canonical_frame": False,
-        "camera_distance": DEFAULT_CAMERA_DISTANCE,
-    }
+    meta = export.sfm_meta(cfg.size, cfg.category)
 
     def finish(root: Path) -> None:
         report["views"] = {"written": len(model.names) - len(dropped), "dropped": [by_name[n].source for n in dropped]}

@@ -139,7 +139,8 @@ def write_feature_masks(masks: dict[str, np.ndarray], out_dir: Path, erode_px: i
     import cv2
 
     out_dir.mkdir(parents=True, exist_ok=True)
-    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * erode_px + 1, 2 * erode_px + 1)) if erode_px > 0 else None
+    side = 2 * erode_px + 1
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (side, side)) if erode_px > 0 else None
     for name, m in masks.items():
         m = m.astype(np.uint8) * 255
         if kernel is not None:
@@ -287,7 +288,9 @@ class PairMotion:
     moving_motion: float = 0.0
 
 
-def pair_motions(database: Path, static_px: float = 1.0, min_matches: int = 15, moving_px: float = 3.0) -> list[PairMotion]:
+def pair_motions(
+    database: Path, static_px: float = 1.0, min_matches: int = 15, moving_px: float = 3.0
+) -> list[PairMotion]:
     """Displacement statistics of the raw matches of every matched pair in the database.
 
     Raw matches are used on purpose: when only the object moves in front of a static
