@@ -88,6 +88,16 @@ def test_mixed_motion_gate_passes_a_moving_camera_and_refuses_a_still_background
     assert gates.mixed_motion_gate(mixed, cfg).passed
 
 
+def test_a_moving_camera_has_no_mixed_pairs(tmp_path):
+    synthetic.colmap_sequence(tmp_path / "images", num_frames=6, width=480, height=360)
+    names = sorted(p.name for p in (tmp_path / "images").iterdir())
+    db = reconstruct.extract_features(tmp_path / "db.db", tmp_path / "images", names, (360, 480), max_image_size=480,
+                                      threads=2, timeout=300)
+    reconstruct.match_features(db, "exhaustive", 2, 300)
+    mm = gates.mixed_motion(reconstruct.pair_motions(db), gates.GateConfig())
+    assert mm["moving_pairs"] >= 10 and mm["mixed_pair_fraction"] == 0.0, mm
+
+
 # ----------------------------------------------------------------------------- ICP reference
 
 
