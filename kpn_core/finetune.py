@@ -32,16 +32,23 @@ log = logging.getLogger(__name__)
 
 DEFAULT_STEPS = 2000
 DEFAULT_LR = 1e-4
+DEFAULT_TRAINABLE = "all"  # chosen by benchmarks/finetune.py (docs/training.md)
 
 
 def finetune_config(
-    model_path: str | os.PathLike, steps: int = DEFAULT_STEPS, lr: float = DEFAULT_LR, **overrides
+    model_path: str | os.PathLike,
+    steps: int = DEFAULT_STEPS,
+    lr: float = DEFAULT_LR,
+    trainable: str = DEFAULT_TRAINABLE,
+    **overrides,
 ) -> TrainConfig:
     """The TrainConfig that fine-tunes ``model_path``.
 
     Args:
         model_path: a model file from ``kpn train`` (its network and loss weights are kept).
         steps, lr: length and Adam learning rate of the fine-tuning run.
+        trainable: what trains: ``all`` keypoint-net layers, the ``heads`` only, or the
+            BatchNorm layers only (``bn``; kpn_core.train.apply_trainable).
         overrides: any other TrainConfig field (batch_size, precision, seed, ...).
     Returns:
         the run's configuration: initialised from and O-Net frozen from ``model_path``.
@@ -60,6 +67,7 @@ def finetune_config(
         supervised=False,
         steps=steps,
         lr=lr,
+        trainable=trainable,
         flag_switch_fraction=0.0,
         checkpoint_every=min(base.checkpoint_every, 250),
         val_every=min(base.val_every, 250),

@@ -4,7 +4,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from ..finetune import DEFAULT_LR, DEFAULT_STEPS
+from ..finetune import DEFAULT_LR, DEFAULT_STEPS, DEFAULT_TRAINABLE
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -30,6 +30,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     )
     p.add_argument("--steps", type=int, default=DEFAULT_STEPS, help="optimisation steps (default: %(default)s)")
     p.add_argument("--lr", type=float, default=DEFAULT_LR, help="Adam learning rate (default: %(default)s)")
+    p.add_argument("--trainable", choices=("all", "heads", "bn"), default=DEFAULT_TRAINABLE,
+                   help="what trains: all keypoint-net layers, the heads only, or BatchNorm only "
+                        "(default: %(default)s, chosen by benchmarks/finetune.py)")
     p.add_argument("--batch", type=int, default=None, help="pairs per step (default: the base model's)")
     p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N (default: auto)")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
@@ -46,7 +49,7 @@ def run(args: argparse.Namespace) -> int:
 
     model = resolve_model_path(args.ckpt)
     overrides = {k: v for k, v in (("batch_size", args.batch), ("num_workers", args.workers)) if v is not None}
-    cfg = finetune_config(model, steps=args.steps, lr=args.lr, **overrides)
+    cfg = finetune_config(model, steps=args.steps, lr=args.lr, trainable=args.trainable, **overrides)
     result = finetune(
         model,
         args.real,
