@@ -30,8 +30,8 @@ from .train import TrainResult, train
 
 log = logging.getLogger(__name__)
 
-DEFAULT_STEPS = 2000
-DEFAULT_LR = 1e-4
+DEFAULT_STEPS = 300  # benchmarks/finetune.py: 300 steps beat 1000 (docs/training.md)
+DEFAULT_LR = 3e-4
 DEFAULT_TRAINABLE = "all"  # chosen by benchmarks/finetune.py (docs/training.md)
 
 

@@ -50,6 +50,9 @@ def build_parser() -> argparse.ArgumentParser:
     src.add_argument("--video", type=Path, help="video file; every --every-th frame is used")
     src.add_argument("--every", type=int, default=d.every, help="video frame step (default %(default)s)")
     src.add_argument("--masks", type=Path, help="folder of object masks named like the images (nonzero = object)")
+    src.add_argument("--mask-features", choices=("auto", "always", "never"), default=d.mask_features,
+                     help="with --masks: extract features inside the masks only always, never, or (auto) when the "
+                          "background stays put while the object moves (default %(default)s)")
     b.add_argument("--out", type=Path, required=True, help="output dataset directory (must not exist, see --force)")
     sfm = b.add_argument_group("structure from motion")
     sfm.add_argument("--mapper", choices=("incremental", "global"), default=d.mapper,
@@ -189,6 +192,7 @@ def config_from_args(args: argparse.Namespace) -> BuildConfig:
         work=args.work,
         force=args.force,
         margin=args.margin,
+        mask_features=args.mask_features,
         gates=GateConfig().override(args.gate),
     )
 

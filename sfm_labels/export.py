@@ -154,3 +154,43 @@ def export_dataset(
             w.add_pair(a, b)
         finish(w.root)
     return Path(out)
+
+
+def random_rigid(rng: np.random.Generator) -> np.ndarray:
+    """(4, 4) a uniformly random rotation and a translation of a few object sizes."""
+    from scipy.spatial.transform import Rotation
+
+    S = np.eye(4)
+    S[:3, :3] = Rotation.random(random_state=rng).as_matrix()
+    S[:3, 3] = rng.normal(0.0, 2.0, 3)
+    return S
+
+
+def relabel_as_sfm(src: str | Path, out: str | Path, seed: int = 0, keep_masks: bool = True) -> Path:
+    """Rewrite a rendered dataset as sfm-labels writes SfM labels, one arbitrary world frame per object.
+
+    ``cam_from_world`` of each view becomes ``cam_from_world @ inv(S_obj)`` for a random
+    rigid ``S_obj`` per object (new world = ``S_obj`` old world): relative poses between
+    views of one object are unchanged, the canonical frame is gone. Images, K and pairs
+    are kept; landmarks are dropped; masks too unless ``keep_masks`` (sfm-labels writes
+    masks when given ``--masks``).
+    """
+    import cv2
+
+    from kpn_core.dataset import load_dataset
+
+    data = load_dataset(src)
+    rng = np.random.default_rng(seed)
+    frames = {obj: random_rigid(rng) for obj in sorted({v.object for v in data.views.values()})}
+
+    def views():
+        for v in data.views.values():
+            rgb = cv2.cvtColor(cv2.imread(str(v.image), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+            mask = cv2.imread(str(v.mask), cv2.IMREAD_GRAYSCALE) > 0 if keep_masks and v.mask is not None else None
+            T = v.cam_from_world @ np.linalg.inv(frames[v.object])
+            yield v.id.replace("/", "_"), rgb, mask, v.K, T, v.object, {"source_image": v.id}
+
+    size = data.meta["image_size"][0]
+    ids = {v.id: v.id.replace("/", "_") for v in data.views.values()}
+    return export_dataset(out, sfm_meta(size, data.meta["category"]), views(),
+                          [(ids[a], ids[b]) for a, b in data.pairs], lambda root: None)

@@ -73,8 +73,13 @@ class BuildConfig:
         work: keep COLMAP's workspace here (default: a temporary folder, deleted).
         force: replace an existing ``out`` (only once the new dataset is complete).
         margin: crop padding around the object, fraction of its size per side.
-        mask_erode_px: with masks, features are extracted only inside the masks shrunk
-            by this many staged pixels (keypoints on the silhouette mix in the background).
+        mask_features: with masks, where features are extracted: ``always`` inside the
+            masks only; ``never`` everywhere; ``auto`` everywhere first, and inside the masks
+            only when the raw matches show a still background (an object moved before a
+            fixed camera: the motion or mixed-motion gate would refuse), since a moving
+            camera's background is static in the world and helps SfM.
+        mask_erode_px: feature masks are the masks shrunk by this many staged pixels
+            (keypoints on the silhouette mix in the background).
     """
 
     out: Path
@@ -97,6 +102,7 @@ class BuildConfig:
     margin: float = V.DEFAULT_MARGIN
     seed: int = 0
     mask_erode_px: int = 2
+    mask_features: str = "auto"
     gates: G.GateConfig = field(default_factory=G.GateConfig)
 
     def validate(self) -> None:
@@ -107,6 +113,8 @@ class BuildConfig:
             raise I.InputError(f"--images {self.images}: not a directory")
         if self.masks is not None and not Path(self.masks).is_dir():
             raise I.InputError(f"--masks {self.masks}: not a directory")
+        if self.mask_features not in ("auto", "always", "never"):
+            raise I.InputError(f"--mask-features must be auto, always or never, got {self.mask_features!r}")
         if self.mapper not in ("incremental", "global"):
             raise I.InputError(f"--mapper must be incremental or global, got {self.mapper!r}")
         if self.camera_model not in CAMERA_MODELS:
@@ -311,24 +319,34 @@ def _build(cfg, work, threads, pairs_mode, timer, report, t_start):
     feature_masks = None
     if cfg.masks is not None:
         masks = {im.name: cv2.imread(str(im.mask), cv2.IMREAD_GRAYSCALE) > 0 for im in staged.images}
-        # features only on the object: the object's motion, not a static background's, is reconstructed
         feature_masks = R.write_feature_masks(masks, work / "feature_masks", cfg.mask_erode_px)
-    report["input"]["feature_masks"] = feature_masks is not None
-    with timer.stage("features"):
-        R.extract_features(db, staged_dir, staged.names, staged.size, cfg.camera_model,
-                           focal * scale if focal else None, max(staged.size), threads=threads,
-                           timeout=cfg.timeout, mask_dir=feature_masks)
+    masked = feature_masks is not None and cfg.mask_features == "always"
     method = "sequential" if (
         (staged.video is not None and n_in > SEQUENTIAL_MIN_FRAMES) or n_in > R.EXHAUSTIVE_MAX_IMAGES
     ) else "exhaustive"
-    with timer.stage("matching"):
+
+    def features_and_matches(masked: bool) -> list:
+        R.extract_features(db, staged_dir, staged.names, staged.size, cfg.camera_model,
+                           focal * scale if focal else None, max(staged.size), threads=threads,
+                           timeout=cfg.timeout, mask_dir=feature_masks if masked else None)
         R.match_features(db, method, threads, cfg.timeout)
-        motions = R.pair_motions(db, cfg.gates.static_px, moving_px=cfg.gates.moving_px)
+        return R.pair_motions(db, cfg.gates.static_px, moving_px=cfg.gates.moving_px)
+
+    with timer.stage("features"):  # features and matching (a stage each in the progress bar)
+        motions = features_and_matches(masked)
+    with timer.stage("matching"):
+        fixed_camera = not (G.motion_gate(motions, cfg.gates).passed and G.mixed_motion_gate(motions, cfg.gates).passed)
+        if feature_masks is not None and cfg.mask_features == "auto" and fixed_camera:
+            # the background stayed put while the object moved: reconstruct the object's motion from its features
+            logger.info("static background and moving object: extracting features inside the masks only")
+            masked = True
+            motions = features_and_matches(True)
+    report["input"]["feature_masks"] = masked
     frac, n_pairs = G.static_pair_fraction(motions, cfg.gates)
     report["matching"] = {"method": method, "matched_pairs": n_pairs, "static_pair_fraction": round(frac, 4),
                           "motion_groups": G.mixed_motion(motions, cfg.gates)}
     _refuse_if_failed([G.motion_gate(motions, cfg.gates)], report)
-    _refuse_if_failed([G.mixed_motion_gate(motions, cfg.gates, masked=masks is not None)], report)
+    _refuse_if_failed([G.mixed_motion_gate(motions, cfg.gates, masked=masked)], report)
 
     with timer.stage("mapping"):
         best = R.map_images(db, staged_dir, work / "sparse", cfg.mapper, cfg.focal is not None, threads, cfg.seed,

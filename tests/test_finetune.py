@@ -6,16 +6,19 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from helpers import tiny_config, write_tiny_dataset
 from safetensors.torch import load_file
 
 from kpn_core.checkpoint import save_model
 from kpn_core.cli import main as kpn_main
-from kpn_core.config import ModelConfig, to_dict
+from kpn_core.config import ModelConfig, to_dict, validate_config
 from kpn_core.dataset import DatasetWriter, load_dataset, view_record
-from kpn_core.finetune import finetune, finetune_config
+from kpn_core.finetune import adapt_batchnorm, finetune, finetune_config
 from kpn_core.model import KeypointNet
 from kpn_core.train import train
+
+DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "kpn_core" / "models" / "default.safetensors"
 
 
 def as_sfm_labels(src: Path, out: Path) -> Path:
@@ -84,3 +87,58 @@ def test_cli_finetunes_and_reports_errors(base, tmp_path, capsys):
     assert "(step 3); held-out median rotation error" in capsys.readouterr().out
     assert kpn_main(args[:4] + [str(tmp_path / "nothing")] + args[5:]) == 2
     assert "no model file there" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("trainable", ["heads", "bn"])
+def test_trainable_parts_are_the_only_ones_that_change(base, tmp_path, trainable):
+    model_path, real = base
+    cfg = finetune_config(model_path, steps=4, batch_size=2, num_workers=0, trainable=trainable, lr=1e-2)
+    result = finetune(model_path, real, tmp_path / "ft", cfg=cfg, progress=False, threads=1)
+    before, after = load_file(str(model_path)), load_file(str(result.model_path))
+    changed = {k for k in before if not np.array_equal(before[k].numpy(), after[k].numpy())}
+    if trainable == "heads":
+        assert changed and all(k.startswith(("logit_head.", "depth_head.")) for k in changed), changed
+    else:  # BatchNorm scales, shifts and statistics only; no convolution weight moves
+        model = KeypointNet(finetune_config(model_path).model)
+        bn = {f"{n}.{p}" for n, m in model.named_modules() if isinstance(m, torch.nn.BatchNorm2d)
+              for p in ("weight", "bias", "running_mean", "running_var", "num_batches_tracked")}
+        assert changed and changed <= bn, changed - bn
+    with pytest.raises(ValueError, match="trainable must be"):
+        validate_config(finetune_config(model_path, trainable="some"))
+
+
+def test_adapt_batchnorm_changes_only_batchnorm_statistics(base, tmp_path):
+    model_path, real = base
+    out = adapt_batchnorm(model_path, real, tmp_path / "adabn.safetensors", batches=3, batch_size=2)
+    before, after = load_file(str(model_path)), load_file(str(out))
+    changed = {k for k in before if not np.array_equal(before[k].numpy(), after[k].numpy())}
+    assert changed and all(k.endswith(("running_mean", "running_var", "num_batches_tracked")) for k in changed)
+    assert not any(k.startswith("onet.") for k in changed)
+
+
+# The learning test's bar: fine-tuning the shipped model on a wider field of view, relabelled as SfM
+# labels, cuts the held-out median rotation error by at least this much (measured: 26 -> 14-16 deg,
+# 40-48 %, with 80 training cars in benchmarks/finetune.py; this smaller set is calibrated in
+# docs/training.md).
+MIN_MEDIAN_CUT = 0.25
+
+
+@pytest.mark.slow
+def test_finetuning_on_sfm_style_labels_cuts_the_held_out_error(tmp_path):
+    from kpn_core.render import render_dataset
+    from sfm_labels.export import relabel_as_sfm
+
+    sets = {}
+    for split, seed, n in (("train", 900, 24), ("val", 901, 12)):
+        raw = render_dataset(tmp_path / f"{split}_r", category="car", models=n, pairs_per_model=8, size=32, seed=seed,
+                             fov_deg=24.0, backgrounds="none", progress=False)
+        sets[split] = relabel_as_sfm(raw, tmp_path / f"{split}_sfm", seed=seed)
+    assert load_dataset(sets["val"]).meta["source"] == "sfm" and not load_dataset(sets["val"]).canonical_frame
+    cfg = finetune_config(DEFAULT_MODEL, steps=200, lr=3e-4, batch_size=8, num_workers=0, val_every=200,
+                          checkpoint_every=200, val_pairs=96)
+    result = finetune(DEFAULT_MODEL, sets["train"], tmp_path / "ft", val_dir=sets["val"], cfg=cfg, progress=False,
+                      threads=2)
+    before, after = result.val_history[0]["median_deg"], result.val_history[-1]["median_deg"]
+    assert result.val_history[0]["step"] == 0 and result.val_history[-1]["step"] == 200
+    print(f"held-out median {before:.1f} -> {after:.1f} deg")
+    assert after <= (1 - MIN_MEDIAN_CUT) * before, (before, after)
