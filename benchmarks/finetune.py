@@ -69,7 +69,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
     from kpn_core.finetune import DEFAULT_LR, finetune, finetune_config
-    from kpn_core.render import render_dataset
+    from kpn_core.render import PLAIN_LOOK, render_dataset
 
     torch.set_num_threads(args.threads)
     model_cfg, _ = read_header(args.model)
@@ -82,7 +82,8 @@ def main(argv=None) -> int:
     for split, seed, n in (("train", args.seed, args.train_models), ("val", args.seed + 1, args.val_models)):
         raw = render_dataset(args.work / f"{split}_render", category="car", models=n,
                              pairs_per_model=args.pairs_per_model,
-                             size=size, seed=seed, fov_deg=args.fov, backgrounds=args.backgrounds, progress=False)
+                             size=size, seed=seed, fov_deg=args.fov, backgrounds=args.backgrounds, progress=False,
+                             **PLAIN_LOOK)  # the shipped model's look: only the lens and the cars change
         sets[split] = relabel_as_sfm(raw, args.work / f"{split}_sfm", seed=seed)
     print(f"data: {args.train_models} + {args.val_models} cars x {args.pairs_per_model} pairs at {size} px, "
           f"fov {args.fov:g}, backgrounds {args.backgrounds} ({time.perf_counter() - t0:.0f} s)")

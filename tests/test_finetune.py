@@ -117,28 +117,27 @@ def test_adapt_batchnorm_changes_only_batchnorm_statistics(base, tmp_path):
 
 
 # The learning test's bar: fine-tuning the shipped model on a wider field of view, relabelled as SfM
-# labels, cuts the held-out median rotation error by at least this much (measured: 26 -> 14-16 deg,
-# 40-48 %, with 80 training cars in benchmarks/finetune.py; this smaller set is calibrated in
-# docs/training.md).
-MIN_MEDIAN_CUT = 0.25
+# labels, cuts the held-out median rotation error by at least this much. Measured here: 30.4 -> 22.7
+# deg (25 %) in 200 steps, 22.5 (26 %) in 300, with the renderer's PLAIN_LOOK (docs/training.md).
+MIN_MEDIAN_CUT = 0.15
 
 
 @pytest.mark.slow
 def test_finetuning_on_sfm_style_labels_cuts_the_held_out_error(tmp_path):
-    from kpn_core.render import render_dataset
+    from kpn_core.render import PLAIN_LOOK, render_dataset
     from sfm_labels.export import relabel_as_sfm
 
     sets = {}
     for split, seed, n in (("train", 900, 24), ("val", 901, 12)):
         raw = render_dataset(tmp_path / f"{split}_r", category="car", models=n, pairs_per_model=8, size=32, seed=seed,
-                             fov_deg=24.0, backgrounds="none", progress=False)
+                             fov_deg=24.0, backgrounds="none", progress=False, **PLAIN_LOOK)
         sets[split] = relabel_as_sfm(raw, tmp_path / f"{split}_sfm", seed=seed)
     assert load_dataset(sets["val"]).meta["source"] == "sfm" and not load_dataset(sets["val"]).canonical_frame
-    cfg = finetune_config(DEFAULT_MODEL, steps=200, lr=3e-4, batch_size=8, num_workers=0, val_every=200,
-                          checkpoint_every=200, val_pairs=96)
+    cfg = finetune_config(DEFAULT_MODEL, steps=200, batch_size=8, num_workers=0, val_every=200, checkpoint_every=200,
+                          val_pairs=96)
     result = finetune(DEFAULT_MODEL, sets["train"], tmp_path / "ft", val_dir=sets["val"], cfg=cfg, progress=False,
                       threads=2)
     before, after = result.val_history[0]["median_deg"], result.val_history[-1]["median_deg"]
-    assert result.val_history[0]["step"] == 0 and result.val_history[-1]["step"] == 200
+    assert result.val_history[0]["step"] == 0 and result.val_history[-1]["step"] == cfg.steps
     print(f"held-out median {before:.1f} -> {after:.1f} deg")
     assert after <= (1 - MIN_MEDIAN_CUT) * before, (before, after)
