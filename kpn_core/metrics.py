@@ -117,7 +117,7 @@ def rotation_errors_deg(
         model: the network (unwrapped, not DDP).
         data: pairs to evaluate; ``max_pairs`` evenly spaced ones when given.
     Returns:
-        (P,) errors in degrees, float64.
+        (P,) errors in degrees, float64 (:func:`pair_rotation_errors_deg` of the pairs).
     """
     was_training = model.training
     model.eval()
@@ -127,23 +127,19 @@ def rotation_errors_deg(
         if max_pairs is None or max_pairs >= n
         else torch.linspace(0, n - 1, max_pairs).round().long().tolist()
     )
-    errors = []
+    points_a, points_b, T_b_a = [], [], []
     loader = DataLoader(torch.utils.data.Subset(data, idx), batch_size=batch_size, shuffle=False)
     for batch in loader:
         batch = to_device(batch, device, channels_last=False)
         out_a, out_b = forward_pair(model, batch, true_flag=False)
-        p_a = unproject(out_a["uv"], out_a["z"], batch["K_a"]).double()
-        p_b = unproject(out_b["uv"], out_b["z"], batch["K_b"]).double()
-        R_hat = procrustes(p_a, p_b)[:, :3, :3]
-        errors.append(torch.rad2deg(rotation_distance(R_hat, batch["T_b_a"][:, :3, :3].double())).cpu())
+        points_a.append(unproject(out_a["uv"], out_a["z"], batch["K_a"]).double().cpu().numpy())
+        points_b.append(unproject(out_b["uv"], out_b["z"], batch["K_b"]).double().cpu().numpy())
+        T_b_a.append(batch["T_b_a"].double().cpu().numpy())
     model.train(was_training)
-    return torch.cat(errors)
+    return pair_rotation_errors_deg(*(np.concatenate(x) for x in (points_a, points_b, T_b_a)))
 
 
-def summarize_errors(errors_deg: Tensor) -> dict[str, float]:
-    """``{"pairs", "mean_deg", "median_deg"}`` of a set of rotation errors."""
-    return {
-        "pairs": int(errors_deg.numel()),
-        "mean_deg": float(errors_deg.mean()),
-        "median_deg": float(errors_deg.median()),
-    }
+def summarize_errors(errors_deg: np.ndarray) -> dict[str, float]:
+    """Training's validation figures: ``pairs``, ``mean_deg`` and ``median_deg`` of :func:`rotation_error_summary`."""
+    s = rotation_error_summary(errors_deg)
+    return {"pairs": int(np.size(errors_deg)), "mean_deg": s["mean"], "median_deg": s["median"]}

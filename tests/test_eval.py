@@ -19,7 +19,13 @@ from kpn_core.data import PairDataset
 from kpn_core.dataset import DatasetWriter, load_dataset, view_record
 from kpn_core.eval import evaluate, evaluate_predictions, landmark_predictions
 from kpn_core.geometry import intrinsics_from_fov, look_at
-from kpn_core.metrics import keypoint_spread_3d, pair_rotation_errors_deg, rotation_error_summary, rotation_errors_deg
+from kpn_core.metrics import (
+    keypoint_spread_3d,
+    pair_rotation_errors_deg,
+    rotation_error_summary,
+    rotation_errors_deg,
+    summarize_errors,
+)
 from kpn_core.predict import Detector
 
 SIZE = SMALL_SIZE
@@ -185,7 +191,13 @@ def test_evaluate_uses_the_inference_path_of_predict(dataset):
         np.testing.assert_allclose(result.predictions.uv[k], det(img).uv_model, atol=1e-4)
     # Training's validation figure is the same measurement as kpn eval's.
     val = rotation_errors_deg(model, PairDataset(dataset, size=SIZE), torch.device("cpu"), batch_size=4)
-    np.testing.assert_allclose(val.numpy(), result.errors_deg, atol=1e-3)
+    np.testing.assert_allclose(val, result.errors_deg, atol=1e-3)
+    # ... and so is its summary: with an even number of pairs the median is the mean of the
+    # two middle errors (torch.median, once used by training, takes the lower one).
+    assert len(val) % 2 == 0 and np.sort(val)[len(val) // 2 - 1] < np.sort(val)[len(val) // 2] - 0.01
+    summary, rot = summarize_errors(val), result.metrics["rotation_error_deg"]
+    assert summary == {"pairs": len(val), "mean_deg": pytest.approx(rot["mean"], abs=1e-3),
+                       "median_deg": pytest.approx(rot["median"], abs=1e-3)}
 
 
 def test_cli_eval_writes_report(rendered, model_file, tmp_path, capsys):
