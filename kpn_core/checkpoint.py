@@ -101,3 +101,36 @@ def load_model(path: str | os.PathLike, device: str | torch.device = "cpu") -> t
         if t.is_floating_point() and not bool(torch.isfinite(t).all()):
             raise CheckpointError(f"{p}: tensor {name!r} holds non-finite values (NaN or infinity); not a usable model")
     return model.to(device).eval(), info
+
+
+def load_pretrained_onet(model: KeypointNet, path: str | os.PathLike) -> None:
+    """Copy the O-Net weights of a model file into ``model`` and freeze them.
+
+    Raises:
+        ValueError: the file has no O-Net or one of another width/depth.
+    """
+    source, _ = load_model(path)
+    if source.onet is None or model.onet is None:
+        raise ValueError(f"{path}: model file has no orientation network to load")
+    try:
+        model.onet.load_state_dict(source.onet.state_dict())
+    except RuntimeError:
+        raise ValueError(
+            f"{path}: its O-Net (channels {source.cfg.onet_channels}, dilations {list(source.cfg.dilations)}) does not "
+            f"match this run's (channels {model.cfg.onet_channels}, dilations {list(model.cfg.dilations)})"
+        ) from None
+    model.onet.requires_grad_(False)
+
+
+def load_initial_weights(model: KeypointNet, path: str | os.PathLike) -> None:
+    """Start from the weights of a model file (fine-tuning).
+
+    Raises:
+        ValueError: the file's network has another shape than this run's.
+    """
+    source, _ = load_model(path)
+    if source.cfg != model.cfg:
+        theirs, ours = to_dict(source.cfg), to_dict(model.cfg)
+        diff = sorted(k for k in ours if theirs.get(k) != ours[k])
+        raise ValueError(f"{path}: its network differs from this run's in {', '.join(diff)}")
+    model.load_state_dict(source.state_dict())

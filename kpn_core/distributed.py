@@ -38,3 +38,17 @@ def init_distributed(device: torch.device) -> tuple[Dist, bool]:
         torch.cuda.set_device(info.local_rank)
     dist.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
     return info, True
+
+
+def any_process(flag: bool, device: torch.device) -> bool:
+    """True on every process when ``flag`` is True on any of them (one all_reduce).
+
+    Without a process group it returns ``flag``. A decision that ends the loop (a
+    non-finite loss) must be taken by all processes together: one that stopped alone
+    would leave the others waiting forever in the next gradient all_reduce.
+    """
+    if not (dist.is_available() and dist.is_initialized()):
+        return flag
+    t = torch.tensor(float(flag), device=device)  # NCCL reduces CUDA tensors only
+    dist.all_reduce(t, op=dist.ReduceOp.MAX)
+    return bool(t.item())

@@ -26,16 +26,17 @@ import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import torch
 import torch.distributed as dist
 from torch import Tensor, nn
 from torch.utils.data import DataLoader
 
-from .checkpoint import load_model, save_model
+from .checkpoint import load_initial_weights, load_pretrained_onet, save_model
 from .config import TrainConfig, model_config_for, preset, to_dict, validate_config
 from .data import PairBatchSampler, PairDataset, to_device
-from .distributed import Dist, init_distributed
+from .distributed import Dist, any_process, init_distributed
 from .files import OutputLock, write_text
 from .hardware import autocast_dtype, resolve_device
 from .losses import supervised_loss, total_loss
@@ -56,43 +57,6 @@ from .run_files import (
 )
 
 log = logging.getLogger(__name__)
-
-
-
-
-
-
-def load_pretrained_onet(model: KeypointNet, path: str | os.PathLike) -> None:
-    """Copy the O-Net weights of a model file into ``model`` and freeze them.
-
-    Raises:
-        ValueError: the file has no O-Net or one of another width/depth.
-    """
-    source, _ = load_model(path)
-    if source.onet is None or model.onet is None:
-        raise ValueError(f"{path}: model file has no orientation network to load")
-    try:
-        model.onet.load_state_dict(source.onet.state_dict())
-    except RuntimeError:
-        raise ValueError(
-            f"{path}: its O-Net (channels {source.cfg.onet_channels}, dilations {list(source.cfg.dilations)}) does not "
-            f"match this run's (channels {model.cfg.onet_channels}, dilations {list(model.cfg.dilations)})"
-        ) from None
-    model.onet.requires_grad_(False)
-
-
-def load_initial_weights(model: KeypointNet, path: str | os.PathLike) -> None:
-    """Start from the weights of a model file (fine-tuning).
-
-    Raises:
-        ValueError: the file's network has another shape than this run's.
-    """
-    source, _ = load_model(path)
-    if source.cfg != model.cfg:
-        theirs, ours = to_dict(source.cfg), to_dict(model.cfg)
-        diff = sorted(k for k in ours if theirs.get(k) != ours[k])
-        raise ValueError(f"{path}: its network differs from this run's in {', '.join(diff)}")
-    model.load_state_dict(source.state_dict())
 
 
 TRAINABLE = ("all", "heads", "bn")
@@ -138,8 +102,6 @@ def uses_true_flag(step: int, cfg: TrainConfig) -> bool:
     return cfg.onet_mode == "joint" and step < round(cfg.flag_switch_fraction * cfg.steps)
 
 
-
-
 def pair_loss(
     out_a: dict, out_b: dict, batch: dict, cfg: TrainConfig, generator: torch.Generator | None
 ) -> tuple[Tensor, dict[str, Tensor]]:
@@ -182,23 +144,16 @@ def train_step(
     device = batch["image_a"].device
     with torch.autocast(device.type, dtype=amp_dtype or torch.float32, enabled=amp_dtype is not None):
         out_a, out_b = forward_pair(model, batch, uses_true_flag(step, cfg))
-    total, parts = pair_loss(out_a, out_b, batch, cfg, noise_generator(cfg.seed, rank, step, device))
+    try:
+        total, parts = pair_loss(out_a, out_b, batch, cfg, noise_generator(cfg.seed, rank, step, device))
+    except torch.linalg.LinAlgError:  # the CPU SVD of Procrustes refuses non-finite keypoints
+        raise FloatingPointError(f"non-finite keypoints at step {step}: the weights have diverged") from None
     optimizer.zero_grad(set_to_none=True)
     total.backward()
     params = [p for group in optimizer.param_groups for p in group["params"]]
     grad_norm = torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
     optimizer.step()
     return {"loss": total.detach(), **{k: v.detach() for k, v in parts.items()}, "grad_norm": grad_norm.detach()}
-
-
-
-
-
-
-
-
-
-
 
 
 @dataclass
@@ -307,6 +262,114 @@ def dataset_facts(meta: dict) -> dict:
     }
 
 
+def _open_run(cfg: TrainConfig, run: Path, resume: bool, ddp: Dist) -> dict[str, Any] | None:
+    """The saved state to resume from (None for a new run), after checking that it may be."""
+    if not resume:
+        if (run / STATE_FILE).exists() or (run / MODEL_FILE).exists():
+            raise FileExistsError(f"{run} already holds a training run (resume it, or choose another output directory)")
+        foreign = sorted(
+            p.name for p in run.iterdir() if p.name not in RUN_ENTRIES and not p.name.startswith(".")
+        ) if run.is_dir() else []
+        if foreign:
+            raise FileExistsError(
+                f"{run} is a folder of other files ({', '.join(foreign[:3])}{', ...' if len(foreign) > 3 else ''}); "
+                f"a run directory must be new or empty"
+            )
+        return None
+    check_resumable(read_run_config(run), cfg, run)
+    state = load_run_state(run)
+    if state["world_size"] != ddp.world_size:
+        raise ValueError(
+            f"{run}: the run used {state['world_size']} processes; "
+            f"resume it with the same number (got {ddp.world_size})"
+        )
+    return state
+
+
+def _build_model(cfg: TrainConfig, dev: torch.device) -> tuple[KeypointNet, torch.optim.Optimizer]:
+    """The network (initial, fine-tuning or pretrained-O-Net weights) and Adam over its trainable parameters."""
+    torch.manual_seed(cfg.seed)  # weight initialisation
+    model = KeypointNet(model_config_for(cfg))
+    if cfg.init_checkpoint:
+        load_initial_weights(model, cfg.init_checkpoint)
+    if cfg.onet_mode == "pretrained":
+        load_pretrained_onet(model, cfg.onet_checkpoint)
+    apply_trainable(model, cfg.trainable)
+    model.to(dev)
+    if cfg.channels_last:
+        model.to(memory_format=torch.channels_last)
+    optimizer = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=cfg.lr, betas=(0.9, 0.999))
+    return model, optimizer
+
+
+class _Window:
+    """Loss parts summed over the steps since the last log row (tensors: no device sync per step)."""
+
+    def __init__(self) -> None:
+        self.sums: dict[str, Tensor] = {}
+        self.steps, self.start = 0, time.perf_counter()
+
+    def add(self, parts: dict[str, Tensor]) -> None:
+        for k, v in parts.items():
+            self.sums[k] = self.sums.get(k, 0.0) + v
+        self.steps += 1
+
+    def means(self) -> dict[str, float]:
+        return {k: float(v) / self.steps for k, v in self.sums.items()}
+
+
+class _Log:
+    """Rank 0's outputs of a run: log.csv, TensorBoard and the progress bar (no-ops on other ranks)."""
+
+    def __init__(self, cfg: TrainConfig, run: Path, ddp: Dist, start_step: int, resumed: bool, progress: bool):
+        from tqdm import tqdm
+
+        self.cfg, self.ddp = cfg, ddp
+        self.csv = self.tb = self.last_val = None
+        if ddp.is_main:
+            run.mkdir(parents=True, exist_ok=True)
+            if not resumed:
+                write_text(run / CONFIG_FILE, json.dumps(to_dict(cfg), indent=2) + "\n")
+            columns = ["step", "epoch", "elapsed_s", "images_per_s", "loss", *_loss_names(cfg), "grad_norm",
+                       "true_flag", "val_median_deg", "val_mean_deg"]  # fmt: skip
+            self.csv = CsvLog(run / LOG_FILE, columns, keep_until_step=start_step if resumed else None)
+            self.tb = tensorboard_writer(run)
+        self.bar = tqdm(total=cfg.steps, initial=start_step, desc="train", disable=not (progress and ddp.is_main),
+                        dynamic_ncols=True)  # fmt: skip
+
+    def row(self, row: dict[str, Any], val: dict[str, float] | None) -> None:
+        """Append a log.csv row (and TensorBoard scalars); ``val``: this step's validation, if any."""
+        if not self.ddp.is_main:
+            return
+        if val is not None:
+            self.last_val = val
+            row.update(val_median_deg=val["median_deg"], val_mean_deg=val["mean_deg"])
+        self.csv.append(row)
+        if self.tb is not None:
+            for k, v in row.items():
+                if isinstance(v, float) and k != "elapsed_s":
+                    self.tb.add_scalar(k, v, row["step"])
+
+    def window(self, step: int, epoch: int, window: _Window, elapsed: float, val: dict[str, float] | None) -> None:
+        """The row and progress-bar figures of the log window that ends at ``step``."""
+        means, seconds = window.means(), max(time.perf_counter() - window.start, 1e-9)
+        images_per_s = 2 * self.cfg.batch_size * self.ddp.world_size * window.steps / seconds
+        true_flag = int(uses_true_flag(step - 1, self.cfg))
+        self.row({"step": step, "epoch": epoch, "elapsed_s": elapsed, "images_per_s": images_per_s,
+                  "true_flag": true_flag, **means}, val)  # fmt: skip
+        postfix = {"loss": f"{means['loss']:.3f}"}
+        if "pose" in means:
+            postfix["pose"] = f"{math.degrees(means['pose']):.1f}deg"
+        if self.last_val is not None:
+            postfix["val"] = f"{self.last_val['median_deg']:.1f}deg"
+        self.bar.set_postfix(postfix)
+
+    def close(self) -> None:
+        self.bar.close()
+        if self.tb is not None:
+            self.tb.close()
+
+
 def _train(
     cfg: TrainConfig,
     data_dir: Path,
@@ -318,31 +381,7 @@ def _train(
     until_step: int | None,
     progress: bool,
 ) -> TrainResult:
-    from tqdm import tqdm
-
-    # ---- run directory
-    if resume:
-        check_resumable(read_run_config(run), cfg, run)
-        state = load_run_state(run)
-        if state["world_size"] != ddp.world_size:
-            raise ValueError(
-                f"{run}: the run used {state['world_size']} processes; "
-                f"resume it with the same number (got {ddp.world_size})"
-            )
-    else:
-        state = None
-        if (run / STATE_FILE).exists() or (run / MODEL_FILE).exists():
-            raise FileExistsError(f"{run} already holds a training run (resume it, or choose another output directory)")
-        foreign = sorted(
-            p.name for p in run.iterdir() if p.name not in RUN_ENTRIES and not p.name.startswith(".")
-        ) if run.is_dir() else []
-        if foreign:
-            raise FileExistsError(
-                f"{run} is a folder of other files ({', '.join(foreign[:3])}{', ...' if len(foreign) > 3 else ''}); "
-                f"a run directory must be new or empty"
-            )
-
-    # ---- data
+    state = _open_run(cfg, run, resume, ddp)
     train_data = PairDataset(data_dir, size=cfg.model.image_size)
     _check_data(train_data, cfg, str(data_dir))
     data_facts = dataset_facts(train_data.data.meta)
@@ -355,18 +394,7 @@ def _train(
         )
     val_data = PairDataset(val_dir, size=cfg.model.image_size) if val_dir is not None else None
 
-    # ---- model and optimizer
-    torch.manual_seed(cfg.seed)  # weight initialisation
-    model = KeypointNet(model_config_for(cfg))
-    if cfg.init_checkpoint:
-        load_initial_weights(model, cfg.init_checkpoint)
-    if cfg.onet_mode == "pretrained":
-        load_pretrained_onet(model, cfg.onet_checkpoint)
-    apply_trainable(model, cfg.trainable)
-    model.to(dev)
-    if cfg.channels_last:
-        model.to(memory_format=torch.channels_last)
-    optimizer = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=cfg.lr, betas=(0.9, 0.999))
+    model, optimizer = _build_model(cfg, dev)
     start_step, elapsed0, val_history = 0, 0.0, []
     if state is not None:
         model.load_state_dict(state["model"])
@@ -381,49 +409,15 @@ def _train(
     amp = autocast_dtype(cfg.precision, dev)
     if dev.type == "cuda":
         torch.backends.cudnn.benchmark = True
-
     sampler = PairBatchSampler(len(train_data), cfg.batch_size, cfg.seed, ddp.rank, ddp.world_size, start_step)
-    loader = DataLoader(
-        train_data,
-        batch_sampler=sampler,
-        num_workers=cfg.num_workers,
-        pin_memory=dev.type == "cuda",
-        persistent_workers=False,
-    )
+    loader = DataLoader(train_data, batch_sampler=sampler, num_workers=cfg.num_workers,
+                        pin_memory=dev.type == "cuda", persistent_workers=False)  # fmt: skip
 
-    # ---- outputs (rank 0)
-    names = _loss_names(cfg)
-    csv_log = tb = None
-    if ddp.is_main:
-        run.mkdir(parents=True, exist_ok=True)
-        if state is None:
-            write_text(run / CONFIG_FILE, json.dumps(to_dict(cfg), indent=2) + "\n")
-        columns = [
-            "step",
-            "epoch",
-            "elapsed_s",
-            "images_per_s",
-            "loss",
-            *names,
-            "grad_norm",
-            "true_flag",
-            "val_median_deg",
-            "val_mean_deg",
-        ]
-        csv_log = CsvLog(run / LOG_FILE, columns, keep_until_step=start_step if state is not None else None)
-        tb = tensorboard_writer(run)
-        log.info(
-            "training %s: %d pairs, %d steps of %d x %d process(es), %s, autocast %s",
-            run,
-            len(train_data),
-            cfg.steps,
-            cfg.batch_size,
-            ddp.world_size,
-            dev,
-            amp or "off",
-        )
+    out = _Log(cfg, run, ddp, start_step, resumed=state is not None, progress=progress)
+    log.info("training %s: %d pairs, %d steps of %d x %d process(es), %s, autocast %s",
+             run, len(train_data), cfg.steps, cfg.batch_size, ddp.world_size, dev, amp or "off")  # fmt: skip
 
-    def validate(step: int) -> dict[str, float] | None:
+    def validate(step: int) -> dict[str, float] | None:  # rank 0 only: the others wait in the next all_reduce
         if val_data is None or not ddp.is_main:
             return None
         summary = {"step": step, **summarize_errors(rotation_errors_deg(model, val_data, dev, cfg.val_pairs))}
@@ -431,89 +425,44 @@ def _train(
         val_history.append(summary)
         return summary
 
-    def checkpoint(step: int, elapsed: float) -> Path:
-        val = val_history[-1] if val_history else None
-        save_run_state(
-            run,
-            model,
-            optimizer,
-            step,
-            {"elapsed_s": elapsed, "val_history": val_history, "world_size": ddp.world_size, "data_facts": data_facts},
-        )
-        info = {
-            "train_config": to_dict(cfg),
-            "step": step,
-            "val": val,
-            "world_size": ddp.world_size,
-            "data": str(data_dir),
-        }
-        return save_model(run / MODEL_FILE, model, info)
-
-    # ---- loop
     stop = min(cfg.steps, until_step) if until_step is not None else cfg.steps
-    bar = tqdm(
-        total=cfg.steps, initial=start_step, desc="train", disable=not (progress and ddp.is_main), dynamic_ncols=True
-    )
     if start_step == 0 and (v := validate(0)) is not None:
         log.info("step 0 (untrained): held-out median rotation error %.1f deg", v["median_deg"])
-        csv_log.append({"step": 0, "val_median_deg": v["median_deg"], "val_mean_deg": v["mean_deg"]})
-    sums: dict[str, Tensor] = {}
-    window_start, window_steps = time.perf_counter(), 0
-    t0 = time.perf_counter() - elapsed0
-    step = start_step
-    model_path = run / MODEL_FILE
+        out.row({"step": 0}, v)
+    window, t0 = _Window(), time.perf_counter() - elapsed0
+    step, model_path = start_step, run / MODEL_FILE
     batches = iter(loader)
     while step < stop:
         batch = to_device(next(batches), dev, cfg.channels_last)
-        parts = train_step(net, optimizer, batch, step, cfg, amp, ddp.rank)
+        window.add(train_step(net, optimizer, batch, step, cfg, amp, ddp.rank))
         step += 1
-        window_steps += 1
-        for k, v in parts.items():
-            sums[k] = sums.get(k, 0.0) + v
-        bar.update(1)
-
-        val = validate(step) if step % cfg.val_every == 0 or step == stop else None
-        if ddp.is_main and (step % cfg.log_every == 0 or val is not None or step == stop):
-            now = time.perf_counter()
-            means = {k: float(v) / window_steps for k, v in sums.items()}
-            if not math.isfinite(means["loss"]):  # checked per log window, not per step: no sync in the hot path
+        out.bar.update(1)
+        validating = val_data is not None and step % cfg.val_every == 0
+        if step % cfg.log_every == 0 or validating or step == stop:
+            # The end of a log window, on every process alike. The loss is checked here, not
+            # per step (no device sync in the hot path), and by all processes together: one
+            # that stopped alone would leave the others waiting in the next all_reduce.
+            if any_process(not math.isfinite(window.means()["loss"]), dev):
                 raise FloatingPointError(
-                    f"non-finite training loss between steps {step - window_steps} and {step}; "
+                    f"non-finite training loss between steps {step - window.steps} and {step}; "
                     f"the last checkpoint in {run} is from before (resume, or lower --lr)"
                 )
-            row = {
-                "step": step,
-                "epoch": (step - 1) // sampler.per_epoch,
-                "elapsed_s": now - t0,
-                "images_per_s": 2 * cfg.batch_size * ddp.world_size * window_steps / max(now - window_start, 1e-9),
-                "true_flag": int(uses_true_flag(step - 1, cfg)),
-                **means,
-            }
-            if val is not None:
-                row.update(val_median_deg=val["median_deg"], val_mean_deg=val["mean_deg"])
-            csv_log.append(row)
-            if tb is not None:
-                for k, v in row.items():
-                    if isinstance(v, float) and k != "elapsed_s":
-                        tb.add_scalar(k, v, step)
-            postfix = {"loss": f"{means['loss']:.3f}"}
-            if "pose" in means:
-                postfix["pose"] = f"{math.degrees(means['pose']):.1f}deg"
-            if val_history:
-                postfix["val"] = f"{val_history[-1]['median_deg']:.1f}deg"
-            bar.set_postfix(postfix)
-            sums, window_start, window_steps = {}, now, 0
+            val = validate(step) if validating or step == stop else None
+            out.window(step, (step - 1) // sampler.per_epoch, window, time.perf_counter() - t0, val)
+            window = _Window()
         if ddp.is_main and (step % cfg.checkpoint_every == 0 or step == stop):
-            model_path = checkpoint(step, time.perf_counter() - t0)
-    bar.close()
-    if tb is not None:
-        tb.close()
+            extra = {"elapsed_s": time.perf_counter() - t0, "val_history": val_history, "world_size": ddp.world_size,
+                     "data_facts": data_facts}  # fmt: skip
+            save_run_state(run, model, optimizer, step, extra)
+            info = {"train_config": to_dict(cfg), "step": step, "val": val_history[-1] if val_history else None,
+                    "world_size": ddp.world_size, "data": str(data_dir)}  # fmt: skip
+            model_path = save_model(run / MODEL_FILE, model, info)
+    out.close()
+    v = val_history[-1] if val_history else None
     if ddp.is_main:
-        v = val_history[-1] if val_history else None
-        log.info(
-            "stopped at step %d%s", step, f"; held-out median rotation error {v['median_deg']:.1f} deg" if v else ""
-        )
-    return TrainResult(model_path, step, val_history[-1] if val_history else None, list(val_history))
+        held_out = f"; held-out median rotation error {v['median_deg']:.1f} deg" if v else ""
+        log.info("stopped at step %d%s", step, held_out)
+    return TrainResult(model_path, step, v, list(val_history))
 
 
 __all__ = [

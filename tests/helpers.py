@@ -120,3 +120,27 @@ def render_tiny(
         progress=False,
         **fields,
     )
+
+
+def free_port() -> int:
+    """A TCP port nobody listens on now (for a process group's rendezvous)."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def ddp_train_process(rank: int, world: int, port: int, cfg, data: Path, out: Path, results) -> None:
+    """One process of a gloo training job, as torchrun would start it; puts (rank, outcome) on ``results``."""
+    import os
+
+    os.environ.update(RANK=str(rank), LOCAL_RANK=str(rank), WORLD_SIZE=str(world))
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), OMP_NUM_THREADS="1")
+    from kpn_core.train import train
+
+    try:
+        train(cfg, data, out, device="cpu", progress=False, threads=1)
+        results.put((rank, "finished"))
+    except Exception as e:  # reported to the test, which judges it
+        results.put((rank, f"{type(e).__name__}: {e}"))

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
+import multiprocessing
 import os
 import subprocess
 import sys
@@ -11,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from helpers import TINY_MODEL, tiny_config, write_tiny_dataset
+from helpers import TINY_MODEL, ddp_train_process, free_port, tiny_config, write_tiny_dataset
 from safetensors.torch import load_file
 
 from kpn_core.checkpoint import load_model
@@ -191,6 +193,37 @@ def test_ddp_two_processes_on_cpu(tiny, tmp_path):
     assert [r.split(",")[0] for r in rows] == ["2", "4", "6"]
     with pytest.raises(ValueError, match="same number"):
         train(dataclasses.replace(read_run_config(run), steps=8), tiny, run, resume=True, progress=False, threads=1)
+
+
+def test_non_finite_loss_stops_the_run(tiny, tmp_path):
+    cfg = tiny_config(loss=LossConfig(pose=math.inf), log_every=1)  # inf x loss: inf or nan from the first step
+    with pytest.raises(FloatingPointError, match="non-finite training loss between steps 0 and 1"):
+        train(cfg, tiny, tmp_path / "run", progress=False, threads=1)
+    assert not (tmp_path / "run" / "model.safetensors").exists()  # the first checkpoint would be at step 6
+    # Before the first loss check: the diverged weights give non-finite keypoints.
+    with pytest.raises(FloatingPointError, match="non-finite keypoints at step 1"):
+        train(dataclasses.replace(cfg, log_every=4), tiny, tmp_path / "run2", progress=False, threads=1)
+
+
+def test_non_finite_loss_stops_every_ddp_process(tiny, tmp_path):
+    """Two gloo processes: both raise, neither is left waiting for the other in an all_reduce."""
+    ctx = multiprocessing.get_context("spawn")
+    results = ctx.Queue()
+    cfg, port = tiny_config(loss=LossConfig(pose=math.inf), log_every=1), free_port()
+    procs = [ctx.Process(target=ddp_train_process, args=(r, 2, port, cfg, tiny, tmp_path / "run", results))
+             for r in range(2)]  # fmt: skip
+    for p in procs:
+        p.start()
+    try:
+        outcomes = dict(results.get(timeout=120) for _ in procs)
+    finally:
+        for p in procs:
+            p.join(timeout=10)
+            if p.is_alive():
+                p.kill()
+    assert sorted(outcomes) == [0, 1]
+    for rank, outcome in outcomes.items():
+        assert outcome.startswith("FloatingPointError: non-finite training loss between steps 0 and 1"), (rank, outcome)
 
 
 # ----------------------------------------------------------------------------- O-Net modes and supervised
