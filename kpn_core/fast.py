@@ -29,7 +29,7 @@ from torch import Tensor
 
 from .export import onnx_inference_session  # imports onnxruntime only when a session opens
 from .fused import DEFAULT_FLAG_MARGIN_PX, DEFAULT_GUARD_PX, DEFAULT_TILE, FastKeypointNet
-from .hardware import cpu_has_native_bf16
+from .hardware import native_bf16
 from .model import KeypointNet
 
 logger = logging.getLogger(__name__)
@@ -44,11 +44,9 @@ def resolve_precision(precision: str, device: torch.device) -> str:
         raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}; got {precision!r}")
     if precision != "auto":
         return precision
-    if device.type == "cuda":
-        return "bf16" if torch.cuda.is_bf16_supported() else "fp32-fast"
-    if device.type == "cpu":
-        return "bf16" if cpu_has_native_bf16() else "fp32-fast"
-    return "fp32"
+    if native_bf16(device):
+        return "bf16"
+    return "fp32-fast" if device.type in ("cpu", "cuda") else "fp32"
 
 
 def _check_images(images: Tensor) -> None:

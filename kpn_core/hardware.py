@@ -32,8 +32,22 @@ def cpu_has_native_bf16() -> bool:
     flags = cpu_flags()
     if flags:
         return bool({"amx_bf16", "avx512_bf16"} & flags)
-    # No /proc/cpuinfo (macOS, Windows): ask oneDNN, which answers for AVX512-class CPUs.
-    return bool(torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    # No /proc/cpuinfo (macOS, Windows): ask oneDNN, which says yes on any AVX-512 CPU,
+    # where bf16 is emulated; the best answer there is.
+    try:
+        return bool(torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):  # a build without oneDNN
+        return False
+
+
+def native_bf16(device: torch.device) -> bool:
+    """Whether ``device`` computes bfloat16 natively: the ``auto`` precision of training and inference.
+
+    CUDA: ``torch.cuda.is_bf16_supported()``; CPU: :func:`cpu_has_native_bf16`; else False.
+    """
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    return device.type == "cpu" and cpu_has_native_bf16()
 
 
 def resolve_device(device: str | torch.device = "auto") -> torch.device:
@@ -52,18 +66,12 @@ def resolve_device(device: str | torch.device = "auto") -> torch.device:
 def autocast_dtype(precision: str, device: torch.device) -> torch.dtype | None:
     """The autocast dtype for a precision setting, or None for plain float32.
 
-    ``auto`` uses bfloat16 where the hardware computes it natively: CUDA GPUs with
-    bf16 support, and CPUs whose oneDNN has bf16 kernels (AVX512-BF16 / AMX), where
-    it is several times faster (docs/training.md). Elsewhere it is float32.
+    ``auto`` uses bfloat16 where the hardware computes it natively (:func:`native_bf16`:
+    CUDA GPUs with bf16, CPUs with AMX or AVX512-BF16), where it is several times
+    faster (docs/training.md). Elsewhere it is float32.
     """
     if precision == "fp32":
         return None
     if precision == "bf16":
         return torch.bfloat16
-    if device.type == "cuda":
-        return torch.bfloat16 if torch.cuda.is_bf16_supported() else None
-    try:
-        native = torch.ops.mkldnn._is_mkldnn_bf16_supported()
-    except (AttributeError, RuntimeError):  # a build without oneDNN
-        native = False
-    return torch.bfloat16 if native else None
+    return torch.bfloat16 if native_bf16(device) else None

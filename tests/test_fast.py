@@ -181,8 +181,7 @@ def test_fp32_is_the_eager_model_and_precisions_are_validated(paper128):
         eager = model(images[:2])
     out = compile_for_inference(model, "cpu", "fp32")(images[:2])
     assert torch.equal(out["uv"], eager["uv"]) and torch.equal(out["flag"], eager["flag"])
-    assert resolve_precision("auto", torch.device("cpu")) in ("bf16", "fp32-fast")
-    assert resolve_precision("bf16", torch.device("cpu")) == "bf16"
+    assert resolve_precision("bf16", torch.device("cpu")) == "bf16"  # "auto": tests/test_hardware.py
     with pytest.raises(ValueError, match="'fp64'"):
         compile_for_inference(model, "cpu", "fp64")
     with pytest.raises(ValueError, match=r"\(3, 128, 128\)"):

@@ -22,7 +22,6 @@ from kpn_core.cli import main as kpn_main
 from kpn_core.cli.train import ALIASES, DERIVED, flag_name, resolve_config
 from kpn_core.config import LossConfig, ModelConfig, TrainConfig, preset, to_dict, validate_config
 from kpn_core.data import PairBatchSampler
-from kpn_core.hardware import autocast_dtype
 from kpn_core.run_files import read_run_config
 from kpn_core.train import train, uses_true_flag
 
@@ -129,15 +128,11 @@ def test_validate_config_names_the_bad_setting(change, culprit):
         validate_config(tiny_config(**change))
 
 
-def test_flag_schedule_and_precision():
+def test_flag_schedule():
     cfg = tiny_config(steps=100, flag_switch_fraction=0.25)
     assert [uses_true_flag(s, cfg) for s in (0, 24, 25, 99)] == [True, True, False, False]
     for mode in ("pretrained", "none"):
         assert not uses_true_flag(0, dataclasses.replace(cfg, onet_mode=mode))
-    cpu = torch.device("cpu")
-    assert autocast_dtype("fp32", cpu) is None and autocast_dtype("bf16", cpu) is torch.bfloat16
-    native = torch.ops.mkldnn._is_mkldnn_bf16_supported()
-    assert autocast_dtype("auto", cpu) is (torch.bfloat16 if native else None)
 
 
 # ----------------------------------------------------------------------------- distributed
