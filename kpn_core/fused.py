@@ -29,6 +29,7 @@ import logging
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+from torch.nn.utils.fusion import fuse_conv_bn_weights
 
 from .geometry import pixel_grid
 from .model import DilatedBackbone, KeypointNet, OrientationNet, expected_uv, spatial_softmax
@@ -49,15 +50,17 @@ MIN_SHIFT_COEF = 0.002
 def fold_batchnorm(conv: nn.Conv2d, bn: nn.BatchNorm2d) -> tuple[Tensor, Tensor]:
     """Weights of the single convolution equal to ``bn(conv(x))`` with running statistics.
 
+    PyTorch's own fold (``torch.nn.utils.fusion.fuse_conv_bn_weights``), in float32.
+
     Returns:
         weight (C_out, C_in, kh, kw) and bias (C_out,), float32.
     """
-    scale = bn.weight.detach().float() / torch.sqrt(bn.running_var.float() + bn.eps)
-    weight = conv.weight.detach().float() * scale.view(-1, 1, 1, 1)
-    bias = bn.bias.detach().float() - bn.running_mean.float() * scale
-    if conv.bias is not None:
-        bias = bias + conv.bias.detach().float() * scale
-    return weight, bias
+    def f32(t: Tensor | None) -> Tensor | None:
+        return None if t is None else t.detach().float()
+
+    mean, var, gamma, beta = f32(bn.running_mean), f32(bn.running_var), f32(bn.weight), f32(bn.bias)
+    w, b = fuse_conv_bn_weights(f32(conv.weight), f32(conv.bias), mean, var, bn.eps, gamma, beta)
+    return w.detach(), b.detach()
 
 
 def space_to_batch(x: Tensor, k: int) -> Tensor:

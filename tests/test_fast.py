@@ -56,9 +56,10 @@ def max_uv_diff(a: dict, b: dict) -> torch.Tensor:
     return (a["uv"] - b["uv"]).abs().amax(dim=(1, 2))
 
 
-def test_fold_batchnorm_equals_conv_then_bn():
+@pytest.mark.parametrize("conv_bias", [True, False])
+def test_fold_batchnorm_equals_conv_then_bn(conv_bias):
     torch.manual_seed(0)
-    conv = nn.Conv2d(5, 7, 3, padding=2, dilation=2, bias=True).double()
+    conv = nn.Conv2d(5, 7, 3, padding=2, dilation=2, bias=conv_bias).double()
     bn = nn.BatchNorm2d(7, eps=1e-3).double().eval()
     with torch.no_grad():
         bn.running_mean.normal_()
@@ -67,8 +68,14 @@ def test_fold_batchnorm_equals_conv_then_bn():
         bn.bias.normal_()
     x = torch.randn(2, 5, 11, 13, dtype=torch.float64)
     w, b = fold_batchnorm(conv, bn)
+    assert w.dtype == b.dtype == torch.float32 and not w.requires_grad
     got = F.conv2d(x, w.double(), b.double(), padding=2, dilation=2)
     torch.testing.assert_close(got, bn(conv(x)), rtol=1e-6, atol=1e-6)  # float32 weights
+    # The hand-written fold it replaced: scale = gamma / sqrt(var + eps), w * scale, beta + (b - mean) * scale.
+    scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
+    old_b = bn.bias - bn.running_mean * scale + (conv.bias * scale if conv_bias else 0)
+    torch.testing.assert_close(w, (conv.weight * scale.view(-1, 1, 1, 1)).float(), rtol=1e-6, atol=1e-7)
+    torch.testing.assert_close(b, old_b.float(), rtol=1e-6, atol=1e-7)
 
 
 @pytest.mark.parametrize("d,k", [(8, 8), (16, 8), (4, 4), (8, 2)])
