@@ -1,14 +1,19 @@
-"""Configuration dataclasses: the one place where defaults live.
+"""Configuration dataclasses: the one place where defaults, help texts and choices live.
 
 Every checkpoint stores the resolved :class:`ModelConfig` (and the training run's
-:class:`TrainConfig`) as JSON, so a model file is self-describing. CLIs build these
-from flags; tests check that CLI defaults equal the dataclass defaults.
+:class:`TrainConfig`) as JSON, so a model file is self-describing. ``kpn train``
+generates one flag per field from these classes (kpn_core.cli.train): the default,
+the help text and the choices of a flag are the field's. :func:`from_dict` rebuilds
+a config from JSON and checks every value against the field's type.
 """
+
 from __future__ import annotations
 
 import dataclasses
 import json
 import math
+import types
+import typing
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -22,20 +27,32 @@ PAPER_DILATIONS = (1, 1, 2, 4, 8, 16, 1, 2, 4, 8, 16, 1)
 SMALL_DILATIONS = (1, 2, 4, 8, 1, 2, 4, 8)
 
 
+ONET_MODES = ("joint", "pretrained", "none")
+TRAIN_PRECISIONS = ("auto", "fp32", "bf16")  # autocast of a run (inference has kpn_core.fast.PRECISIONS)
+TRAINABLE = ("all", "heads", "bn")  # what fine-tuning trains (kpn_core.train.apply_trainable)
+
+
+def opt(default: Any, help: str, choices: tuple | None = None) -> Any:
+    """A config field: its default, its help text and its allowed values (``kpn train --help`` shows them)."""
+    return field(default=default, metadata={"help": help, "choices": choices})
+
+
 @dataclass
 class ModelConfig:
     """Network shape. ``paper()`` is the paper's network; ``small()`` trains on a CPU."""
 
-    image_size: int = 128
-    num_keypoints: int = 10
-    channels: int = 64
-    dilations: tuple[int, ...] = PAPER_DILATIONS
-    onet_channels: int = 32  # the orientation network is the same backbone at half width
-    use_onet: bool = True
-    depth_offset: float = DEFAULT_CAMERA_DISTANCE  # added to the depth maps (paper: camera distance 30)
-    bn_momentum: float = 0.001  # PyTorch momentum = 1 - TF decay 0.999
-    bn_eps: float = 1e-3
-    leaky_slope: float = 0.1
+    image_size: int = opt(128, "network input size in pixels (square)")
+    num_keypoints: int = opt(10, "number of keypoints N")
+    channels: int = opt(64, "backbone width")
+    dilations: tuple[int, ...] = opt(PAPER_DILATIONS, "comma-separated dilation per backbone layer")
+    onet_channels: int = opt(32, "O-Net backbone width (the same backbone at half width)")
+    use_onet: bool = opt(True, "whether the network has an O-Net (derived from onet_mode in training runs)")
+    depth_offset: float = opt(
+        DEFAULT_CAMERA_DISTANCE, "constant added to the depth maps (camera distance, object units; paper: 30)"
+    )
+    bn_momentum: float = opt(0.001, "batch-norm momentum (PyTorch convention: 1 - TF decay 0.999)")
+    bn_eps: float = opt(1e-3, "batch-norm epsilon")
+    leaky_slope: float = opt(0.1, "LeakyReLU slope")
 
     @classmethod
     def paper(cls, **kw: Any) -> ModelConfig:
@@ -54,15 +71,15 @@ class ModelConfig:
 class LossConfig:
     """Loss weights and constants; defaults are the reference implementation's."""
 
-    pose: float = 0.2
-    consistency: float = 1.0
-    separation: float = 1.0
-    silhouette: float = 1.0
-    orientation: float = 1.0
-    variance: float = 0.5
-    separation_delta: float = 0.05  # threshold on the squared 3D distance, object units (longest side 2)
-    pose_noise: float = 0.1  # std of the Gaussian noise added to both keypoint sets before Procrustes
-    landmarks: float = 1.0  # supervised baseline: weight of the L2 loss to ground-truth landmarks
+    pose: float = opt(0.2, "weight of the relative-pose loss")
+    consistency: float = opt(1.0, "weight of the multi-view consistency loss")
+    separation: float = opt(1.0, "weight of the separation loss")
+    silhouette: float = opt(1.0, "weight of the silhouette loss")
+    orientation: float = opt(1.0, "weight of the O-Net loss")
+    variance: float = opt(0.5, "weight of the variance loss")
+    separation_delta: float = opt(0.05, "separation threshold on the squared 3D distance (object units)")
+    pose_noise: float = opt(0.1, "std of the Gaussian noise on both keypoint sets before Procrustes (object units)")
+    landmarks: float = opt(1.0, "weight of the supervised baseline's L2 loss to the landmarks")
 
 
 @dataclass
@@ -71,25 +88,37 @@ class TrainConfig:
 
     model: ModelConfig = field(default_factory=ModelConfig)
     loss: LossConfig = field(default_factory=LossConfig)
-    steps: int = 200_000
-    batch_size: int = 8  # per process; the paper used 8 x 32 replicas
-    lr: float = 1e-3
-    grad_clip: float = 5.0
-    onet_mode: str = "joint"  # joint | pretrained | none
-    onet_checkpoint: str | None = None  # for onet_mode = pretrained
-    init_checkpoint: str | None = None  # start from these weights (fine-tuning); same network shape
-    flag_switch_fraction: float = 0.225  # joint mode: feed the true flag until this fraction of steps (45k / 200k)
-    supervised: bool = False  # baseline: L2 to ground-truth landmarks instead of the unsupervised losses
-    seed: int = 0
-    precision: str = "auto"  # auto | fp32 | bf16 (autocast; auto = bf16 where the hardware has it)
-    channels_last: bool = True  # NHWC convolutions: faster with bf16 on CPUs with AMX and on GPUs
-    num_workers: int = 2
-    log_every: int = 50
-    checkpoint_every: int = 1000
-    val_every: int = 1000
-    val_pairs: int = 256
-    # fine-tuning: all | heads (keypoint and depth heads; backbone and its BN statistics frozen) | bn (BN layers only)
-    trainable: str = "all"
+    steps: int = opt(200_000, "optimisation steps")
+    batch_size: int = opt(8, "pairs per step and process (the paper: 8 x 32 replicas)")
+    lr: float = opt(1e-3, "Adam learning rate (constant)")
+    grad_clip: float = opt(5.0, "clip the global gradient norm to this")
+    onet_mode: str = opt(
+        "joint",
+        "orientation network: joint (trained alongside), pretrained (frozen, from --onet-checkpoint) or none",
+        choices=ONET_MODES,
+    )
+    onet_checkpoint: str | None = opt(None, "model file whose O-Net is loaded and frozen (--onet-mode pretrained)")
+    init_checkpoint: str | None = opt(
+        None, "model file whose weights the run starts from (fine-tuning; same network shape)"
+    )
+    flag_switch_fraction: float = opt(
+        0.225, "joint O-Net: fraction of steps fed the true orientation flag (paper: 45k of 200k)"
+    )
+    supervised: bool = opt(False, "baseline: L2 loss to the dataset's landmarks instead of the unsupervised losses")
+    seed: int = opt(0, "seed of the weights, data order and pose noise")
+    precision: str = opt("auto", "autocast precision; auto = bf16 where the hardware has it", TRAIN_PRECISIONS)
+    channels_last: bool = opt(True, "NHWC memory layout for the convolutions (faster with bf16 on AMX and GPUs)")
+    num_workers: int = opt(2, "data loading processes")
+    log_every: int = opt(50, "steps between log.csv rows")
+    checkpoint_every: int = opt(1000, "steps between checkpoints")
+    val_every: int = opt(1000, "steps between validations (with --val)")
+    val_pairs: int = opt(256, "held-out pairs evaluated per validation")
+    trainable: str = opt(
+        "all",
+        "fine-tuning: all, heads (keypoint and depth heads; the backbone and its BN statistics frozen) or bn "
+        "(BN layers only)",
+        TRAINABLE,
+    )
 
 
 def to_dict(cfg: Any) -> dict:
@@ -97,27 +126,54 @@ def to_dict(cfg: Any) -> dict:
     return json.loads(json.dumps(dataclasses.asdict(cfg)))
 
 
-def from_dict(cls: type, data: dict) -> Any:
-    """Build a (nested) config dataclass from a dict, rejecting unknown keys."""
-    names = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = set(data) - set(names)
+def from_dict(cls: type, data: Any, where: str = "") -> Any:
+    """Build a (nested) config dataclass from JSON data, checking every value's type.
+
+    JSON numbers and lists are accepted where the field wants a float or a tuple; anything
+    else of the wrong type, and unknown keys, raise ValueError naming the field, e.g.
+    ``model.num_keypoints must be an int, got '10'``.
+    """
+    if not isinstance(data, dict):
+        name = where.rstrip(".") or cls.__name__
+        raise ValueError(f"{name} must be a JSON object of {cls.__name__} fields, got {data!r}")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
     if unknown:
-        raise ValueError(f"unknown {cls.__name__} keys: {sorted(unknown)}")
-    kwargs = {}
-    for key, value in data.items():
-        sub = {"model": ModelConfig, "loss": LossConfig}.get(key) if cls is TrainConfig else None
-        if sub is not None and isinstance(value, dict):
-            value = from_dict(sub, value)
-        elif key == "dilations":
-            value = tuple(int(d) for d in value)
-        kwargs[key] = value
-    return cls(**kwargs)
+        raise ValueError(f"unknown {cls.__name__} field {where}{unknown[0]!r} (fields: {', '.join(sorted(names))})")
+    return cls(**{k: _typed(v, hints[k], f"{where}{k}") for k, v in data.items()})
+
+
+def _typed(value: Any, tp: Any, name: str) -> Any:
+    """``value`` as the annotated type ``tp`` (see :func:`from_dict`)."""
+    if dataclasses.is_dataclass(tp):
+        return from_dict(tp, value, f"{name}.")
+    if isinstance(tp, types.UnionType):  # X | None
+        options = typing.get_args(tp)
+        if value is None and type(None) in options:
+            return None
+        tp = next(t for t in options if t is not type(None))
+    origin = typing.get_origin(tp)
+    if origin is tuple:  # tuple[int, ...]
+        item = typing.get_args(tp)[0]
+        if isinstance(value, (list, tuple)) and all(_is(v, item) for v in value):
+            return tuple(item(v) for v in value)
+        raise ValueError(f"{name} must be a list of {item.__name__}s, got {value!r}")
+    if _is(value, tp):
+        return tp(value)
+    raise ValueError(f"{name} must be {'an' if tp is int else 'a'} {tp.__name__}, got {value!r}")
+
+
+def _is(value: Any, tp: type) -> bool:
+    """JSON-compatible type check: bools are not numbers, ints are floats."""
+    if tp is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    if tp is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    return isinstance(value, tp)
 
 
 # ----------------------------------------------------------------------------- training runs
-
-ONET_MODES = ("joint", "pretrained", "none")
-TRAIN_PRECISIONS = ("auto", "fp32", "bf16")  # autocast of a run (inference has kpn_core.fast.PRECISIONS)
 
 
 def preset(name: str) -> TrainConfig:
@@ -147,12 +203,13 @@ def preset(name: str) -> TrainConfig:
 def validate_config(cfg: TrainConfig) -> None:
     """Raise ValueError naming the first inconsistent setting."""
     check_train_numbers(cfg)  # finite numbers, sizes bounded before anything is allocated
-    if cfg.onet_mode not in ONET_MODES:
-        raise ValueError(f"onet_mode must be one of {list(ONET_MODES)}, got {cfg.onet_mode!r}")
+    for section, obj in (("", cfg), ("model.", cfg.model), ("loss.", cfg.loss)):
+        for f in dataclasses.fields(obj):
+            choices = f.metadata.get("choices")
+            if choices is not None and getattr(obj, f.name) not in choices:
+                raise ValueError(f"{section}{f.name} must be one of {list(choices)}, got {getattr(obj, f.name)!r}")
     if cfg.onet_mode == "pretrained" and not cfg.onet_checkpoint:
         raise ValueError("onet_mode 'pretrained' needs onet_checkpoint (a model file whose O-Net is loaded and frozen)")
-    if cfg.precision not in TRAIN_PRECISIONS:
-        raise ValueError(f"precision must be one of {list(TRAIN_PRECISIONS)}, got {cfg.precision!r}")
     for name in ("steps", "batch_size", "log_every", "checkpoint_every", "val_every", "val_pairs"):
         if getattr(cfg, name) < 1:
             raise ValueError(f"{name} must be at least 1, got {getattr(cfg, name)}")

@@ -67,6 +67,7 @@ from .shapes import (
 logger = logging.getLogger(__name__)
 # Half-width of the paper's view at the object (distance 30, 5-degree field of view):
 # its jitter of 0.2 is relative to this, and ours is rescaled to the same fraction.
+SPLITS = ("all", "train", "test")  # of mesh files (RenderConfig.split)
 PAPER_HALF_WIDTH = 30.0 * math.tan(math.radians(2.5))
 MAX_ELEVATION_DEG = 89.0  # look_at with up = +z degenerates when looking straight down
 BACKGROUNDS_PER_INSTANCE = 4  # photos an instance's views crop from
@@ -196,8 +197,8 @@ class RenderConfig:
         lo, hi = self.elevation_deg
         if not -90 <= lo <= hi <= 90:
             raise ValueError(f"elevation_deg must be (min, max) within [-90, 90], got {self.elevation_deg}")
-        if self.split not in ("all", "train", "test"):
-            raise ValueError(f"split must be all, train or test, got {self.split!r}")
+        if self.split not in SPLITS:
+            raise ValueError(f"split must be one of {list(SPLITS)}, got {self.split!r}")
         if self.split != "all" and self.meshes is None:
             raise ValueError("split applies to --meshes; procedural sets are split by seed (use another --seed)")
         if not 0 < self.test_fraction < 1:

@@ -34,7 +34,7 @@ from torch import Tensor, nn
 from torch.utils.data import DataLoader
 
 from .checkpoint import load_initial_weights, load_pretrained_onet, save_model
-from .config import TrainConfig, model_config_for, preset, to_dict, validate_config
+from .config import TRAINABLE, TrainConfig, model_config_for, preset, to_dict, validate_config
 from .data import PairBatchSampler, PairDataset, to_device
 from .distributed import Dist, any_process, init_distributed
 from .files import OutputLock, write_text
@@ -57,9 +57,6 @@ from .run_files import (
 )
 
 log = logging.getLogger(__name__)
-
-
-TRAINABLE = ("all", "heads", "bn")
 
 
 def apply_trainable(model: KeypointNet, trainable: str) -> None:

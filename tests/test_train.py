@@ -20,7 +20,7 @@ from kpn_core.checkpoint import load_model
 from kpn_core.cli import build_parser
 from kpn_core.cli import main as kpn_main
 from kpn_core.cli.train import ALIASES, DERIVED, flag_name, resolve_config
-from kpn_core.config import LossConfig, ModelConfig, TrainConfig, preset, to_dict, validate_config
+from kpn_core.config import LossConfig, ModelConfig, TrainConfig, from_dict, preset, to_dict, validate_config
 from kpn_core.data import PairBatchSampler
 from kpn_core.run_files import read_run_config
 from kpn_core.train import train, uses_true_flag
@@ -305,8 +305,46 @@ def test_cli_layers_preset_config_file_and_flags(tmp_path):
     with pytest.raises(ValueError, match="lerning_rate"):
         resolve_config(parse("--config", str(cfg_file)))
     cfg_file.write_text(json.dumps({"steps": "100", "model": {"channels": 8}}))
-    with pytest.raises(ValueError, match="steps must be of type int"):
+    with pytest.raises(ValueError, match=r"c.json: steps must be an int, got '100'$"):
         resolve_config(parse("--config", str(cfg_file)))
+
+
+@pytest.mark.parametrize(
+    "data, message",
+    [
+        ({"steps": 10.0}, "steps must be an int, got 10.0"),
+        ({"steps": True}, "steps must be an int, got True"),
+        ({"supervised": 1}, "supervised must be a bool, got 1"),
+        ({"lr": "0.1"}, "lr must be a float, got '0.1'"),
+        ({"onet_checkpoint": 3}, "onet_checkpoint must be a str, got 3"),
+        ({"model": {"num_keypoints": "10"}}, "model.num_keypoints must be an int, got '10'"),
+        ({"model": {"dilations": [1, 2.5]}}, r"model.dilations must be a list of ints, got \[1, 2.5\]"),
+        ({"model": 3}, "model must be a JSON object of ModelConfig fields, got 3"),
+        ({"loss": {"pose_weight": 1.0}}, "unknown LossConfig field loss.'pose_weight'"),
+    ],
+)
+def test_from_dict_checks_types_and_names_the_field(data, message):
+    with pytest.raises(ValueError, match=message) as e:
+        from_dict(TrainConfig, data)
+    assert "\n" not in str(e.value)
+
+
+def test_from_dict_round_trips_and_converts_json_types():
+    cfg = tiny_config(loss=LossConfig(pose=math.inf), onet_checkpoint="x.safetensors")
+    assert from_dict(TrainConfig, json.loads(json.dumps(to_dict(cfg)))) == cfg
+    cfg = from_dict(TrainConfig, {"lr": 1, "model": {"dilations": [1, 2], "depth_offset": 7}})
+    assert cfg.lr == 1.0 and isinstance(cfg.lr, float) and cfg.model.dilations == (1, 2)
+    assert isinstance(cfg.model.depth_offset, float)
+
+
+def test_cli_help_and_choices_come_from_the_config_fields():
+    from kpn_core.config import ONET_MODES, TRAIN_PRECISIONS
+
+    sub = build_parser()._subparsers._group_actions[0].choices["train"]
+    actions = {a.dest: a for a in sub._actions}
+    assert tuple(actions["onet_mode"].choices) == ONET_MODES and tuple(actions["precision"].choices) == TRAIN_PRECISIONS
+    assert actions["lr"].help == "Adam learning rate (constant) (default: 0.001)"
+    assert actions["model__num_keypoints"].help.startswith("number of keypoints N")
 
 
 def test_cli_errors_name_the_culprit(tiny, tmp_path, capsys):

@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from ..config import TRAINABLE
 from ..finetune import DEFAULT_LR, DEFAULT_STEPS, DEFAULT_TRAINABLE
 
 
@@ -30,7 +31,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     )
     p.add_argument("--steps", type=int, default=DEFAULT_STEPS, help="optimisation steps (default: %(default)s)")
     p.add_argument("--lr", type=float, default=DEFAULT_LR, help="Adam learning rate (default: %(default)s)")
-    p.add_argument("--trainable", choices=("all", "heads", "bn"), default=DEFAULT_TRAINABLE,
+    p.add_argument("--trainable", choices=TRAINABLE, default=DEFAULT_TRAINABLE,
                    help="what trains: all keypoint-net layers, the heads only, or BatchNorm only "
                         "(default: %(default)s, chosen by benchmarks/finetune.py)")
     p.add_argument("--batch", type=int, default=None, help="pairs per step (default: the base model's)")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 
-from ..render import RenderConfig, render_dataset
+from ..render import SPLITS, RenderConfig, render_dataset
 from ..shapes import CATEGORIES
 
 _DEFAULTS = RenderConfig()
@@ -61,7 +61,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--split",
-        choices=("all", "train", "test"),
+        choices=SPLITS,
         default=d.split,
         help=f"with --meshes: all files, or a stable hash split with test = {round(d.test_fraction * 100)}%% "
         "(default: %(default)s)",

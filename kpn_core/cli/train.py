@@ -33,47 +33,6 @@ ALIASES: dict[tuple[str, str], tuple[str, ...]] = {
 }
 # Not flags: derived from onet_mode when the network is built (kpn_core.train.model_config_for).
 DERIVED = {("model", "use_onet")}
-CHOICES = {("", "onet_mode"): ("joint", "pretrained", "none"), ("", "precision"): ("auto", "fp32", "bf16")}
-HELP = {
-    ("", "steps"): "optimisation steps",
-    ("", "batch_size"): "pairs per step and process",
-    (
-        "",
-        "onet_mode",
-    ): "orientation network: joint (trained alongside), pretrained (frozen, from --onet-checkpoint) or none",
-    ("", "onet_checkpoint"): "model file whose O-Net is loaded and frozen (--onet-mode pretrained)",
-    ("", "init_checkpoint"): "model file whose weights the run starts from (fine-tuning; same network shape)",
-    ("", "flag_switch_fraction"): "joint O-Net: fraction of steps fed the true orientation flag",
-    ("", "supervised"): "baseline: L2 loss to the dataset's landmarks instead of the unsupervised losses",
-    ("", "precision"): "autocast precision; auto = bf16 where the hardware has it",
-    ("", "channels_last"): "NHWC memory layout for the convolutions",
-    ("", "val_pairs"): "held-out pairs evaluated per validation",
-    ("", "lr"): "Adam learning rate (constant)",
-    ("", "grad_clip"): "clip the global gradient norm to this",
-    ("", "seed"): "seed of the weights, data order and pose noise",
-    ("", "num_workers"): "data loading processes",
-    ("", "log_every"): "steps between log.csv rows",
-    ("", "checkpoint_every"): "steps between checkpoints",
-    ("", "val_every"): "steps between validations (with --val)",
-    ("model", "image_size"): "network input size in pixels (square)",
-    ("model", "num_keypoints"): "number of keypoints N",
-    ("model", "channels"): "backbone width",
-    ("model", "onet_channels"): "O-Net backbone width",
-    ("model", "depth_offset"): "constant added to the depth maps (camera distance, object units)",
-    ("model", "bn_momentum"): "batch-norm momentum (PyTorch convention)",
-    ("model", "bn_eps"): "batch-norm epsilon",
-    ("model", "leaky_slope"): "LeakyReLU slope",
-    ("loss", "pose"): "weight of the relative-pose loss",
-    ("loss", "consistency"): "weight of the multi-view consistency loss",
-    ("loss", "separation"): "weight of the separation loss",
-    ("loss", "silhouette"): "weight of the silhouette loss",
-    ("loss", "orientation"): "weight of the O-Net loss",
-    ("loss", "variance"): "weight of the variance loss",
-    ("loss", "landmarks"): "weight of the supervised landmark loss",
-    ("model", "dilations"): "comma-separated dilation per backbone layer",
-    ("loss", "pose_noise"): "std of the Gaussian noise on both keypoint sets before Procrustes (object units)",
-    ("loss", "separation_delta"): "separation threshold on the squared 3D distance (object units)",
-}
 
 
 def _fields() -> list[tuple[str, dataclasses.Field, Any]]:
@@ -151,7 +110,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         # overridden; the help shows the dataclass default instead.
         kw: dict[str, Any] = dict(dest=dest_name(section, f.name), default=argparse.SUPPRESS)
         shown = ",".join(map(str, default)) if isinstance(default, tuple) else default
-        help_text = f"{HELP.get(key, f.name.replace('_', ' '))} (default: {shown})"
+        help_text = f"{f.metadata['help']} (default: {shown})"
         if isinstance(default, bool):
             groups[section].add_argument(*names, action=argparse.BooleanOptionalAction, help=help_text, **kw)
             continue
@@ -161,8 +120,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
             kw["type"] = str
         else:
             kw["type"] = type(default)
-        if key in CHOICES:
-            kw["choices"] = CHOICES[key]
+        if f.metadata["choices"] is not None:
+            kw["choices"] = f.metadata["choices"]
         else:
             kw["metavar"] = "N" if kw["type"] is int else "X" if kw["type"] is float else f.name.split("_")[-1].upper()
         groups[section].add_argument(*names, help=help_text, **kw)
@@ -211,31 +170,11 @@ def resolve_config(args: argparse.Namespace) -> TrainConfig:
             raise ValueError(f"{args.config}: expected a JSON object of TrainConfig fields")
         base = _merge(base, file_cfg)
     merged = _merge(base, explicit_overrides(args))
+    where = str(args.config) if args.config is not None else "configuration"
     try:
-        cfg = from_dict(TrainConfig, merged)
-    except (TypeError, ValueError) as e:
-        raise ValueError(f"configuration: {e}") from None
-    _check_types(cfg, where=str(args.config) if args.config is not None else "configuration")
-    return cfg
-
-
-def _check_types(cfg: TrainConfig, where: str) -> None:
-    """Reject values of the wrong type (e.g. "steps": "100" in a config file), naming the field."""
-    for section, f, default in _fields():
-        value = getattr(getattr(cfg, section) if section else cfg, f.name)
-        if default is None:
-            ok = value is None or isinstance(value, str)
-        elif isinstance(default, bool):
-            ok = isinstance(value, bool)
-        elif isinstance(default, float):
-            ok = isinstance(value, (int, float)) and not isinstance(value, bool)
-        elif isinstance(default, tuple):
-            ok = isinstance(value, tuple) and all(isinstance(d, int) for d in value)
-        else:
-            ok = isinstance(value, type(default)) and not isinstance(value, bool)
-        if not ok:
-            name = f"{section}.{f.name}" if section else f.name
-            raise ValueError(f"{where}: {name} must be of type {type(default).__name__}, got {value!r}")
+        return from_dict(TrainConfig, merged)
+    except ValueError as e:
+        raise ValueError(f"{where}: {e}") from None
 
 
 def run(args: argparse.Namespace) -> int:
