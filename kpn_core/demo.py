@@ -22,6 +22,7 @@ import sys
 import time
 from pathlib import Path
 
+from . import logs
 from .files import write_json
 from .render import PLAIN_LOOK, RenderConfig, render_dataset
 from .shapes import LANDMARK_NAMES
@@ -110,7 +111,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m kpn_core.demo", description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="demo_out", help="folder for everything the demo makes (default: %(default)s)")
     args = ap.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    logs.configure(logging.INFO)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     summary = {"render": render_step(out)}

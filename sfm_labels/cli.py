@@ -11,6 +11,7 @@ import logging
 import sys
 from pathlib import Path
 
+from kpn_core import logs
 from kpn_core.errors import run_command
 
 from .camera import CAMERA_MODELS
@@ -231,7 +232,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     verbose = getattr(args, "verbose", False)
-    logging.basicConfig(level=logging.INFO if verbose else logging.WARNING, format="sfm-labels: %(message)s")
+    logs.configure(logging.INFO if verbose else logging.WARNING, fmt="sfm-labels: %(message)s")
     # One error path (kpn_core.errors): a line naming the culprit, the traceback only with -v.
     return run_command("sfm-labels", lambda: args.func(args), verbose,
                        exit_codes=[(ReconstructionError, EXIT_CRASH)])

@@ -22,6 +22,7 @@ import importlib.util
 import logging
 import sys
 
+from .. import logs
 from ..checkpoint import CheckpointError
 from ..dataset import DatasetError
 from ..errors import run_command
@@ -36,7 +37,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="kpn",
         description="KeypointNet: learn category-specific 3D keypoints from pairs of views with known relative pose.",
     )
-    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging, and tracebacks of errors")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in SUBCOMMANDS:
         if importlib.util.find_spec(f"{__name__}.{name}") is not None:
@@ -47,9 +48,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    logging.basicConfig(
-        level=logging.DEBUG if args.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s"
-    )
+    logs.configure(logging.DEBUG if args.verbose else logging.INFO)
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
