@@ -114,7 +114,7 @@ def main(argv: list[str] | None = None) -> int:
     logs.configure(logging.INFO)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    summary = {"render": render_step(out)}
+    summary = {"render": render_step(out, DEMO_RENDER)}
     data = Path(summary["render"]["dataset"])
     if SHIPPED_MODEL.is_file():
         summary["eval"] = eval_step(out, data)

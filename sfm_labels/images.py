@@ -73,9 +73,9 @@ def exif_focal_px(path: str | Path, long_side_px: int) -> float | None:
     ``f_px = f_35mm / 36 mm * long side``. Staged PNGs lose EXIF, so the prior that
     COLMAP would read from the original files is recovered here.
     """
-    try:
-        from PIL import Image
+    from PIL import Image  # a dependency: without it the prior must not vanish silently
 
+    try:
         with Image.open(path) as im:
             f35 = im.getexif().get_ifd(0x8769).get(0xA405)  # Exif IFD, FocalLengthIn35mmFilm
     except Exception:  # no EXIF, or a file PIL cannot parse: simply no prior

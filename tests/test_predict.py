@@ -348,15 +348,17 @@ def test_cli_predict_K_file(model_file, tmp_path, capsys):
     assert main(["predict", "--ckpt", str(model_file), str(img), "--K", str(bad)]) == 2
 
 
-@pytest.mark.parametrize("precision", ["auto", "fp32-fast"])
-def test_fast_paths_agree_with_the_reference(precision):
-    """The Detector runs kpn_core.fast's other paths; keypoints stay within its 0.5 px guard."""
+@pytest.mark.parametrize("precision, tol_px", [("fp32-fast", 1e-3), ("onnx", 1e-3), ("bf16", 0.5), ("auto", 0.5)])
+def test_every_inference_path_through_the_detector_agrees_with_the_reference(precision, tol_px):
+    """fp32-fast and ONNX Runtime compute the same float32 graph; bf16 stays within its 0.5 px guard."""
     model = small_model()
     imgs = [random_image(48, 64, seed=s) for s in range(3)]
-    ref = Detector(model)(imgs)
-    fast = Detector(model, precision=precision)(imgs)
-    for r, f in zip(ref, fast, strict=True):
-        np.testing.assert_allclose(f.uv, r.uv, atol=0.5 * 48 / SIZE)
+    ref = Detector(model, precision="fp32")(imgs)
+    det = Detector(model, precision=precision)
+    assert det.precision == precision
+    for r, f in zip(ref, det(imgs), strict=True):
+        np.testing.assert_allclose(f.uv, r.uv, atol=tol_px * 48 / SIZE)  # network pixels -> input pixels
+        np.testing.assert_allclose(f.z, r.z, rtol=1e-4 if tol_px < 0.1 else 0.02)
         assert f.flag == r.flag
 
 

@@ -52,9 +52,12 @@ def test_resume_continues_exactly(tiny, tmp_path):
         assert torch.equal(a[k], b[k]), k
     sa = torch.load(tmp_path / "straight" / "state.pt", weights_only=True)
     sb = torch.load(tmp_path / "killed" / "state.pt", weights_only=True)
-    for group_a, group_b in zip(sa["optimizer"]["state"].values(), sb["optimizer"]["state"].values(), strict=True):
-        for k in group_a:
-            assert torch.equal(group_a[k], group_b[k])
+    state_a, state_b = sa["optimizer"]["state"], sb["optimizer"]["state"]
+    assert sorted(state_a) == sorted(state_b) == sorted(sa["optimizer"]["param_groups"][0]["params"])  # every parameter
+    for i in state_a:
+        assert state_a[i].keys() == state_b[i].keys() == {"step", "exp_avg", "exp_avg_sq"}
+        for k in state_a[i]:
+            assert torch.equal(state_a[i][k], state_b[i][k]), (i, k)
     # and the weights did move
     init = train(dataclasses.replace(cfg, steps=1), tiny, tmp_path / "one", progress=False, threads=1)
     assert any(not torch.equal(a[k], weights(init.model_path.parent)[k]) for k in a if "conv" in k or "weight" in k)
