@@ -7,9 +7,10 @@ The one entry point for using a trained model::
     prediction = detector(rgb_image, K=K)      # uv, z, points_cam, flag
 
 Modules, one per concept (README.md has the map): geometry, dataset (the on-disk
-format), data (torch loading); shapes, renderer, photos, render (synthetic data);
-config, model, losses, train, run_files, distributed, finetune; metrics, eval,
-report; predict, fast, fused, export, hardware; checkpoint, files, viz; testing.
+format), data (torch loading); shapes, renderer, photos, render, backgrounds, augment
+(synthetic data); config, model, losses, train, run_files, distributed, finetune;
+metrics, eval, report; predict, pose, fast, fused, export, hardware; checkpoint, files,
+viz, logs; testing.
 """
 __version__ = "0.1.0"
 __all__ = ["Detector", "Prediction"]

@@ -12,7 +12,7 @@ import torch
 from helpers import SMALL_SIZE, small_model
 from scipy.spatial.transform import Rotation
 
-from kpn_core.checkpoint import save_model
+from kpn_core.checkpoint import load_model, save_model
 from kpn_core.cli import main
 from kpn_core.config import DEFAULT_CAMERA_DISTANCE, DEFAULT_FOV_DEG
 from kpn_core.data import PairDataset
@@ -203,29 +203,15 @@ def test_evaluate_uses_the_inference_path_of_predict(dataset):
 def test_cli_eval_writes_report(rendered, model_file, tmp_path, capsys):
     dataset = rendered
     out = tmp_path / "report"
-    rc = main(
-        [
-            "eval",
-            "--ckpt",
-            str(model_file),
-            "--data",
-            str(dataset.root),
-            "--out",
-            str(out),
-            "--batch",
-            "4",
-            "--grid",
-            "5",
-            "--no-progress",
-        ]
-    )
+    base = ["eval", "--ckpt", str(model_file), "--data", str(dataset.root), "--out", str(out), "--no-progress"]
+    rc = main([*base, "--batch", "4", "--grid", "5"])
     assert rc == 0
     m = json.loads((out / "metrics.json").read_text())
     assert m["pairs"] == len(dataset.pairs) and m["keypoints"] == 6 and m["model"]["info"] == {"step": 7}
     r = m["rotation_error_deg"]
-    assert 0 <= r["median"] <= 180 and 0 <= r["mean"] <= 180 and r["p90"] >= r["median"]
-    assert 0 <= m["orientation_accuracy"] <= 1
-    assert m["3d_se"] is None or m["3d_se"] >= 0
+    ref = evaluate(load_model(model_file)[0], dataset, batch_size=4, progress=False, workers=0).metrics  # the library
+    assert r == pytest.approx(ref["rotation_error_deg"], abs=1e-9)
+    assert (m["orientation_accuracy"], m["3d_se"]) == (ref["orientation_accuracy"], pytest.approx(ref["3d_se"]))
     assert m["model"]["config"]["image_size"] == SIZE
     hist = cv2.imread(str(out / "errors_hist.png"))
     grid = cv2.imread(str(out / "keypoints_grid.png"))
@@ -238,28 +224,9 @@ def test_cli_eval_writes_report(rendered, model_file, tmp_path, capsys):
     summary = capsys.readouterr().out
     assert f"{len(dataset.pairs)} pairs" in summary and "metrics.json" in summary
     # An existing report is not overwritten without --force.
-    assert (
-        main(["eval", "--ckpt", str(model_file), "--data", str(dataset.root), "--out", str(out), "--no-progress"]) == 2
-    )
+    assert main(base) == 2
     assert "--force" in capsys.readouterr().err
-    assert (
-        main(
-            [
-                "eval",
-                "--ckpt",
-                str(model_file),
-                "--data",
-                str(dataset.root),
-                "--out",
-                str(out),
-                "--no-progress",
-                "--force",
-                "--max-pairs",
-                "2",
-            ]
-        )
-        == 0
-    )
+    assert main([*base, "--force", "--max-pairs", "2"]) == 0
     assert json.loads((out / "metrics.json").read_text())["pairs"] == 2
 
 

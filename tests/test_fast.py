@@ -92,6 +92,7 @@ def test_dilated_conv_on_polyphase_subimages_is_exact(d, k):
     torch.testing.assert_close(batch_to_space(space_to_batch(x, k), k), x, rtol=0, atol=0)
 
 
+@pytest.mark.slow
 def test_fp32_fast_matches_eager(paper128):
     model, images, ref = paper128
     assert (ref["uv"] - 63.5).norm(dim=-1).amax(dim=1).min() > 10  # not all keypoints at the image centre

@@ -7,9 +7,12 @@ import os
 import subprocess
 import sys
 
+import pytest
+
 from kpn_core import logs
 
 
+@pytest.mark.slow
 def test_kpn_logs_its_own_records_and_not_other_libraries(tmp_path):
     """The root logger stays unconfigured: PyOpenGL's INFO line does not appear on every render."""
     cmd = [sys.executable, "-m", "kpn_core.cli", "render", "--category", "car", "--out", str(tmp_path / "ds"),

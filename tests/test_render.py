@@ -301,6 +301,7 @@ def test_non_square_images_keep_the_camera_model():
                                    [uv[:, 0].min(), uv[:, 0].max(), uv[:, 1].min(), uv[:, 1].max()], atol=1.0)
 
 
+@pytest.mark.slow
 def test_depth_matches_ray_cast(category_dataset):
     category, data = category_dataset
     rng = np.random.default_rng(0)
@@ -410,6 +411,7 @@ def _files(root: Path) -> dict[str, bytes]:
     return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
 
 
+@pytest.mark.slow
 def test_same_seed_same_files_any_worker_count(tmp_path):
     kw = dict(models=3, pairs_per_model=1, size=32, seed=5)
     a = _files(render_tiny(tmp_path / "a", **kw))

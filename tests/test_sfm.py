@@ -349,6 +349,7 @@ def orbit_video(orbit_seq, tmp_path_factory):
     return video
 
 
+@pytest.mark.slow
 def test_stage_video_every_nth_frame(orbit_video, tmp_path):
     video = orbit_video
     staged = images.stage_video(video, tmp_path / "staged", every=5, keep_dir=tmp_path / "frames")
@@ -401,6 +402,7 @@ def test_cli_reports_a_colmap_timeout_with_status_4_and_keeps_the_logs(colmap_se
     assert not (tmp_path / "out").exists() and (tmp_path / "work" / "features.log").is_file()
 
 
+@pytest.mark.slow
 def test_console_script_help():
     import subprocess
     import sys
@@ -441,6 +443,7 @@ def test_refuses_two_identical_images(orbit_seq, tmp_path, capsys):
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.slow
 def test_refuses_static_camera(orbit_seq, tmp_path, capsys):
     root, _ = orbit_seq
     src = tmp_path / "static"
@@ -461,6 +464,7 @@ def test_refuses_static_camera(orbit_seq, tmp_path, capsys):
     )
 
 
+@pytest.mark.slow
 def test_refuses_object_turning_in_front_of_a_static_camera(tmp_path, capsys):
     src = tmp_path / "turntable"
     synthetic.orbit_sequence(src, num_frames=6, size=256, arc_deg=60, turntable=True)
@@ -499,16 +503,19 @@ def _check_accuracy(out: Path, truth: synthetic.GroundTruth) -> dict:
     return figures
 
 
+@pytest.mark.slow
 def test_accuracy_pycolmap_synthetic(colmap_built):
     out, truth = colmap_built
     _check_accuracy(out, truth)
 
 
+@pytest.mark.slow
 def test_accuracy_rendered_orbit_with_masks(orbit_built):
     out, truth = orbit_built
     _check_accuracy(out, truth)
 
 
+@pytest.mark.slow
 def test_video_input_with_the_global_mapper(orbit_video, orbit_seq, tmp_path, capsys):
     _, truth = orbit_seq
     out = tmp_path / "ds"

@@ -21,9 +21,13 @@ from kpn_core.cli import build_parser
 from kpn_core.cli import main as kpn_main
 from kpn_core.cli.train import ALIASES, DERIVED, flag_name, resolve_config
 from kpn_core.config import LossConfig, ModelConfig, TrainConfig, from_dict, preset, to_dict, validate_config
-from kpn_core.data import PairBatchSampler
+from kpn_core.data import PairBatchSampler, PairDataset
+from kpn_core.metrics import rotation_errors_deg, summarize_errors
 from kpn_core.run_files import read_run_config
 from kpn_core.train import train, uses_true_flag
+
+# TINY_MODEL as kpn train flags
+TINY_FLAGS = ["--size", "16", "--channels", "4", "--onet-channels", "4", "--dilations", "1,2", "--keypoints", "4"]
 
 
 def weights(run: Path) -> dict[str, torch.Tensor]:
@@ -70,14 +74,15 @@ def test_run_files_and_model_info(tiny, tmp_path):
     assert json.loads((run / "config.json").read_text()) == to_dict(cfg)
     model, info = load_model(run / "model")
     assert info["train_config"] == to_dict(cfg) and info["step"] == 6
-    assert info["val"]["pairs"] == 6 and 0 <= info["val"]["median_deg"] <= 180
+    val = summarize_errors(rotation_errors_deg(model, PairDataset(tiny, size=16), torch.device("cpu"), max_pairs=6))
+    assert info["val"] == {"step": 6, **val}  # the saved weights' validation figures
     assert [v["step"] for v in result.val_history] == [0, 6]  # untrained figure first
     state = torch.load(run / "state.pt", weights_only=True)  # no pickled code needed
     assert state["step"] == 6 and state["world_size"] == 1
     rows = (run / "log.csv").read_text().splitlines()
     assert rows[0].startswith("step,epoch,elapsed_s,images_per_s,loss,pose,consistency")
     assert [r.split(",")[0] for r in rows[1:]] == ["0", "4", "6"]
-    assert not list(run.glob(".*.tmp"))  # atomic writes leave no temporaries
+    assert not list(run.glob(".*.tmp*"))  # atomic writes leave no temporaries
 
 
 def test_resume_refuses_other_settings_and_fresh_runs_refuse_existing_ones(tiny, tmp_path):
@@ -141,46 +146,13 @@ def test_flag_schedule():
 # ----------------------------------------------------------------------------- distributed
 
 
+@pytest.mark.slow
 def test_ddp_two_processes_on_cpu(tiny, tmp_path):
     """torchrun with 2 gloo processes: one run, rank 0 writes, both shards train."""
     run = tmp_path / "ddp"
-    cmd = [
-        sys.executable,
-        "-m",
-        "torch.distributed.run",
-        "--standalone",
-        "--nproc_per_node=2",
-        "-m",
-        "kpn_core.cli",
-        "train",
-        "--data",
-        str(tiny),
-        "--out",
-        str(run),
-        "--size",
-        "16",
-        "--channels",
-        "4",
-        "--onet-channels",
-        "4",
-        "--dilations",
-        "1,2",
-        "--keypoints",
-        "4",
-        "--steps",
-        "6",
-        "--batch",
-        "2",
-        "--workers",
-        "0",
-        "--log-every",
-        "2",
-        "--device",
-        "cpu",
-        "--no-progress",
-        "--precision",
-        "fp32",
-    ]
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", "-m", "kpn_core.cli",
+           "train", "--data", str(tiny), "--out", str(run), *TINY_FLAGS, "--steps", "6", "--batch", "2",
+           "--workers", "0", "--log-every", "2", "--device", "cpu", "--no-progress", "--precision", "fp32"]  # fmt: skip
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=240, env=env)
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -203,6 +175,7 @@ def test_non_finite_loss_stops_the_run(tiny, tmp_path):
         train(dataclasses.replace(cfg, log_every=4), tiny, tmp_path / "run2", progress=False, threads=1)
 
 
+@pytest.mark.slow
 def test_non_finite_loss_stops_every_ddp_process(tiny, tmp_path):
     """Two gloo processes: both raise, neither is left waiting for the other in an all_reduce."""
     ctx = multiprocessing.get_context("spawn")
@@ -366,34 +339,8 @@ def test_cli_errors_name_the_culprit(tiny, tmp_path, capsys):
 
 
 def test_cli_trains_and_resumes(tiny, tmp_path, capsys):
-    args = [
-        "train",
-        "--data",
-        str(tiny),
-        "--out",
-        str(tmp_path / "r"),
-        "--size",
-        "16",
-        "--channels",
-        "4",
-        "--onet-channels",
-        "4",
-        "--dilations",
-        "1,2",
-        "--keypoints",
-        "4",
-        "--batch",
-        "2",
-        "--steps",
-        "4",
-        "--workers",
-        "0",
-        "--no-progress",
-        "--device",
-        "cpu",
-        "--threads",
-        "1",
-    ]
+    args = ["train", "--data", str(tiny), "--out", str(tmp_path / "r"), *TINY_FLAGS, "--batch", "2", "--steps", "4",
+            "--workers", "0", "--no-progress", "--device", "cpu", "--threads", "1"]  # fmt: skip
     assert kpn_main(args + ["--until-step", "2"]) == 0
     assert "(step 2)" in capsys.readouterr().out
     assert (
@@ -423,6 +370,7 @@ def cars(tmp_path_factory) -> tuple[Path, Path]:
     return train_dir, test_dir
 
 
+@pytest.mark.slow
 def test_training_lowers_the_held_out_rotation_error(cars, tmp_path):
     """1000 unsupervised steps of the small network (32 px, 16 channels) on 40 cars; held out: 20 others.
 

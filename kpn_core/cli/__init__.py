@@ -32,6 +32,17 @@ SUBCOMMANDS = ("render", "train", "eval", "predict", "export", "finetune", "back
 USER_ERRORS = (DatasetError, CheckpointError, FileExistsError, FileNotFoundError, ValueError)
 
 
+def add_inference_flags(p: argparse.ArgumentParser, precision: str, batch: int, what: str) -> None:
+    """``--device``, ``--precision`` and ``--batch`` of the commands that run a model (eval, predict)."""
+    from ..fast import PRECISIONS
+
+    p.add_argument("--device", default="cpu", help="torch device (default: cpu)")
+    p.add_argument("--precision", default=precision, choices=PRECISIONS,
+                   help="inference path (kpn_core.fast): fp32 is the exact eager reference, auto the fastest for "
+                   "the device, within 0.5 px of it (default: %(default)s)")  # fmt: skip
+    p.add_argument("--batch", type=int, default=batch, help=f"{what} per network call (default: %(default)s)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="kpn",

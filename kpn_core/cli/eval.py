@@ -6,9 +6,9 @@ from pathlib import Path
 
 from ..checkpoint import load_model, resolve_model_path
 from ..eval import evaluate
-from ..fast import PRECISIONS
 from ..hardware import resolve_device
 from ..report import write_report
+from . import add_inference_flags
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -22,15 +22,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--ckpt", required=True, help="model file: RUN/model, RUN/model.safetensors or RUN")
     p.add_argument("--data", required=True, help="test dataset directory (kpn dataset format)")
     p.add_argument("--out", required=True, metavar="REPORT", help="report directory")
-    p.add_argument("--device", default="cpu", help="torch device (default: cpu)")
-    p.add_argument(
-        "--precision",
-        default="fp32",
-        choices=PRECISIONS,
-        help="inference path (kpn_core.fast): fp32 is the exact reference, auto the fastest for the device "
-        "(default: fp32)",
-    )
-    p.add_argument("--batch", type=int, default=32, help="views per network call (default: 32)")
+    add_inference_flags(p, precision="fp32", batch=32, what="views")
     p.add_argument("--workers", type=int, default=2, help="image-loading processes (default: 2)")
     p.add_argument(
         "--grid", type=int, default=32, metavar="N", help="views in keypoints_grid.png (0: none; default: 32)"

@@ -15,10 +15,10 @@ import numpy as np
 
 from ..checkpoint import resolve_model_path
 from ..data import read_rgb
-from ..fast import PRECISIONS
 from ..files import write_text
 from ..predict import Detector
 from ..viz import draw_points, save_png
+from . import add_inference_flags
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -34,15 +34,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument(
         "--overlay", metavar="DIR", help="write each image with its keypoints drawn to DIR/<name>_keypoints.png"
     )
-    p.add_argument("--device", default="cpu", help="torch device (default: cpu)")
-    p.add_argument(
-        "--precision",
-        default="auto",
-        choices=PRECISIONS,
-        help="inference path (kpn_core.fast): auto is the fastest for the device (within 0.5 px of the "
-        "reference), fp32 the exact eager reference (default: auto)",
-    )
-    p.add_argument("--batch", type=int, default=16, help="images per network call (default: 16)")
+    add_inference_flags(p, precision="auto", batch=16, what="images")
     p.add_argument(
         "--crop",
         type=int,
