@@ -131,7 +131,24 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def ddp_train_process(rank: int, world: int, port: int, cfg, data: Path, out: Path, results) -> None:
+def infinite_loss_on(ranks: set[int], rank: int = 0) -> None:
+    """Fault injection: from now on the training loss of process ``rank`` is infinite if it is in ``ranks``."""
+    import math
+
+    from kpn_core import train
+
+    pair_loss = train.pair_loss
+
+    def faulty(*args, **kwargs):
+        total, parts = pair_loss(*args, **kwargs)
+        return (total * math.inf, parts) if rank in ranks else (total, parts)
+
+    train.pair_loss = faulty
+
+
+def ddp_train_process(
+    rank: int, world: int, port: int, cfg, data: Path, out: Path, results, inf_ranks: frozenset = frozenset()
+) -> None:
     """One process of a gloo training job, as torchrun would start it; puts (rank, outcome) on ``results``."""
     import os
 
@@ -139,6 +156,7 @@ def ddp_train_process(rank: int, world: int, port: int, cfg, data: Path, out: Pa
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), OMP_NUM_THREADS="1")
     from kpn_core.train import train
 
+    infinite_loss_on(set(inf_ranks), rank)
     try:
         train(cfg, data, out, device="cpu", progress=False, threads=1)
         results.put((rank, "finished"))

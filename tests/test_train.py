@@ -13,9 +13,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from helpers import TINY_MODEL, ddp_train_process, free_port, tiny_config, write_tiny_dataset
+from helpers import TINY_MODEL, ddp_train_process, free_port, infinite_loss_on, tiny_config, write_tiny_dataset
 from safetensors.torch import load_file
 
+from kpn_core import train as train_module
 from kpn_core.checkpoint import load_model
 from kpn_core.cli import build_parser
 from kpn_core.cli import main as kpn_main
@@ -165,23 +166,29 @@ def test_ddp_two_processes_on_cpu(tiny, tmp_path):
         train(dataclasses.replace(read_run_config(run), steps=8), tiny, run, resume=True, progress=False, threads=1)
 
 
-def test_non_finite_loss_stops_the_run(tiny, tmp_path):
-    cfg = tiny_config(loss=LossConfig(pose=math.inf), log_every=1)  # inf x loss: inf or nan from the first step
+def test_non_finite_loss_stops_the_run(tiny, tmp_path, monkeypatch):
+    monkeypatch.setattr(train_module, "pair_loss", train_module.pair_loss)  # restored after the test
+    infinite_loss_on({0})
     with pytest.raises(FloatingPointError, match="non-finite training loss between steps 0 and 1"):
-        train(cfg, tiny, tmp_path / "run", progress=False, threads=1)
+        train(tiny_config(log_every=1), tiny, tmp_path / "run", progress=False, threads=1)
     assert not (tmp_path / "run" / "model.safetensors").exists()  # the first checkpoint would be at step 6
     # Before the first loss check: the diverged weights give non-finite keypoints.
     with pytest.raises(FloatingPointError, match="non-finite keypoints at step 1"):
-        train(dataclasses.replace(cfg, log_every=4), tiny, tmp_path / "run2", progress=False, threads=1)
+        train(tiny_config(log_every=4), tiny, tmp_path / "run2", progress=False, threads=1)
 
 
 @pytest.mark.slow
 def test_non_finite_loss_stops_every_ddp_process(tiny, tmp_path):
-    """Two gloo processes: both raise, neither is left waiting for the other in an all_reduce."""
+    """Two gloo processes, the loss infinite on rank 1 only: both stop at the same check.
+
+    With the check on rank 0 alone, rank 1 went on into the next gradient all_reduce
+    (where NCCL waits forever), and the run only failed a step later, on NaN weights.
+    """
     ctx = multiprocessing.get_context("spawn")
     results = ctx.Queue()
-    cfg, port = tiny_config(loss=LossConfig(pose=math.inf), log_every=1), free_port()
-    procs = [ctx.Process(target=ddp_train_process, args=(r, 2, port, cfg, tiny, tmp_path / "run", results))
+    cfg, port = tiny_config(log_every=1), free_port()
+    procs = [ctx.Process(target=ddp_train_process,
+                         args=(r, 2, port, cfg, tiny, tmp_path / "run", results, frozenset({1})))
              for r in range(2)]  # fmt: skip
     for p in procs:
         p.start()
