@@ -131,7 +131,7 @@ def from_dict(cls: type, data: Any, where: str = "") -> Any:
 
     JSON numbers and lists are accepted where the field wants a float or a tuple; anything
     else of the wrong type, and unknown keys, raise ValueError naming the field, e.g.
-    ``model.num_keypoints must be an int, got '10'``.
+    ``model.num_keypoints must be an integer, got '10'``.
     """
     if not isinstance(data, dict):
         name = where.rstrip(".") or cls.__name__
@@ -142,6 +142,11 @@ def from_dict(cls: type, data: Any, where: str = "") -> Any:
     if unknown:
         raise ValueError(f"unknown {cls.__name__} field {where}{unknown[0]!r} (fields: {', '.join(sorted(names))})")
     return cls(**{k: _typed(v, hints[k], f"{where}{k}") for k, v in data.items()})
+
+
+# How errors name the types (the words of check_train_numbers).
+_KIND = {int: "integer", float: "number", str: "string", bool: "boolean"}
+_KIND_A = {int: "an integer", float: "a number", str: "a string", bool: "true or false"}
 
 
 def _typed(value: Any, tp: Any, name: str) -> Any:
@@ -158,10 +163,11 @@ def _typed(value: Any, tp: Any, name: str) -> Any:
         item = typing.get_args(tp)[0]
         if isinstance(value, (list, tuple)) and all(_is(v, item) for v in value):
             return tuple(item(v) for v in value)
-        raise ValueError(f"{name} must be a list of {item.__name__}s, got {value!r}")
+        raise ValueError(f"{name} must be a list of {_KIND[item]}s, got {value!r}")
     if _is(value, tp):
         return tp(value)
-    raise ValueError(f"{name} must be {'an' if tp is int else 'a'} {tp.__name__}, got {value!r}")
+    raise ValueError(f"{name} must be {_KIND_A[tp]}, got {value!r}")
+
 
 
 def _is(value: Any, tp: type) -> bool:

@@ -288,20 +288,20 @@ def test_cli_layers_preset_config_file_and_flags(tmp_path):
     with pytest.raises(ValueError, match="lerning_rate"):
         resolve_config(parse("--config", str(cfg_file)))
     cfg_file.write_text(json.dumps({"steps": "100", "model": {"channels": 8}}))
-    with pytest.raises(ValueError, match=r"c.json: steps must be an int, got '100'$"):
+    with pytest.raises(ValueError, match=r"c.json: steps must be an integer, got '100'$"):
         resolve_config(parse("--config", str(cfg_file)))
 
 
 @pytest.mark.parametrize(
     "data, message",
     [
-        ({"steps": 10.0}, "steps must be an int, got 10.0"),
-        ({"steps": True}, "steps must be an int, got True"),
-        ({"supervised": 1}, "supervised must be a bool, got 1"),
-        ({"lr": "0.1"}, "lr must be a float, got '0.1'"),
-        ({"onet_checkpoint": 3}, "onet_checkpoint must be a str, got 3"),
-        ({"model": {"num_keypoints": "10"}}, "model.num_keypoints must be an int, got '10'"),
-        ({"model": {"dilations": [1, 2.5]}}, r"model.dilations must be a list of ints, got \[1, 2.5\]"),
+        ({"steps": 10.0}, "steps must be an integer, got 10.0"),
+        ({"steps": True}, "steps must be an integer, got True"),
+        ({"supervised": 1}, "supervised must be true or false, got 1"),
+        ({"lr": "0.1"}, "lr must be a number, got '0.1'"),
+        ({"onet_checkpoint": 3}, "onet_checkpoint must be a string, got 3"),
+        ({"model": {"num_keypoints": "10"}}, "model.num_keypoints must be an integer, got '10'"),
+        ({"model": {"dilations": [1, 2.5]}}, r"model.dilations must be a list of integers, got \[1, 2.5\]"),
         ({"model": 3}, "model must be a JSON object of ModelConfig fields, got 3"),
         ({"loss": {"pose_weight": 1.0}}, "unknown LossConfig field loss.'pose_weight'"),
     ],
