@@ -25,8 +25,8 @@ the number of workers), and object ids contain the seed, so another seed gives a
 disjoint set of procedural instances (a held-out test set is one more command).
 
 The pyrender renderer is kpn_core.renderer and the background photos kpn_core.photos;
-this module (about 500 lines) is the dataset generator itself: its config, the camera
-model, the per-instance jobs that worker processes run, and the preview sheet.
+this module is the dataset generator itself: its config, the camera model (with its
+domain randomisation), the per-instance jobs that worker processes run, and the preview.
 """
 
 from __future__ import annotations
