@@ -79,6 +79,9 @@ class LossConfig:
     variance: float = opt(0.5, "weight of the variance loss")
     separation_delta: float = opt(0.05, "separation threshold on the squared 3D distance (object units)")
     pose_noise: float = opt(0.1, "std of the Gaussian noise on both keypoint sets before Procrustes (object units)")
+    pose_draws: int = opt(
+        1, "pose-noise draws averaged per step (1 = the paper; more cuts the noise variance of the pose gradient)"
+    )
     landmarks: float = opt(1.0, "weight of the supervised baseline's L2 loss to the landmarks")
 
 
@@ -90,6 +93,7 @@ class TrainConfig:
     loss: LossConfig = field(default_factory=LossConfig)
     steps: int = opt(200_000, "optimisation steps")
     batch_size: int = opt(8, "pairs per step and process (the paper: 8 x 32 replicas)")
+    accumulate: int = opt(1, "micro-batches of --batch pairs per step (gradient accumulation: effective batch x this)")
     lr: float = opt(1e-3, "Adam learning rate (constant)")
     grad_clip: float = opt(5.0, "clip the global gradient norm to this")
     onet_mode: str = opt(
@@ -104,6 +108,12 @@ class TrainConfig:
     flag_switch_fraction: float = opt(
         0.225, "joint O-Net: fraction of steps fed the true orientation flag (paper: 45k of 200k)"
     )
+    flag_switch_accuracy: float | None = opt(
+        None,
+        "joint O-Net: after that fraction, keep the true flag until the O-Net's running training accuracy reaches "
+        "this (unset: switch at the fraction)",
+    )
+    onet_only: bool = opt(False, "train the orientation network alone (for a later --onet-mode pretrained run)")
     supervised: bool = opt(False, "baseline: L2 loss to the dataset's landmarks instead of the unsupervised losses")
     seed: int = opt(0, "seed of the weights, data order and pose noise")
     precision: str = opt("auto", "autocast precision; auto = bf16 where the hardware has it", TRAIN_PRECISIONS)
@@ -216,7 +226,7 @@ def validate_config(cfg: TrainConfig) -> None:
                 raise ValueError(f"{section}{f.name} must be one of {list(choices)}, got {getattr(obj, f.name)!r}")
     if cfg.onet_mode == "pretrained" and not cfg.onet_checkpoint:
         raise ValueError("onet_mode 'pretrained' needs onet_checkpoint (a model file whose O-Net is loaded and frozen)")
-    for name in ("steps", "batch_size", "log_every", "checkpoint_every", "val_every", "val_pairs"):
+    for name in ("steps", "batch_size", "accumulate", "log_every", "checkpoint_every", "val_every", "val_pairs"):
         if getattr(cfg, name) < 1:
             raise ValueError(f"{name} must be at least 1, got {getattr(cfg, name)}")
     if not (cfg.lr > 0 and cfg.grad_clip > 0):
@@ -227,6 +237,12 @@ def validate_config(cfg: TrainConfig) -> None:
         raise ValueError(f"num_workers must be >= 0, got {cfg.num_workers}")
     if cfg.trainable not in ("all", "heads", "bn"):
         raise ValueError(f"trainable must be all, heads or bn, got {cfg.trainable!r}")
+    if cfg.onet_only and (cfg.onet_mode != "joint" or cfg.supervised):
+        raise ValueError("onet_only trains the O-Net alone: it needs onet_mode 'joint' and not supervised")
+    if cfg.flag_switch_accuracy is not None and not 0.5 <= cfg.flag_switch_accuracy <= 1.0:
+        raise ValueError(f"flag_switch_accuracy must be in [0.5, 1] (or unset), got {cfg.flag_switch_accuracy}")
+    if cfg.loss.pose_draws < 1:
+        raise ValueError(f"loss.pose_draws must be at least 1, got {cfg.loss.pose_draws}")
     if not cfg.supervised and cfg.model.num_keypoints < 3:
         raise ValueError(f"the pose loss needs at least 3 keypoints, got num_keypoints={cfg.model.num_keypoints}")
 

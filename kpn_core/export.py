@@ -7,6 +7,7 @@ pixels, ``z`` (B, N), ``flag`` (B,) float 0/1; B, H and W are dynamic axes.
 The graph contains the O-Net and the flag (Greater + Cast), so one session call
 gives everything :func:`kpn_core.fast.compile_for_inference` gives.
 """
+
 from __future__ import annotations
 
 import copy
@@ -25,20 +26,20 @@ from .model import KeypointNet
 
 logger = logging.getLogger(__name__)
 
-OUTPUT_NAMES = ("uv", "z", "flag")
+OUTPUT_NAMES = ("uv", "z", "flag", "spread", "onet_uv")
 DEFAULT_OPSET = 17
 
 
 class _TupleOutputs(nn.Module):
-    """ONNX wants positional outputs: (uv, z, flag)."""
+    """ONNX wants positional outputs: :data:`OUTPUT_NAMES` in order."""
 
     def __init__(self, net: FastKeypointNet):
         super().__init__()
         self.net = net
 
-    def forward(self, images: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    def forward(self, images: Tensor) -> tuple[Tensor, ...]:
         out = self.net(images)
-        return out["uv"], out["z"], out["flag"]
+        return tuple(out[name] for name in OUTPUT_NAMES)
 
 
 def onnx_graph(model: KeypointNet) -> nn.Module:
@@ -144,7 +145,7 @@ class OnnxKeypointNet:
         self.session = ort.InferenceSession(src, opts, providers=["CPUExecutionProvider"])
 
     def __call__(self, images: Tensor) -> dict[str, Tensor]:
-        """images (B, 3, H, W) float32 -> dict ``uv`` (B, N, 2), ``z`` (B, N), ``flag`` (B,)."""
+        """images (B, 3, H, W) float32 -> dict of :data:`OUTPUT_NAMES` (as FastKeypointNet's)."""
         arr = images.detach().to("cpu", torch.float32).contiguous().numpy()
         outs = self.session.run(list(OUTPUT_NAMES), {"images": arr})
         return {name: torch.from_numpy(o) for name, o in zip(OUTPUT_NAMES, outs, strict=True)}

@@ -28,7 +28,7 @@ import torch
 from torch import Tensor
 
 from .export import onnx_inference_session  # imports onnxruntime only when a session opens
-from .fused import DEFAULT_FLAG_MARGIN_PX, DEFAULT_GUARD_PX, DEFAULT_TILE, FastKeypointNet
+from .fused import DEFAULT_FLAG_MARGIN_PX, DEFAULT_GUARD_PX, DEFAULT_TILE, FastKeypointNet, map_spread_px
 from .hardware import native_bf16
 from .model import KeypointNet
 
@@ -84,10 +84,12 @@ def compile_for_inference(
             does not pay for oneDNN primitive creation or ONNX Runtime's first run.
     Returns:
         fn(images (B, 3, H, W) float in [0, 1]) -> dict with ``uv`` (B, N, 2) pixels,
-        ``z`` (B, N) and ``flag`` (B,), float32 on ``device``.
+        ``z`` (B, N), ``flag`` (B,), ``spread`` (B, N) keypoint-map spreads in pixels and,
+        for a model with an O-Net, ``onet_uv`` (B, 2, 2), float32 on ``device``.
     """
     device = torch.device(device)
     precision = resolve_precision(precision, device)
+    has_onet = model.onet is not None
     if num_threads is not None:
         torch.set_num_threads(num_threads)
     if device.type == "cuda":
@@ -119,7 +121,11 @@ def compile_for_inference(
     def run(images: Tensor) -> dict[str, Tensor]:
         _check_images(images)
         out = net(images.to(device, torch.float32, non_blocking=True))
-        return {"uv": out["uv"].float(), "z": out["z"].float(), "flag": out["flag"].float()}
+        res = {k: out[k].float() for k in ("uv", "z", "flag")}
+        res["spread"] = (out["spread"] if "spread" in out else map_spread_px(out["prob"].float())).float()
+        if has_onet:
+            res["onet_uv"] = out["onet_uv"].float()
+        return res
 
     if warmup is not None:
         b, h, w = warmup

@@ -242,6 +242,7 @@ def shift_coefficients(maps_low: Tensor, maps_ref: Tensor, num_keypoints: int, m
     keep = map_spread_px(p_low) >= min_spread_px
     return shift[keep] / scale[keep]
 
+
 class FastKeypointNet(nn.Module):
     """Inference-only KeypointNet: same outputs as ``KeypointNet.forward`` in eval mode.
 
@@ -320,35 +321,42 @@ class FastKeypointNet(nn.Module):
         return float(coef.median()) if coef.numel() else 0.0
 
     def orientation_flag(self, x: Tensor, images: Tensor) -> Tensor:
-        """(B,) float 0/1 flags from the O-Net.
+        """(B,) float 0/1 flags from the O-Net (see :meth:`orientation`)."""
+        return self.orientation(x, images)[0]
+
+    def orientation(self, x: Tensor, images: Tensor) -> tuple[Tensor, Tensor]:
+        """Flags and front/back pixels from the O-Net.
 
         Args:
             x: (B, 3, H, W) images in ``self.dtype``, channels_last.
             images: the same images in float32 (for the float32 recheck).
+        Returns:
+            ``flag`` (B,) float 0/1 and ``onet_uv`` (B, 2, 2) float32 (zeros without an O-Net).
         """
         if self.onet is None:  # as KeypointNet.forward without an O-Net: constant flag channel
-            return torch.zeros(x.shape[0], device=x.device)
+            return torch.zeros(x.shape[0], device=x.device), torch.zeros(x.shape[0], 2, 2, device=x.device)
         uv = self.onet(x)
-        margin = uv[:, 0, 0] - uv[:, 1, 0]
         if self.onet_check is not None:
+            margin = uv[:, 0, 0] - uv[:, 1, 0]
             idx = (margin.abs() < self.flag_margin_px).nonzero().squeeze(1)
             self.last_rechecks["flag"] = len(idx)  # a device sync, but the flag decides everything downstream
             if len(idx):
-                uv32 = self.onet_check(images[idx].contiguous(memory_format=torch.channels_last))
-                margin = margin.index_put((idx,), uv32[:, 0, 0] - uv32[:, 1, 0])
-        return (margin > 0).float()
+                uv = uv.index_put((idx,), self.onet_check(images[idx].contiguous(memory_format=torch.channels_last)))
+        return (uv[:, 0, 0] > uv[:, 1, 0]).float(), uv
 
     def forward(self, images: Tensor) -> dict[str, Tensor]:
         """
         Args:
             images: (B, 3, H, W) float32 RGB in [0, 1].
         Returns:
-            ``uv`` (B, N, 2) pixels, ``z`` (B, N) camera depth and ``flag`` (B,), float32.
+            ``uv`` (B, N, 2) pixels, ``z`` (B, N) camera depth, ``flag`` (B,), ``spread`` (B, N)
+            map spreads in pixels (:func:`map_spread_px`) and ``onet_uv`` (B, 2, 2) (zeros
+            without an O-Net), float32.
         """
         B, _, H, W = images.shape
         N = self.num_keypoints
         x = images.to(self.dtype).contiguous(memory_format=torch.channels_last)
-        flag = self.orientation_flag(x, images)
+        flag, onet_uv = self.orientation(x, images)
         plane = flag.view(B, 1, 1, 1).expand(B, 1, H, W)
         x = torch.cat([images, plane], dim=1).contiguous(memory_format=torch.channels_last)
         maps = self.maps(x.to(self.dtype))  # (B, 2N, H, W) float32
@@ -361,4 +369,4 @@ class FastKeypointNet(nn.Module):
                 maps = maps.index_put((idx,), self.maps_check(x[idx]))
                 prob = prob.index_put((idx,), spatial_softmax(maps[idx, :N]))
         z = (prob * (maps[:, N:] + self.depth_offset)).sum(dim=(-2, -1))
-        return {"uv": expected_uv(prob), "z": z, "flag": flag}
+        return {"uv": expected_uv(prob), "z": z, "flag": flag, "spread": map_spread_px(prob), "onet_uv": onet_uv}

@@ -14,6 +14,7 @@ averaged.
 ``total_loss`` combines the unsupervised terms with the paper's weights;
 ``supervised_loss`` is the baseline's L2 loss to ground-truth landmarks.
 """
+
 from __future__ import annotations
 
 import torch
@@ -158,27 +159,42 @@ def estimate_rotation(points_a: Tensor, points_b: Tensor) -> Tensor:
 
 
 def pose_loss(
-    points_a: Tensor, points_b: Tensor, R_b_a: Tensor, noise_std: float, generator: torch.Generator | None = None
+    points_a: Tensor,
+    points_b: Tensor,
+    R_b_a: Tensor,
+    noise_std: float,
+    generator: torch.Generator | None = None,
+    draws: int = 1,
 ) -> Tensor:
     """Relative-pose loss (paper Sec. 4.2): angle between Procrustes and true rotation.
 
     Gaussian noise of std ``noise_std`` (object units) is added to both keypoint
     sets before the alignment, which keeps the problem well posed and rewards
-    keypoints that are spread out.
+    keypoints that are spread out. With ``draws`` > 1 the loss is the mean over that
+    many independent noise draws: the same expected loss as one draw (the paper's),
+    with ``draws`` times less of the variance the noise adds to its gradient. At the
+    collapsed start of training that variance is most of the gradient's, so small
+    batches learn as if they were larger (docs/results.md).
 
     Args:
         points_a, points_b: (B, N, 3) keypoints in cameras a and b.
         R_b_a: (B, 3, 3) true rotation of camera a's frame into camera b's.
-        noise_std: noise std; 0 disables it.
+        noise_std: noise std; 0 disables it (and makes ``draws`` irrelevant).
         generator: random source for the noise (the trainer passes its own so a
             resumed run draws the same noise).
+        draws: independent noise draws averaged, at least 1.
     Returns:
-        () mean angle in radians.
+        () mean angle in radians over the batch and the draws.
     """
+    if draws < 1:
+        raise ValueError(f"draws must be at least 1, got {draws}")
     if noise_std > 0:
-        noise = torch.randn((2,) + points_a.shape, generator=generator, device=points_a.device, dtype=points_a.dtype)
-        points_a = points_a + noise_std * noise[0]
-        points_b = points_b + noise_std * noise[1]
+        noise = torch.randn(
+            (draws, 2) + points_a.shape, generator=generator, device=points_a.device, dtype=points_a.dtype
+        )  # (D, 2, B, N, 3)
+        points_a = (points_a + noise_std * noise[:, 0]).flatten(0, 1)  # (D * B, N, 3)
+        points_b = (points_b + noise_std * noise[:, 1]).flatten(0, 1)
+        R_b_a = R_b_a.expand((draws,) + R_b_a.shape).flatten(0, 1)
     R_hat = estimate_rotation(points_a, points_b)
     return rotation_angle_loss(R_hat, R_b_a.double()).mean().to(points_a.dtype)
 
@@ -270,7 +286,8 @@ def landmark_loss(uv: Tensor, z: Tensor, landmarks_cam: Tensor, K: Tensor, image
 # ----------------------------------------------------------------------------- combiners
 
 
-def _orientation_term(out_a: dict, out_b: dict, batch: dict, hw: tuple[int, int]) -> Tensor:
+def orientation_term(out_a: dict, out_b: dict, batch: dict, hw: tuple[int, int]) -> Tensor:
+    """O-Net loss of both views of a pair batch (``onet_uv`` outputs against ``onet_uv_a/b``); images (H, W)."""
     return orientation_loss(out_a["onet_uv"], batch["onet_uv_a"], hw) + orientation_loss(
         out_b["onet_uv"], batch["onet_uv_b"], hw
     )
@@ -303,7 +320,7 @@ def total_loss(
     p_a = keypoints_3d(out_a["uv"], out_a["z"], batch["K_a"])
     p_b = keypoints_3d(out_b["uv"], out_b["z"], batch["K_b"])
     parts = {
-        "pose": pose_loss(p_a, p_b, batch["T_b_a"][:, :3, :3], cfg.pose_noise, generator),
+        "pose": pose_loss(p_a, p_b, batch["T_b_a"][:, :3, :3], cfg.pose_noise, generator, cfg.pose_draws),
         "consistency": consistency_loss(
             out_a["uv"], out_a["z"], out_b["uv"], out_b["z"], batch["K_a"], batch["K_b"], batch["T_b_a"], hw
         ),
@@ -312,7 +329,7 @@ def total_loss(
         "variance": variance_loss(out_a["prob"], out_a["uv"]) + variance_loss(out_b["prob"], out_b["uv"]),
     }
     if orientation and "onet_uv" in out_a:
-        parts["orientation"] = _orientation_term(out_a, out_b, batch, hw)
+        parts["orientation"] = orientation_term(out_a, out_b, batch, hw)
     total = sum(getattr(cfg, name) * value for name, value in parts.items())
     return total, parts
 
@@ -337,7 +354,7 @@ def supervised_loss(
         + landmark_loss(out_b["uv"], out_b["z"], batch["landmarks_b"], batch["K_b"], hw)
     }
     if orientation and "onet_uv" in out_a:
-        parts["orientation"] = _orientation_term(out_a, out_b, batch, hw)
+        parts["orientation"] = orientation_term(out_a, out_b, batch, hw)
     total = sum(getattr(cfg, name) * value for name, value in parts.items())
     return total, parts
 
@@ -353,5 +370,6 @@ __all__ = [
     "orientation_loss",
     "landmark_loss",
     "total_loss",
+    "orientation_term",
     "supervised_loss",
 ]

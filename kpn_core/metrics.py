@@ -139,6 +139,35 @@ def rotation_errors_deg(
     return pair_rotation_errors_deg(*(np.concatenate(x) for x in (points_a, points_b, T_b_a)))
 
 
+@torch.no_grad()
+def onet_flag_accuracy(
+    model: KeypointNet, data: PairDataset, device: torch.device, max_pairs: int | None = None, batch_size: int = 16
+) -> float | None:
+    """Share of the views of (evenly spaced) pairs whose O-Net flag is right.
+
+    None without an O-Net or without true flags (data not in a canonical frame).
+    """
+    if model.onet is None or not data.canonical:
+        return None
+    was_training = model.training
+    model.eval()
+    n = len(data)
+    idx = (
+        list(range(n))
+        if max_pairs is None or max_pairs >= n
+        else torch.linspace(0, n - 1, max_pairs).round().long().tolist()
+    )
+    right = total = 0
+    for batch in DataLoader(torch.utils.data.Subset(data, idx), batch_size=batch_size, shuffle=False):
+        batch = to_device(batch, device, channels_last=False)
+        for tag in ("a", "b"):
+            uv = model.onet(batch[f"image_{tag}"])["uv"]
+            right += int(((uv[:, 0, 0] > uv[:, 1, 0]).float() == batch[f"flag_{tag}"]).sum())
+            total += uv.shape[0]
+    model.train(was_training)
+    return right / total
+
+
 def summarize_errors(errors_deg: np.ndarray) -> dict[str, float]:
     """Training's validation figures: ``pairs``, ``mean_deg`` and ``median_deg`` of :func:`rotation_error_summary`."""
     s = rotation_error_summary(errors_deg)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -68,3 +69,47 @@ def pose_covariance(points_a: np.ndarray, T_b_a: np.ndarray, residual_rms: float
 def _skew(v: np.ndarray) -> np.ndarray:
     x, y, z = v
     return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+
+
+# Floors of the pose covariance: keypoints are estimated to about half a pixel, so no
+# pose is known better than this, even when the alignment residual is zero.
+COV_FLOOR_TRANSLATION = 1e-4  # object units^2 (0.01 units std)
+COV_FLOOR_ROTATION = math.radians(0.5) ** 2  # rad^2
+
+
+def inflate_for_flip(cov: np.ndarray, flip_probability: float) -> np.ndarray:
+    """A pose covariance that accounts for a possible orientation flip, and never reaches zero.
+
+    A wrong orientation flag mirrors the keypoint order, which turns the pose by about
+    180 degrees: with probability ``p`` the rotation error is ~pi, so each rotation
+    variance grows by ``p * pi^2`` (the second moment of that mixture component). The
+    floors :data:`COV_FLOOR_TRANSLATION` and :data:`COV_FLOOR_ROTATION` are added to
+    the diagonal.
+
+    Args:
+        cov: (6, 6) covariance (tx, ty, tz, rx, ry, rz).
+        flip_probability: in [0, 1], e.g. ``1 - flag_score`` (for a relative pose of two
+            views: the probability that their flags disagree).
+    Returns:
+        (6, 6) symmetric positive definite covariance.
+    """
+    p = float(np.clip(flip_probability, 0.0, 1.0))
+    out = 0.5 * (np.asarray(cov, np.float64) + np.asarray(cov, np.float64).T)
+    out[np.diag_indices(3)] += COV_FLOOR_TRANSLATION
+    rot = np.arange(3, 6)
+    out[rot, rot] += COV_FLOOR_ROTATION + p * math.pi**2
+    return out
+
+
+def object_pose_covariance(
+    template: np.ndarray, cam_from_object: np.ndarray, residual_rms: float, flip_probability: float
+) -> np.ndarray:
+    """Covariance of an object pose fitted to the keypoint template (kpn_core.object_pose).
+
+    :func:`pose_covariance` of the template (the "view a" points, in the object frame)
+    aligned to the camera-frame keypoints, inflated by :func:`inflate_for_flip`.
+
+    Returns:
+        (6, 6) covariance (tx, ty, tz, rx, ry, rz) in the camera frame, object units and radians.
+    """
+    return inflate_for_flip(pose_covariance(template, cam_from_object, residual_rms), flip_probability)

@@ -28,6 +28,7 @@ has focal length ``f`` (geometric mean of fx, fy at S x S) sees the same pixels 
 ``f / f_train`` times that depth, so ``z = z_net * f / f_train`` (``depth_scale``).
 Units are object units (the canonical object's longest side is 2), not metres.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -43,12 +44,15 @@ import numpy as np
 import torch
 
 from .checkpoint import load_model
+from .confidence import ConfidenceModel, confidence_features
 from .config import DEFAULT_FOV_DEG
 from .data import read_rgb
 from .fast import compile_for_inference
 from .geometry import crop_intrinsics, intrinsics_from_fov, scale_intrinsics, unproject
 from .hardware import resolve_device
 from .model import KeypointNet
+from .object_pose import object_pose, template_from_info
+from .pose import object_pose_covariance
 
 log = logging.getLogger(__name__)
 
@@ -167,6 +171,14 @@ class Prediction:
         depth_scale: ``f / f_train`` applied to the network's depth (see module doc).
         image_size: (H, W) of the input image.
         uv_model: (N, 2) keypoint pixels in the S x S network input.
+        confidence: in [0, 1], ``object_score * flag_score`` (kpn_core.confidence): whether
+            an object of the model's category is in the crop and its keypoints can be trusted.
+        object_score: probability that the crop shows an object of the category.
+        flag_score: probability that the O-Net's orientation flag is right (1 without an O-Net).
+        object_pose: (4, 4) ``cam_from_object`` in the camera of ``K`` (object units), from
+            the model's keypoint template (kpn_core.object_pose); None without a template.
+        object_pose_cov: (6, 6) its covariance, (tx, ty, tz, rx, ry, rz) as ROS
+            PoseWithCovariance (:func:`kpn_core.pose.object_pose_covariance`); None without a template.
     """
 
     uv: np.ndarray
@@ -179,6 +191,11 @@ class Prediction:
     depth_scale: float
     image_size: tuple[int, int]
     uv_model: np.ndarray = field(repr=False)
+    confidence: float = 1.0
+    object_score: float = 1.0
+    flag_score: float = 1.0
+    object_pose: np.ndarray | None = None
+    object_pose_cov: np.ndarray | None = field(default=None, repr=False)
 
     @property
     def num_keypoints(self) -> int:
@@ -193,7 +210,16 @@ class Prediction:
         """
         if not factor > 0:
             raise ValueError(f"scale factor must be positive, got {factor}")
-        return dataclasses.replace(self, z=self.z * factor, points_cam=self.points_cam * factor)
+        pose, cov = self.object_pose, self.object_pose_cov
+        if pose is not None:
+            pose = pose.copy()
+            pose[:3, 3] *= factor
+            cov = cov.copy()
+            cov[:3, :] *= factor
+            cov[:, :3] *= factor
+        return dataclasses.replace(
+            self, z=self.z * factor, points_cam=self.points_cam * factor, object_pose=pose, object_pose_cov=cov
+        )
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dict (plain lists and numbers)."""
@@ -207,6 +233,11 @@ class Prediction:
             "intrinsics_source": self.intrinsics_source,
             "crop": [int(c) for c in self.crop],
             "depth_scale": float(self.depth_scale),
+            "confidence": float(self.confidence),
+            "object_score": float(self.object_score),
+            "flag_score": float(self.flag_score),
+            "object_pose": None if self.object_pose is None else self.object_pose.tolist(),
+            "object_pose_cov": None if self.object_pose_cov is None else self.object_pose_cov.tolist(),
         }
 
 
@@ -268,6 +299,9 @@ class Detector:
         self.size = int(model.cfg.image_size)
         self.num_keypoints = int(model.cfg.num_keypoints)
         self.K_model = default_model_intrinsics(self.size, self.info)
+        self.template = template_from_info(self.info, self.num_keypoints)  # (N, 3) float64, or None
+        self.confidence_model = ConfidenceModel.from_info(self.info)
+        self.confidence_threshold = float(self.confidence_model.threshold)
         self._fn = compile_for_inference(model, self.device, precision)
 
     @classmethod
@@ -328,6 +362,7 @@ class Detector:
             batch = np.stack([crop_and_resize(img, box, self.size) for img, _, box in chunk])
             x = torch.from_numpy(batch).permute(0, 3, 1, 2).float().div_(255.0)  # (B, 3, S, S)
             res = self._fn(x)
+            scores = self._scores(res)
             uv, z, flag = (res[k].detach().cpu().double().numpy() for k in ("uv", "z", "flag"))
             bad = ~(np.isfinite(uv).all(axis=(1, 2)) & np.isfinite(z).all(axis=1) & np.isfinite(flag))
             if bad.any():
@@ -336,8 +371,34 @@ class Detector:
                     f"(are its weights finite?)"
                 )
             for j, (img, K, box) in enumerate(chunk):
-                out.append(self._finish(uv[j], z[j], flag[j], img.shape[:2], K, box))
+                pred = self._finish(uv[j], z[j], flag[j], img.shape[:2], K, box)
+                out.append(self._with_trust(pred, {k: float(v[j]) for k, v in scores.items()}))
         return out
+
+    def _scores(self, res: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """Confidence scores of a batch of network outputs (at the network's input resolution)."""
+        B = res["uv"].shape[0]
+        K = torch.from_numpy(self.K_model).expand(B, 3, 3)
+        feats = confidence_features(
+            res["uv"].cpu(),
+            res["z"].cpu(),
+            res["spread"].cpu(),
+            res["onet_uv"].cpu() if "onet_uv" in res else None,
+            K,
+            self.size,
+            self.template,
+            self.model.cfg.depth_offset,
+        )
+        return self.confidence_model.scores(feats)
+
+    def _with_trust(self, pred: Prediction, scores: dict[str, float]) -> Prediction:
+        """The prediction with its scores and, when the model has a template, its object pose."""
+        pose = cov = None
+        if self.template is not None:
+            T, rms = object_pose(torch.from_numpy(pred.points_cam), self.template)
+            pose = T.numpy()
+            cov = object_pose_covariance(self.template.numpy(), pose, float(rms), 1.0 - scores["flag_score"])
+        return dataclasses.replace(pred, **scores, object_pose=pose, object_pose_cov=cov)
 
     def _finish(self, uv_model: np.ndarray, z_net: np.ndarray, flag: float, hw, K_input, box: Crop) -> Prediction:
         if K_input is None:
@@ -384,7 +445,3 @@ def default_model_intrinsics(size: int, info: dict | None = None) -> np.ndarray:
         return _check_K(info["intrinsics"], "checkpoint info 'intrinsics'")
     fov = float(info.get("fov_deg", DEFAULT_FOV_DEG))
     return intrinsics_from_fov(fov, size, size).numpy()
-
-
-
-

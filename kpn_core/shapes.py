@@ -176,7 +176,9 @@ def _car(rng: np.random.Generator) -> tuple[list[_Part], np.ndarray]:
     z0, z1 = clear, clear + hb
     # Top of the vertical front/rear faces (the lamps sit on them), above the axles.
     zf = max(z0 + hb * rng.uniform(0.5, 0.75), r + 0.15)
-    hood, trunk = rng.uniform(0.1, 0.35), rng.uniform(0.05, 0.3)  # slopes of the body's top edges
+    # Slopes of the body's top edges: the bonnet's front edge is rounded off more than the boot's,
+    # one of the front/back cues real cars give (the O-Net needs them, docs/results.md).
+    hood, trunk = rng.uniform(0.2, 0.4), rng.uniform(0.03, 0.18)
     tuck = rng.uniform(0.0, 0.08)  # top of the body slightly narrower than the bottom
     y, yt = W / 2, W / 2 - tuck
     body = _hull(
@@ -185,12 +187,14 @@ def _car(rng: np.random.Generator) -> tuple[list[_Part], np.ndarray]:
         + [[-L / 2 + trunk, sy * yt, z1] for sy in (-1, 1)]
     )
     # Cabin: a trapezoid prism (windscreen and rear window sloped); its placement
-    # along x and its length make sedans, hatchbacks and vans.
+    # along x and its length make sedans, hatchbacks and vans. As on real cars, the
+    # cabin sits behind the middle (bonnet longer than boot) and the windscreen is
+    # raked more than the rear window: front/back cues for the orientation network.
     hc = rng.uniform(0.35, 0.65)
-    cab_len = L * rng.uniform(0.38, 0.62)
-    cab_c = L * rng.uniform(-0.12, 0.05)
+    cab_len = L * rng.uniform(0.38, 0.58)
+    cab_c = L * rng.uniform(-0.16, -0.04)
     b0, b1 = cab_c - cab_len / 2, cab_c + cab_len / 2
-    ws, rw = cab_len * rng.uniform(0.12, 0.3), cab_len * rng.uniform(0.05, 0.3)  # windscreen / rear window run
+    ws, rw = cab_len * rng.uniform(0.24, 0.38), cab_len * rng.uniform(0.04, 0.16)  # windscreen / rear window run
     yc, yr = yt - rng.uniform(0.02, 0.08), yt - rng.uniform(0.1, 0.22)
     z2 = z1 + hc
     roof = [[b1 - ws, yr, z2], [b1 - ws, -yr, z2], [b0 + rw, yr, z2], [b0 + rw, -yr, z2]]
@@ -226,6 +230,9 @@ def _car(rng: np.random.Generator) -> tuple[list[_Part], np.ndarray]:
     lz = max(zf - lh / 2 - (zf - z0) * rng.uniform(0.05, 0.2), r + lh / 2 + 0.01)  # lamps above the axles
     ly = y - lw / 2 - W * rng.uniform(0.03, 0.1)
     head, tail = np.array([1.0, 0.97, 0.8]), np.array([0.85, 0.05, 0.05])
+    # A dark grille between the headlights (front only): another front/back cue.
+    gw = 2 * ly - lw - W * rng.uniform(0.02, 0.08)
+    parts.append(_Part(_box([ld, max(gw, 0.2), lh * 0.8], [L / 2 + ld / 2 - 0.015, 0.0, lz]), np.full(3, 0.05), "grid"))
     lamp_lm = []
     for sx, col in ((1, head), (-1, tail)):
         for sy in (1, -1):

@@ -19,6 +19,7 @@ benchmark and anyone building their own loop.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
@@ -39,9 +40,10 @@ from .data import PairBatchSampler, PairDataset, to_device
 from .distributed import Dist, any_process, init_distributed
 from .files import OutputLock, write_text
 from .hardware import autocast_dtype, resolve_device
-from .losses import supervised_loss, total_loss
-from .metrics import rotation_errors_deg, summarize_errors
+from .losses import orientation_term, supervised_loss, total_loss
+from .metrics import onet_flag_accuracy, rotation_errors_deg, summarize_errors
 from .model import KeypointNet, forward_pair
+from .object_pose import template_from_views, template_to_info
 from .run_files import (
     CONFIG_FILE,
     LOG_FILE,
@@ -88,22 +90,52 @@ def set_train_mode(model: KeypointNet, cfg: TrainConfig) -> None:
         model.backbone.eval()
 
 
-def uses_true_flag(step: int, cfg: TrainConfig) -> bool:
+def uses_true_flag(step: int, cfg: TrainConfig, switched_at: int | None = None) -> bool:
     """Whether step ``step`` feeds the ground-truth orientation flag to the keypoint net.
 
     Joint O-Net training feeds the true flag for the first ``flag_switch_fraction``
     of the steps and the O-Net's prediction afterwards (the reference code's
-    annealed mix is rounded to 0/1, i.e. a hard switch). A pretrained O-Net is used
-    from the start; without an O-Net the flag channel is constant.
+    annealed mix is rounded to 0/1, i.e. a hard switch). With
+    ``flag_switch_accuracy`` set, the switch waits further, until the loop has seen
+    the O-Net's running accuracy pass it (``switched_at``: the step it happened,
+    None: not yet). A pretrained O-Net is used from the start; without an O-Net the
+    flag channel is constant.
     """
-    return cfg.onet_mode == "joint" and step < round(cfg.flag_switch_fraction * cfg.steps)
+    if cfg.onet_mode != "joint":
+        return False
+    if step < round(cfg.flag_switch_fraction * cfg.steps):
+        return True
+    return cfg.flag_switch_accuracy is not None and (switched_at is None or step < switched_at)
+
+
+def flag_accuracy(onet_uv: Tensor, flag: Tensor) -> Tensor:
+    """Share of views whose O-Net flag (front right of back) equals the true ``flag``.
+
+    Args:
+        onet_uv: (B, 2, 2) predicted front/back pixel positions; flag: (B,) 0/1.
+    Returns:
+        () float in [0, 1].
+    """
+    return ((onet_uv[:, 0, 0] > onet_uv[:, 1, 0]).float() == flag).float().mean()
+
+
+def forward_onet_pair(model: nn.Module, batch: dict[str, Tensor]) -> tuple[dict, dict]:
+    """The O-Net alone on both views (``onet_only`` stage): dicts with ``onet_uv`` (B, 2, 2) float32."""
+    net = model.module if hasattr(model, "module") else model
+    images = torch.cat([batch["image_a"], batch["image_b"]])
+    uv = net.onet(images)["uv"].float()
+    B = batch["image_a"].shape[0]
+    return {"onet_uv": uv[:B]}, {"onet_uv": uv[B:]}
 
 
 def pair_loss(
     out_a: dict, out_b: dict, batch: dict, cfg: TrainConfig, generator: torch.Generator | None
 ) -> tuple[Tensor, dict[str, Tensor]]:
-    """The run's objective: unsupervised (paper) or supervised baseline."""
+    """The run's objective: unsupervised (paper), supervised baseline, or the O-Net's alone."""
     train_onet = cfg.onet_mode == "joint"
+    if cfg.onet_only:
+        parts = {"orientation": orientation_term(out_a, out_b, batch, tuple(batch["image_a"].shape[-2:]))}
+        return cfg.loss.orientation * parts["orientation"], parts
     if cfg.supervised:
         return supervised_loss(out_a, out_b, batch, cfg.loss, orientation=train_onet)
     return total_loss(out_a, out_b, batch, cfg.loss, generator=generator, orientation=train_onet)
@@ -119,38 +151,63 @@ def noise_generator(seed: int, rank: int, step: int, device: torch.device) -> to
 def train_step(
     model: nn.Module,
     optimizer: torch.optim.Optimizer,
-    batch: dict[str, Tensor],
+    batch: dict[str, Tensor] | list[dict[str, Tensor]],
     step: int,
     cfg: TrainConfig,
     amp_dtype: torch.dtype | None = None,
     rank: int = 0,
+    true_flag: bool | None = None,
 ) -> dict[str, Tensor]:
     """One optimisation step: forward both views, loss, backward, clip, Adam.
+
+    With a list of batches (gradient accumulation) the gradient is the mean of the
+    micro-batches' gradients, as one batch of their total size would give (batch
+    norm statistics stay per micro-batch). Under DDP only the last micro-batch
+    all-reduces.
 
     Args:
         model: KeypointNet (or its DDP wrapper) in training mode.
         optimizer: over the trainable parameters.
-        batch: a PairDataset batch already on the model's device.
+        batch: a PairDataset batch already on the model's device, or a list of them.
         step: global step index (selects the flag source and the pose noise).
         cfg: the run's config.
         amp_dtype: autocast dtype for the network, or None for float32.
         rank: process rank (decorrelates the pose noise across processes).
+        true_flag: feed the true orientation flag (None: :func:`uses_true_flag` of the step).
     Returns:
-        detached scalars: ``loss``, each loss part and ``grad_norm`` (before clipping).
+        detached scalars, means over the micro-batches: ``loss``, each loss part,
+        ``onet_accuracy`` (when the O-Net ran) and ``grad_norm`` (before clipping).
     """
-    device = batch["image_a"].device
-    with torch.autocast(device.type, dtype=amp_dtype or torch.float32, enabled=amp_dtype is not None):
-        out_a, out_b = forward_pair(model, batch, uses_true_flag(step, cfg))
-    try:
-        total, parts = pair_loss(out_a, out_b, batch, cfg, noise_generator(cfg.seed, rank, step, device))
-    except torch.linalg.LinAlgError:  # the CPU SVD of Procrustes refuses non-finite keypoints
-        raise FloatingPointError(f"non-finite keypoints at step {step}: the weights have diverged") from None
+    batches = batch if isinstance(batch, list) else [batch]
+    if true_flag is None:
+        true_flag = uses_true_flag(step, cfg)
+    device = batches[0]["image_a"].device
+    generator = noise_generator(cfg.seed, rank, step, device)
     optimizer.zero_grad(set_to_none=True)
-    total.backward()
+    sums: dict[str, Tensor] = {}
+    for i, micro in enumerate(batches):
+        last = i == len(batches) - 1
+        sync = contextlib.nullcontext() if last or not hasattr(model, "no_sync") else model.no_sync()
+        with sync:
+            with torch.autocast(device.type, dtype=amp_dtype or torch.float32, enabled=amp_dtype is not None):
+                if cfg.onet_only:
+                    out_a, out_b = forward_onet_pair(model, micro)
+                else:
+                    out_a, out_b = forward_pair(model, micro, true_flag)
+            try:
+                total, parts = pair_loss(out_a, out_b, micro, cfg, generator)
+            except torch.linalg.LinAlgError:  # the CPU SVD of Procrustes refuses non-finite keypoints
+                raise FloatingPointError(f"non-finite keypoints at step {step}: the weights have diverged") from None
+            (total / len(batches)).backward()
+        if "onet_uv" in out_a:
+            acc = flag_accuracy(out_a["onet_uv"], micro["flag_a"]) + flag_accuracy(out_b["onet_uv"], micro["flag_b"])
+            parts = {**parts, "onet_accuracy": 0.5 * acc}
+        for k, v in {"loss": total, **parts}.items():
+            sums[k] = sums.get(k, 0.0) + v.detach() / len(batches)
     params = [p for group in optimizer.param_groups for p in group["params"]]
     grad_norm = torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
     optimizer.step()
-    return {"loss": total.detach(), **{k: v.detach() for k, v in parts.items()}, "grad_norm": grad_norm.detach()}
+    return {**sums, "grad_norm": grad_norm.detach()}
 
 
 @dataclass
@@ -165,6 +222,8 @@ class TrainResult:
 
 def _loss_names(cfg: TrainConfig) -> list[str]:
     joint = cfg.onet_mode == "joint"
+    if cfg.onet_only:
+        return ["orientation"]
     if cfg.supervised:
         return ["landmarks"] + (["orientation"] if joint else [])
     return ["pose", "consistency", "separation", "silhouette", "variance"] + (["orientation"] if joint else [])
@@ -180,7 +239,7 @@ def _check_data(data: PairDataset, cfg: TrainConfig, where: str) -> None:
                 f"{where}: the dataset has {n} landmarks; supervised training needs num_keypoints = {n} "
                 f"(got {cfg.model.num_keypoints})"
             )
-    if cfg.onet_mode == "joint" and not data.canonical:
+    if (cfg.onet_mode == "joint" or cfg.onet_only) and not data.canonical:
         raise ValueError(
             f"{where}: training the O-Net needs rendered data in a canonical object frame "
             f"(source 'render'); use onet_mode 'pretrained' or 'none'"
@@ -250,6 +309,22 @@ def train(
 RUN_ENTRIES = {CONFIG_FILE, LOG_FILE, MODEL_FILE, STATE_FILE, "tb"}
 
 
+def validation_columns(v: dict[str, Any]) -> dict[str, float]:
+    """log.csv columns of a validation summary."""
+    names = {"median_deg": "val_median_deg", "mean_deg": "val_mean_deg", "onet_accuracy": "val_onet_accuracy"}
+    return {col: v[key] for key, col in names.items() if key in v}
+
+
+def describe_validation(v: dict[str, Any]) -> str:
+    """One line for the log: the median rotation error and/or the O-Net's flag accuracy."""
+    parts = []
+    if "median_deg" in v:
+        parts.append(f"median rotation error {v['median_deg']:.1f} deg")
+    if "onet_accuracy" in v:
+        parts.append(f"O-Net flag accuracy {100 * v['onet_accuracy']:.1f}%")
+    return ", ".join(parts) or "no validation figures"
+
+
 def dataset_facts(meta: dict) -> dict:
     """What a resumed run's data must share with the data it was started on."""
     return {
@@ -295,6 +370,9 @@ def _build_model(cfg: TrainConfig, dev: torch.device) -> tuple[KeypointNet, torc
     model.to(dev)
     if cfg.channels_last:
         model.to(memory_format=torch.channels_last)
+    if cfg.onet_only:  # the keypoint network is not trained (nor run) in this stage
+        for name, p in model.named_parameters():
+            p.requires_grad_(name.startswith("onet."))
     optimizer = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=cfg.lr, betas=(0.9, 0.999))
     return model, optimizer
 
@@ -328,7 +406,7 @@ class _Log:
             if not resumed:
                 write_text(run / CONFIG_FILE, json.dumps(to_dict(cfg), indent=2) + "\n")
             columns = ["step", "epoch", "elapsed_s", "images_per_s", "loss", *_loss_names(cfg), "grad_norm",
-                       "true_flag", "val_median_deg", "val_mean_deg"]  # fmt: skip
+                       "true_flag", "onet_accuracy", "val_median_deg", "val_mean_deg", "val_onet_accuracy"]  # fmt: skip
             self.csv = CsvLog(run / LOG_FILE, columns, keep_until_step=start_step if resumed else None)
             self.tb = tensorboard_writer(run)
         self.bar = tqdm(total=cfg.steps, initial=start_step, desc="train", disable=not (progress and ddp.is_main),
@@ -340,24 +418,26 @@ class _Log:
             return
         if val is not None:
             self.last_val = val
-            row.update(val_median_deg=val["median_deg"], val_mean_deg=val["mean_deg"])
+            row.update(validation_columns(val))
         self.csv.append(row)
         if self.tb is not None:
             for k, v in row.items():
                 if isinstance(v, float) and k != "elapsed_s":
                     self.tb.add_scalar(k, v, row["step"])
 
-    def window(self, step: int, epoch: int, window: _Window, elapsed: float, val: dict[str, float] | None) -> None:
+    def window(
+        self, step: int, epoch: int, window: _Window, elapsed: float, val: dict[str, float] | None, true_flag: bool
+    ) -> None:
         """The row and progress-bar figures of the log window that ends at ``step``."""
         means, seconds = window.means(), max(time.perf_counter() - window.start, 1e-9)
-        images_per_s = 2 * self.cfg.batch_size * self.ddp.world_size * window.steps / seconds
-        true_flag = int(uses_true_flag(step - 1, self.cfg))
+        images_per_s = 2 * self.cfg.batch_size * self.cfg.accumulate * self.ddp.world_size * window.steps / seconds
+        true_flag = int(true_flag)
         self.row({"step": step, "epoch": epoch, "elapsed_s": elapsed, "images_per_s": images_per_s,
                   "true_flag": true_flag, **means}, val)  # fmt: skip
         postfix = {"loss": f"{means['loss']:.3f}"}
         if "pose" in means:
             postfix["pose"] = f"{math.degrees(means['pose']):.1f}deg"
-        if self.last_val is not None:
+        if self.last_val is not None and "median_deg" in self.last_val:
             postfix["val"] = f"{self.last_val['median_deg']:.1f}deg"
         self.bar.set_postfix(postfix)
 
@@ -393,10 +473,12 @@ def _train(
 
     model, optimizer = _build_model(cfg, dev)
     start_step, elapsed0, val_history = 0, 0.0, []
+    switched_at, onet_acc_ema = None, 0.5  # flag switch (joint mode) and the O-Net's running training accuracy
     if state is not None:
         model.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
         start_step, elapsed0, val_history = state["step"], state["elapsed_s"], list(state["val_history"])
+        switched_at, onet_acc_ema = state.get("flag_switched_at"), state.get("onet_accuracy_ema", 0.5)
         set_rng_state(state["rng"])
         log.info("resuming %s at step %d", run, start_step)
     net: nn.Module = model
@@ -406,7 +488,10 @@ def _train(
     amp = autocast_dtype(cfg.precision, dev)
     if dev.type == "cuda":
         torch.backends.cudnn.benchmark = True
-    sampler = PairBatchSampler(len(train_data), cfg.batch_size, cfg.seed, ddp.rank, ddp.world_size, start_step)
+    # one step = cfg.accumulate micro-batches of cfg.batch_size pairs
+    sampler = PairBatchSampler(
+        len(train_data), cfg.batch_size, cfg.seed, ddp.rank, ddp.world_size, start_step * cfg.accumulate
+    )
     loader = DataLoader(train_data, batch_sampler=sampler, num_workers=cfg.num_workers,
                         pin_memory=dev.type == "cuda", persistent_workers=False)  # fmt: skip
 
@@ -417,21 +502,30 @@ def _train(
     def validate(step: int) -> dict[str, float] | None:  # rank 0 only: the others wait in the next all_reduce
         if val_data is None or not ddp.is_main:
             return None
-        summary = {"step": step, **summarize_errors(rotation_errors_deg(model, val_data, dev, cfg.val_pairs))}
+        summary: dict[str, Any] = {"step": step}
+        if not cfg.onet_only:
+            summary.update(summarize_errors(rotation_errors_deg(model, val_data, dev, cfg.val_pairs)))
+        acc = onet_flag_accuracy(model, val_data, dev, cfg.val_pairs)
+        if acc is not None:
+            summary["onet_accuracy"] = acc
         set_train_mode(model, cfg)  # a frozen O-Net stays in eval mode
         val_history.append(summary)
         return summary
 
     stop = min(cfg.steps, until_step) if until_step is not None else cfg.steps
     if start_step == 0 and (v := validate(0)) is not None:
-        log.info("step 0 (untrained): held-out median rotation error %.1f deg", v["median_deg"])
+        log.info("step 0 (untrained): %s", describe_validation(v))
         out.row({"step": 0}, v)
     window, t0 = _Window(), time.perf_counter() - elapsed0
     step, model_path = start_step, run / MODEL_FILE
     batches = iter(loader)
     while step < stop:
-        batch = to_device(next(batches), dev, cfg.channels_last)
-        window.add(train_step(net, optimizer, batch, step, cfg, amp, ddp.rank))
+        micro = [to_device(next(batches), dev, cfg.channels_last) for _ in range(cfg.accumulate)]
+        true_flag = uses_true_flag(step, cfg, switched_at)
+        parts = train_step(net, optimizer, micro, step, cfg, amp, ddp.rank, true_flag)
+        if "onet_accuracy" in parts:  # a tensor: no device sync in the hot path
+            onet_acc_ema = 0.98 * onet_acc_ema + 0.02 * parts["onet_accuracy"]
+        window.add(parts)
         step += 1
         out.bar.update(1)
         validating = val_data is not None and step % cfg.val_every == 0
@@ -445,19 +539,39 @@ def _train(
                     f"the last checkpoint in {run} is from before (resume, or lower --lr)"
                 )
             val = validate(step) if validating or step == stop else None
-            out.window(step, (step - 1) // sampler.per_epoch, window, time.perf_counter() - t0, val)
+            epoch = (step * cfg.accumulate - 1) // sampler.per_epoch
+            out.window(step, epoch, window, time.perf_counter() - t0, val, true_flag)
             window = _Window()
+            if (
+                cfg.onet_mode == "joint"
+                and switched_at is None
+                and cfg.flag_switch_accuracy is not None
+                and step >= round(cfg.flag_switch_fraction * cfg.steps)
+                # every process evaluates this at the same step; any one's accuracy passing switches all
+                and any_process(float(onet_acc_ema) >= cfg.flag_switch_accuracy, dev)
+            ):
+                switched_at = step
+                log.info(
+                    "step %d: O-Net running accuracy %.1f%%; the keypoint net gets its flag from now on",
+                    step,
+                    100 * float(onet_acc_ema),
+                )
         if ddp.is_main and (step % cfg.checkpoint_every == 0 or step == stop):
             extra = {"elapsed_s": time.perf_counter() - t0, "val_history": val_history, "world_size": ddp.world_size,
-                     "data_facts": data_facts}  # fmt: skip
+                     "data_facts": data_facts, "flag_switched_at": switched_at,
+                     "onet_accuracy_ema": float(onet_acc_ema)}  # fmt: skip
             save_run_state(run, model, optimizer, step, extra)
             info = {"train_config": to_dict(cfg), "step": step, "val": val_history[-1] if val_history else None,
                     "world_size": ddp.world_size, "data": str(data_dir)}  # fmt: skip
+            if step == cfg.steps and train_data.canonical and not cfg.onet_only:
+                # the finished model's keypoint template, for object poses from one view (kpn_core.object_pose)
+                info.update(template_to_info(template_from_views(model, train_data.data, device=dev)))
+                set_train_mode(model, cfg)
             model_path = save_model(run / MODEL_FILE, model, info)
     out.close()
     v = val_history[-1] if val_history else None
     if ddp.is_main:
-        held_out = f"; held-out median rotation error {v['median_deg']:.1f} deg" if v else ""
+        held_out = f"; held-out {describe_validation(v)}" if v else ""
         log.info("stopped at step %d%s", step, held_out)
     return TrainResult(model_path, step, v, list(val_history))
 
@@ -467,6 +581,8 @@ __all__ = [
     "train_step",
     "pair_loss",
     "uses_true_flag",
+    "flag_accuracy",
+    "describe_validation",
     "TrainResult",
     # where they live now, re-exported for existing callers
     "preset",

@@ -1,4 +1,5 @@
 """Losses against closed forms, naive loop oracles, OpenCV and SciPy; gradients at degenerate points."""
+
 from __future__ import annotations
 
 import math
@@ -45,8 +46,17 @@ def rigid_pair(seed: int = 0, batch: int = 3, n: int = 6, size: int = 64):
     cam_a, cam_b = random_cameras(rng, batch), random_cameras(rng, batch)
     K = intrinsics_from_fov(20.0, size, size).expand(batch, 3, 3)
     pa, pb = transform_points(cam_a, points), transform_points(cam_b, points)
-    return dict(uv_a=project(pa, K), z_a=pa[..., 2], uv_b=project(pb, K), z_b=pb[..., 2], K=K,
-                T_b_a=relative_pose(cam_a, cam_b), pa=pa, pb=pb, size=size)
+    return dict(
+        uv_a=project(pa, K),
+        z_a=pa[..., 2],
+        uv_b=project(pb, K),
+        z_b=pb[..., 2],
+        K=K,
+        T_b_a=relative_pose(cam_a, cam_b),
+        pa=pa,
+        pb=pb,
+        size=size,
+    )
 
 
 def consistency_oracle(uv_a, z_a, uv_b, z_b, K, T_b_a, size, per_direction: bool = False):
@@ -444,3 +454,25 @@ def test_unsupervised_objective_recovers_the_pose_when_optimised_over_free_keypo
     after = errors()
     assert float(before.median()) > 45
     assert float(after.max()) < 10, after
+
+
+def test_pose_loss_with_draws_is_the_mean_over_independent_draws():
+    """K draws == the mean of K one-draw losses on the same noise (a loop oracle), and less noisy."""
+    p = rigid_pair(seed=8, n=8)
+    R = p["T_b_a"][:, :3, :3]
+    K = 5
+    gen = torch.Generator().manual_seed(3)
+    noise = torch.randn((K, 2) + p["pa"].shape, generator=gen, dtype=p["pa"].dtype)
+    one = [float(pose_loss(p["pa"] + 0.1 * noise[k, 0], p["pb"] + 0.1 * noise[k, 1], R, 0.0)) for k in range(K)]
+    drawn = float(pose_loss(p["pa"], p["pb"], R, 0.1, torch.Generator().manual_seed(3), draws=K))
+    assert drawn == pytest.approx(np.mean(one), abs=1e-9)
+    # the spread over seeds falls roughly as 1 / sqrt(K)
+    spread = {
+        k: np.std(
+            [float(pose_loss(p["pa"], p["pb"], R, 0.3, torch.Generator().manual_seed(s), draws=k)) for s in range(40)]
+        )
+        for k in (1, 16)
+    }
+    assert spread[16] < 0.5 * spread[1]
+    with pytest.raises(ValueError, match="draws"):
+        pose_loss(p["pa"], p["pb"], R, 0.1, draws=0)

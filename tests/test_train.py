@@ -1,4 +1,5 @@
 """Training loop: exact resume, DDP with two processes, CLI layering and errors, O-Net modes, and learning."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -414,3 +415,89 @@ def test_training_lowers_the_held_out_rotation_error(cars, tmp_path):
     untrained = history[0]["median_deg"]
     trained = float(np.mean([history[s]["median_deg"] for s in (600, 800, 1000)]))
     assert trained < 0.75 * untrained and trained < 65, (untrained, trained)
+
+
+def test_gradient_accumulation_averages_the_micro_batch_gradients(tiny):
+    """train_step over [b1, b2] leaves the mean of the two batches' gradients (a loop oracle;
+    BN statistics per micro-batch, one pose-noise stream per step)."""
+    from kpn_core.data import PairDataset, to_device
+    from kpn_core.model import KeypointNet
+    from kpn_core.train import forward_pair, noise_generator, pair_loss, train_step
+
+    cfg = tiny_config(onet_mode="none", accumulate=2, grad_clip=1e9)
+    data = PairDataset(tiny, size=16)
+    cpu = torch.device("cpu")
+    b1 = to_device(torch.utils.data.default_collate([data[0], data[1]]), cpu, False)
+    b2 = to_device(torch.utils.data.default_collate([data[2], data[3]]), cpu, False)
+
+    def fresh():
+        torch.manual_seed(0)
+        model = KeypointNet(dataclasses.replace(cfg.model, use_onet=False)).train()
+        return model, torch.optim.SGD(model.parameters(), lr=0.0)  # lr 0: read the gradients, keep the weights
+
+    model, opt = fresh()
+    out = train_step(model, opt, [b1, b2], 0, cfg)
+    accumulated = {n: p.grad.clone() for n, p in model.named_parameters()}
+
+    model, _ = fresh()
+    gen = noise_generator(cfg.seed, 0, 0, cpu)
+    losses = []
+    for micro in (b1, b2):
+        out_a, out_b = forward_pair(model, micro, uses_true_flag(0, cfg))
+        total, _ = pair_loss(out_a, out_b, micro, cfg, gen)
+        (total / 2).backward()
+        losses.append(float(total.detach()))
+    for n, g in model.named_parameters():
+        torch.testing.assert_close(accumulated[n], g.grad, rtol=1e-5, atol=1e-7)
+    assert float(out["loss"]) == pytest.approx(np.mean(losses), rel=1e-6)
+
+
+def test_accumulate_run_resumes_exactly_and_counts_images(tiny, tmp_path):
+    cfg = tiny_config(accumulate=2, steps=8, checkpoint_every=4)
+    straight = train(cfg, tiny, tmp_path / "a", progress=False, threads=1)
+    train(cfg, tiny, tmp_path / "b", progress=False, threads=1, until_step=4)
+    resumed = train(cfg, tiny, tmp_path / "b", resume=True, progress=False, threads=1)
+    assert straight.step == resumed.step == 8
+    a, b = weights(tmp_path / "a"), weights(tmp_path / "b")
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+
+
+def test_onet_only_trains_the_orientation_network_alone(tiny, tmp_path):
+    cfg = tiny_config(onet_only=True, steps=12, val_every=6)
+    res = train(cfg, tiny, tmp_path / "onet", val_dir=tiny, progress=False, threads=1)
+    torch.manual_seed(cfg.seed)
+    from kpn_core.model import KeypointNet
+
+    init = KeypointNet(TINY_MODEL).state_dict()
+    trained = weights(tmp_path / "onet")
+    moved = {k for k in trained if not torch.equal(trained[k].float(), init[k].float())}
+    assert moved and all(k.startswith("onet.") for k in moved), sorted(moved)[:5]
+    assert {"onet_accuracy"} <= set(res.val) and "median_deg" not in res.val
+    assert 0.0 <= res.val["onet_accuracy"] <= 1.0
+    # its O-Net then serves a pretrained-O-Net run
+    follow = tiny_config(onet_mode="pretrained", onet_checkpoint=str(res.model_path), steps=2)
+    assert train(follow, tiny, tmp_path / "kp", progress=False, threads=1).step == 2
+    with pytest.raises(ValueError, match="onet_only"):
+        validate_config(tiny_config(onet_only=True, onet_mode="none"))
+
+
+def test_flag_switch_waits_for_the_onet_accuracy():
+    cfg = tiny_config(steps=100, flag_switch_fraction=0.2, flag_switch_accuracy=0.9)
+    assert uses_true_flag(10, cfg) and uses_true_flag(50, cfg, switched_at=None)
+    assert uses_true_flag(59, cfg, switched_at=60) and not uses_true_flag(60, cfg, switched_at=60)
+    plain = tiny_config(steps=100, flag_switch_fraction=0.2)
+    assert not uses_true_flag(50, plain)
+    with pytest.raises(ValueError, match="flag_switch_accuracy"):
+        validate_config(tiny_config(flag_switch_accuracy=0.3))
+
+
+def test_finished_run_stores_a_keypoint_template(tiny, tmp_path):
+    from kpn_core.object_pose import template_from_info
+
+    res = train(tiny_config(), tiny, tmp_path / "run", progress=False, threads=1)
+    _, info = load_model(res.model_path)
+    t = template_from_info(info, TINY_MODEL.num_keypoints)
+    assert t is not None and t.shape == (TINY_MODEL.num_keypoints, 3) and torch.isfinite(t).all()
+    stopped = train(tiny_config(), tiny, tmp_path / "early", progress=False, threads=1, until_step=6)
+    assert template_from_info(load_model(stopped.model_path)[1], TINY_MODEL.num_keypoints) is None

@@ -28,7 +28,7 @@ from ..dataset import DatasetError
 from ..errors import run_command
 
 # Order shown in --help. A subcommand appears once its module exists.
-SUBCOMMANDS = ("render", "train", "eval", "predict", "export", "finetune", "backgrounds")
+SUBCOMMANDS = ("render", "backgrounds", "train", "calibrate", "eval", "predict", "export", "finetune")
 USER_ERRORS = (DatasetError, CheckpointError, FileExistsError, FileNotFoundError, ValueError)
 
 

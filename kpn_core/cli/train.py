@@ -8,6 +8,7 @@ three layers. Every field of TrainConfig, ModelConfig and LossConfig has a flag
 the library's); common ones have short aliases (``--batch``, ``--keypoints``,
 ``--size``, ``--noise``, ``--workers``).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -116,8 +117,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
             continue
         if isinstance(default, tuple):
             kw["type"] = _dilations
-        elif default is None:
-            kw["type"] = str
+        elif default is None:  # an optional field: its annotation says of what
+            kw["type"] = float if str(f.type).startswith("float") else str
         else:
             kw["type"] = type(default)
         if f.metadata["choices"] is not None:
@@ -201,6 +202,8 @@ def run(args: argparse.Namespace) -> int:
         return 0
     line = f"{result.model_path} (step {result.step})"
     if result.val is not None:
-        line += f"; held-out median rotation error {result.val['median_deg']:.2f} deg over {result.val['pairs']} pairs"
+        from ..train import describe_validation
+
+        line += f"; held-out {describe_validation(result.val)}"
     print(line)
     return 0

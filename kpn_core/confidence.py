@@ -1,0 +1,261 @@
+"""Confidence: is there an object of the category in the crop, and is its flag right?
+
+Every prediction carries a score in [0, 1]::
+
+    confidence = object_score * flag_score
+
+* ``object_score``: probability that the crop shows an object of the model's
+  category, a logistic model over features the network already computes
+  (:data:`OBJECT_FEATURES`): how peaked the keypoint maps are, how well the 3D
+  keypoints fit the model's keypoint template by a rigid motion (an object of the
+  category gives its template's shape; a photo without one gives an arbitrary
+  cloud), and how far their depth is from the training camera's distance.
+* ``flag_score``: probability that the O-Net's orientation flag is right, a
+  logistic model of the O-Net's margin ``|u_front - u_back|`` (the two points
+  projecting close together is where flips happen). 1 without an O-Net.
+
+Both are fitted by :func:`calibrate` on held-out renders (positives, with true
+flags) and on photographs without the object (negatives), and stored in the model
+file's info under ``confidence``. The threshold stored with them maximises the
+balanced accuracy of ``confidence`` on that calibration set. Without a stored
+calibration, :data:`UNCALIBRATED` applies (object score 1, flag score from the
+margin with a fixed slope): a number that orders predictions, not a probability.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+OBJECT_FEATURES = ("log_map_spread", "log_template_rms", "log_depth_ratio_sq")
+INFO_KEY = "confidence"
+EPS = 1e-4
+
+
+def confidence_features(
+    uv: Tensor,
+    z: Tensor,
+    spread_px: Tensor,
+    onet_uv: Tensor | None,
+    K: Tensor,
+    image_side: int,
+    template: Tensor | None,
+    depth_offset: float,
+) -> dict[str, Tensor]:
+    """Per-image features of network outputs at the network's input resolution.
+
+    Args:
+        uv: (B, N, 2) keypoint pixels; z: (B, N) depths; spread_px: (B, N) map
+            spreads ``sqrt(E|x - E x|^2)`` in pixels (kpn_core.fast.map_spread_px).
+        onet_uv: (B, 2, 2) O-Net front/back pixels, or None without an O-Net.
+        K: (B, 3, 3) or (3, 3) intrinsics of the S x S network input; image_side: S.
+        template: (N, 3) keypoint template, or None (its feature is then 0).
+        depth_offset: the training camera distance (object units).
+    Returns:
+        dict of (B,) float64 tensors: the :data:`OBJECT_FEATURES` and ``log_onet_margin``
+        (margin over the image side; 0 without an O-Net).
+    """
+    from .geometry import unproject
+    from .object_pose import object_pose
+
+    uv, z, S = uv.double(), z.double(), float(image_side)
+    feats = {"log_map_spread": torch.log(spread_px.double().mean(-1) / S + EPS)}
+    if template is not None:
+        Kb = K.double().expand(uv.shape[0], 3, 3)
+        _, rms = object_pose(unproject(uv, z, Kb), template.double())
+        feats["log_template_rms"] = torch.log(rms + EPS)
+    else:
+        feats["log_template_rms"] = torch.zeros(uv.shape[0], dtype=torch.float64)
+    feats["log_depth_ratio_sq"] = torch.log(z.mean(-1).clamp_min(EPS) / depth_offset) ** 2
+    if onet_uv is not None:
+        margin = (onet_uv[:, 0, 0] - onet_uv[:, 1, 0]).double().abs() / S
+        feats["log_onet_margin"] = torch.log(margin + EPS)
+    else:
+        feats["log_onet_margin"] = torch.zeros(uv.shape[0], dtype=torch.float64)
+    return feats
+
+
+@dataclass
+class ConfidenceModel:
+    """Two logistic models and a threshold (see the module docstring).
+
+    ``object_weights`` apply to the :data:`OBJECT_FEATURES` standardised by
+    ``feature_mean`` / ``feature_std``; ``flag_weight`` / ``flag_bias`` to
+    ``log_onet_margin``; ``flag_bias`` None (a model without an O-Net) means flag score 1.
+    """
+
+    object_weights: list[float]
+    object_bias: float
+    feature_mean: list[float]
+    feature_std: list[float]
+    flag_weight: float
+    flag_bias: float | None
+    threshold: float
+    calibration: dict[str, Any] = dataclasses.field(default_factory=dict)  # what it was fitted on, and its AUROC
+
+    def object_score(self, feats: dict[str, Tensor]) -> Tensor:
+        x = torch.stack([feats[k] for k in OBJECT_FEATURES], dim=-1)
+        x = (x - torch.tensor(self.feature_mean, dtype=x.dtype)) / torch.tensor(self.feature_std, dtype=x.dtype)
+        return torch.sigmoid(x @ torch.tensor(self.object_weights, dtype=x.dtype) + self.object_bias)
+
+    def flag_score(self, feats: dict[str, Tensor]) -> Tensor:
+        if self.flag_bias is None:
+            return torch.ones_like(feats["log_onet_margin"])
+        return torch.sigmoid(self.flag_weight * feats["log_onet_margin"] + self.flag_bias)
+
+    def scores(self, feats: dict[str, Tensor]) -> dict[str, Tensor]:
+        """``object_score``, ``flag_score`` and ``confidence``, each (B,) float64 in [0, 1]."""
+        obj, flag = self.object_score(feats), self.flag_score(feats)
+        return {"object_score": obj, "flag_score": flag, "confidence": obj * flag}
+
+    def to_info(self) -> dict[str, Any]:
+        return {INFO_KEY: dataclasses.asdict(self)}
+
+    @classmethod
+    def from_info(cls, info: dict[str, Any]) -> ConfidenceModel:
+        """The calibration stored in a model file's info, else :data:`UNCALIBRATED`.
+
+        Raises:
+            ValueError: a stored calibration with missing or malformed fields.
+        """
+        raw = info.get(INFO_KEY)
+        if raw is None:
+            return UNCALIBRATED
+        try:
+            m = cls(**raw)
+            ok = len(m.object_weights) == len(m.feature_mean) == len(m.feature_std) == len(OBJECT_FEATURES)
+            values = [*m.object_weights, *m.feature_mean, *m.feature_std, m.object_bias, m.flag_weight, m.threshold]
+            values += [] if m.flag_bias is None else [m.flag_bias]
+            if not ok or not all(math.isfinite(float(v)) for v in values) or min(m.feature_std) <= 0:
+                raise ValueError("weights, means and stds must be finite lists of one value per feature")
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"model info {INFO_KEY!r}: malformed calibration ({e})") from None
+        return m
+
+
+# Uncalibrated: every crop counts as an object; the flag score falls from ~1 to 0.5
+# as the O-Net margin shrinks below ~2% of the image side.
+UNCALIBRATED = ConfidenceModel(
+    object_weights=[0.0] * len(OBJECT_FEATURES),
+    object_bias=50.0,
+    feature_mean=[0.0] * len(OBJECT_FEATURES),
+    feature_std=[1.0] * len(OBJECT_FEATURES),
+    flag_weight=2.0,
+    flag_bias=2.0 * 3.9,
+    threshold=0.5,
+    calibration={"fitted": False},
+)
+
+
+# ----------------------------------------------------------------------------- fitting
+
+
+def fit_logistic(x: np.ndarray, y: np.ndarray, l2: float = 1e-3) -> tuple[np.ndarray, float]:
+    """L2-regularised logistic regression by L-BFGS (SciPy).
+
+    Args:
+        x: (M, F) features (standardise them first); y: (M,) 0/1 labels.
+    Returns:
+        (weights (F,), bias).
+    """
+    from scipy.optimize import minimize
+
+    x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+    if x.ndim != 2 or len(x) != len(y) or len(np.unique(y)) < 2:
+        raise ValueError("logistic regression needs (M, F) features and labels of both classes")
+    pos = y.mean()
+    w_cls = np.where(y > 0, 0.5 / pos, 0.5 / (1 - pos))  # balanced classes
+
+    def loss(theta):
+        w, b = theta[:-1], theta[-1]
+        s = x @ w + b
+        # log(1 + exp(-s)) for y=1, log(1 + exp(s)) for y=0, stably
+        nll = w_cls * (np.logaddexp(0.0, s) - y * s)
+        p = 1.0 / (1.0 + np.exp(-s))
+        grad_s = w_cls * (p - y)
+        g = np.concatenate([x.T @ grad_s + 2 * l2 * w, [grad_s.sum()]]) / len(x)
+        return nll.mean() + l2 * (w @ w) / len(x), g
+
+    res = minimize(loss, np.zeros(x.shape[1] + 1), jac=True, method="L-BFGS-B")
+    return res.x[:-1], float(res.x[-1])
+
+
+def auroc(scores_pos: np.ndarray, scores_neg: np.ndarray) -> float:
+    """Area under the ROC curve: P(score of a positive > score of a negative), ties half."""
+    from scipy.stats import mannwhitneyu
+
+    pos, neg = np.asarray(scores_pos, np.float64), np.asarray(scores_neg, np.float64)
+    if len(pos) == 0 or len(neg) == 0:
+        raise ValueError("AUROC needs at least one positive and one negative score")
+    return float(mannwhitneyu(pos, neg).statistic / (len(pos) * len(neg)))
+
+
+def balanced_threshold(scores_pos: np.ndarray, scores_neg: np.ndarray) -> float:
+    """The threshold maximising (TPR + TNR) / 2 (midpoint between neighbouring scores)."""
+    s = np.unique(np.concatenate([scores_pos, scores_neg]))
+    cands = np.concatenate([[s[0] / 2], (s[1:] + s[:-1]) / 2, [(s[-1] + 1) / 2]])
+    tpr = (scores_pos[None, :] >= cands[:, None]).mean(1)
+    tnr = (scores_neg[None, :] < cands[:, None]).mean(1)
+    return float(cands[np.argmax(tpr + tnr)])
+
+
+def calibrate(
+    pos: dict[str, np.ndarray],
+    flag_right: np.ndarray,
+    neg: dict[str, np.ndarray],
+    has_onet: bool = True,
+) -> ConfidenceModel:
+    """Fit the confidence model.
+
+    Args:
+        pos: features (:func:`confidence_features`, as numpy (P,)) of views showing the object.
+        flag_right: (P,) bool, whether the O-Net flag of each positive view was right.
+        neg: features of crops without the object (M,).
+        has_onet: False for a model without an O-Net (flag score 1).
+    Returns:
+        the fitted :class:`ConfidenceModel`, with its AUROC on this data (car views vs
+        crops without the object) and sizes in ``calibration``.
+    """
+    xp = np.stack([pos[k] for k in OBJECT_FEATURES], -1)
+    xn = np.stack([neg[k] for k in OBJECT_FEATURES], -1)
+    x = np.concatenate([xp, xn])
+    mean, std = x.mean(0), x.std(0) + 1e-6
+    w, b = fit_logistic((x - mean) / std, np.concatenate([np.ones(len(xp)), np.zeros(len(xn))]))
+    flag_right = np.asarray(flag_right, bool)
+    if has_onet and 0 < flag_right.sum() < len(flag_right):
+        fw, fb = fit_logistic(pos["log_onet_margin"][:, None], flag_right.astype(float))
+        fw = float(fw[0])
+    elif has_onet:  # every flag right (or wrong): no slope to fit; keep the uncalibrated shape
+        fw, fb = UNCALIBRATED.flag_weight, UNCALIBRATED.flag_bias
+    else:
+        fw, fb = 0.0, None
+    model = ConfidenceModel(w.tolist(), b, mean.tolist(), std.tolist(), fw, fb, 0.5)
+    sp = model.scores({k: torch.from_numpy(np.asarray(v, np.float64)) for k, v in pos.items()})["confidence"].numpy()
+    sn = model.scores({k: torch.from_numpy(np.asarray(v, np.float64)) for k, v in neg.items()})["confidence"].numpy()
+    model.threshold = balanced_threshold(sp, sn)
+    model.calibration = {
+        "fitted": True,
+        "positives": int(len(xp)),
+        "negatives": int(len(xn)),
+        "auroc": auroc(sp, sn),
+        "flag_accuracy": float(flag_right.mean()) if len(flag_right) else None,
+    }
+    return model
+
+
+__all__ = [
+    "OBJECT_FEATURES",
+    "ConfidenceModel",
+    "UNCALIBRATED",
+    "auroc",
+    "balanced_threshold",
+    "calibrate",
+    "confidence_features",
+    "fit_logistic",
+]

@@ -1,0 +1,120 @@
+"""Confidence model (kpn_core.confidence): logistic fit, AUROC, threshold, serialisation."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from kpn_core.confidence import (
+    OBJECT_FEATURES,
+    UNCALIBRATED,
+    ConfidenceModel,
+    auroc,
+    balanced_threshold,
+    calibrate,
+    confidence_features,
+    fit_logistic,
+)
+
+
+def test_auroc_equals_the_pairwise_count():
+    rng = np.random.default_rng(0)
+    pos, neg = rng.normal(1.0, size=40), rng.normal(size=30)
+    pos[:3] = neg[:3]  # ties count one half
+    brute = np.mean([(p > n) + 0.5 * (p == n) for p in pos for n in neg])
+    assert auroc(pos, neg) == pytest.approx(brute)
+    assert auroc(np.array([2.0]), np.array([1.0])) == 1.0
+
+
+def test_logistic_fit_recovers_the_generating_weights():
+    rng = np.random.default_rng(1)
+    x = rng.normal(size=(4000, 2))
+    w_true, b_true = np.array([2.0, -1.0]), 0.0
+    y = (rng.uniform(size=4000) < 1 / (1 + np.exp(-(x @ w_true + b_true)))).astype(float)
+    w, b = fit_logistic(x, y, l2=0.0)
+    np.testing.assert_allclose(w, w_true, atol=0.25)
+    assert abs(b - b_true) < 0.2
+    with pytest.raises(ValueError, match="both classes"):
+        fit_logistic(x, np.ones(4000))
+
+
+def test_balanced_threshold_separates_separable_scores():
+    pos, neg = np.array([0.7, 0.8, 0.9]), np.array([0.1, 0.2, 0.65])
+    t = balanced_threshold(pos, neg)
+    assert 0.65 < t <= 0.7
+
+
+def _features(rng, n, obj: bool) -> dict[str, np.ndarray]:
+    # objects: peaky maps, small template residual, depth near the camera distance
+    shift = 0.0 if obj else 1.5
+    return {
+        "log_map_spread": rng.normal(-3.0 + shift, 0.4, n),
+        "log_template_rms": rng.normal(-2.5 + shift, 0.4, n),
+        "log_depth_ratio_sq": rng.normal(-6 + 2 * shift, 1.0, n),
+        "log_onet_margin": rng.normal(-1.5, 1.0, n),
+    }
+
+
+def test_calibrate_separates_objects_from_photos_and_punishes_small_margins():
+    rng = np.random.default_rng(2)
+    pos, neg = _features(rng, 300, True), _features(rng, 300, False)
+    flag_right = pos["log_onet_margin"] + rng.normal(0, 0.5, 300) > -2.5  # flips where the margin is small
+    model = calibrate(pos, flag_right, neg)
+    assert model.calibration["auroc"] > 0.95
+    scores = model.scores({k: torch.from_numpy(v) for k, v in pos.items()})
+    assert model.flag_weight > 0  # a larger margin is more trustworthy
+    small = pos["log_onet_margin"] < -3.0
+    assert scores["flag_score"][torch.from_numpy(small)].mean() < scores["flag_score"][torch.from_numpy(~small)].mean()
+    for v in scores.values():
+        assert ((v >= 0) & (v <= 1)).all()
+    # the stored form is strict JSON and round-trips
+    text = json.dumps(model.to_info(), allow_nan=False)
+    again = ConfidenceModel.from_info(json.loads(text))
+    s2 = again.scores({k: torch.from_numpy(v) for k, v in pos.items()})
+    torch.testing.assert_close(s2["confidence"], scores["confidence"])
+
+
+def test_model_without_onet_has_flag_score_one_and_strict_json():
+    rng = np.random.default_rng(3)
+    pos, neg = _features(rng, 50, True), _features(rng, 50, False)
+    model = calibrate(pos, np.ones(50, bool), neg, has_onet=False)
+    assert model.flag_bias is None
+    json.dumps(model.to_info(), allow_nan=False)
+    s = model.scores({k: torch.from_numpy(v) for k, v in pos.items()})
+    assert torch.all(s["flag_score"] == 1.0)
+
+
+def test_uncalibrated_and_malformed_info():
+    assert ConfidenceModel.from_info({}) is UNCALIBRATED
+    with pytest.raises(ValueError, match="malformed calibration"):
+        ConfidenceModel.from_info({"confidence": {"object_weights": [1.0]}})
+    bad = UNCALIBRATED.to_info()["confidence"] | {"feature_std": [0.0] * len(OBJECT_FEATURES)}
+    with pytest.raises(ValueError, match="malformed calibration"):
+        ConfidenceModel.from_info({"confidence": bad})
+
+
+def test_features_of_keypoints_that_fit_the_template():
+    """Keypoints that are a rigid motion of the template give a tiny template residual."""
+    from kpn_core.geometry import intrinsics_from_fov, project
+
+    S = 32
+    K = intrinsics_from_fov(20.0, S, S).double()
+    template = torch.tensor(
+        [[1.0, 0.4, 0.1], [-1.0, 0.4, 0.2], [0.0, -0.5, 0.6], [0.3, 0.0, -0.4]], dtype=torch.float64
+    )
+    cam = template + torch.tensor([0.0, 0.0, 7.0], dtype=torch.float64)
+    uv = project(cam, K)[None]
+    z = cam[:, 2][None]
+    onet_uv = torch.tensor([[[20.0, 16.0], [12.0, 16.0]]])
+    f = confidence_features(uv, z, torch.full((1, 4), 1.5), onet_uv, K, S, template, depth_offset=7.0)
+    assert float(f["log_template_rms"]) < math.log(1e-3)
+    assert float(f["log_onet_margin"]) == pytest.approx(math.log(8 / S + 1e-4))
+    assert float(f["log_map_spread"]) == pytest.approx(math.log(1.5 / S + 1e-4))
+    shuffled = confidence_features(
+        uv[:, [1, 0, 3, 2]], z[:, [1, 0, 3, 2]], torch.full((1, 4), 1.5), onet_uv, K, S, template, 7.0
+    )
+    assert float(shuffled["log_template_rms"]) > float(f["log_template_rms"]) + 3
