@@ -198,13 +198,17 @@ def preset(name: str) -> TrainConfig:
     ``small`` is the small network at 64 px with batch 8 and 3000 steps. Its batch
     norm averages over about 100 steps (momentum 0.01) instead of the paper's 1000:
     a short run would otherwise evaluate with running statistics that have not yet
-    moved from their initial values.
+    moved from their initial values. It keeps the paper's loss weights and averages
+    the pose loss over 128 noise draws, which is what makes them learn at batch 8
+    (docs/results.md); in joint O-Net mode the keypoint net is fed the true flag for
+    30% of the steps and then until the O-Net is right 95% of the time.
     """
     if name == "paper":
         return TrainConfig()
     if name == "small":
         return TrainConfig(
             model=ModelConfig.small(bn_momentum=0.01),
+            loss=LossConfig(pose_draws=128),
             steps=3000,
             batch_size=8,
             log_every=25,
@@ -212,6 +216,7 @@ def preset(name: str) -> TrainConfig:
             val_every=250,
             val_pairs=128,
             flag_switch_fraction=0.3,
+            flag_switch_accuracy=0.95,
         )
     raise ValueError(f"unknown preset {name!r}; choose 'paper' or 'small'")
 

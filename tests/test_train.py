@@ -380,27 +380,26 @@ def cars(tmp_path_factory) -> tuple[Path, Path]:
 
 @pytest.mark.slow
 def test_training_lowers_the_held_out_rotation_error(cars, tmp_path):
-    """1000 unsupervised steps of the small network (32 px, 16 channels) on 40 cars; held out: 20 others.
+    """1000 unsupervised steps with the PAPER's loss weights (32 px, 16 channels) on 40 cars; held out: 20 others.
 
-    The paper's objective with two changes for a CPU budget (measured in docs/results.md): the
-    pose loss weighs 1.0 instead of 0.2 (with 0.2 the keypoints stay packed at the object's centre
-    for thousands of steps: 88 -> 82-85 degrees after 3000), and the keypoint network is fed the
-    true orientation flag throughout (switching to the O-Net's flag, 60% right this early, undoes
-    the progress). Validation uses the O-Net's flag and no pose noise, as inference does.
+    Two things make the paper's objective learn on this budget (docs/results.md, issue 9): the
+    pose loss averaged over 128 noise draws (the `small` preset's ``pose_draws``; the paper's single
+    draw leaves the keypoints packed at the object's centre: 80-89 degrees after 1000 steps on
+    three seeds), and procedural cars with the front/back cues of real cars. The keypoint network
+    is fed the true orientation flag throughout; validation uses the O-Net's flag and no pose
+    noise, as inference does.
 
-    The figure is the mean of the held-out median rotation errors (200 pairs) at steps 600, 800
-    and 1000, which averages out the step-to-step noise of a short run. Calibration on this data,
-    busy CPU: seed 0: untrained 87.8, then 33.1 / 23.6 / 35.0 (mean 30.6, 35% of untrained);
-    seed 1: 85.9, then 68.4 / 57.7 / 43.0 (mean 56.4, 66%). The supervised baseline, same budget:
-    seed 0 87.9 -> 46.7 (53%), seed 1 86.3 -> 53.0 (61%). The assertion (seed 0) asks for less
-    than 75% of the untrained figure and at most 65 degrees. About 70-120 s on a busy 2-core CPU.
+    Calibration on this data (busy CPU, held-out median over 200 pairs at steps 800 / 1000):
+    seed 0 87 -> 21 / 16, seed 1 86 -> 37 / 21, seed 2 86 -> 33 / 20. The assertion (seed 0): below
+    30 degrees at step 1000 (the issue's bar) and the mean of steps 800 and 1000 below half the
+    untrained figure. About 2 minutes on a quiet 2-core CPU.
     """
     train_dir, test_dir = cars
     cfg = dataclasses.replace(
         preset("small"),
         model=ModelConfig.small(image_size=32, channels=16, onet_channels=8, bn_momentum=0.01),
-        loss=LossConfig(pose=1.0),
         flag_switch_fraction=1.0,
+        flag_switch_accuracy=None,
         steps=1000,
         seed=0,
         num_workers=0,
@@ -409,12 +408,13 @@ def test_training_lowers_the_held_out_rotation_error(cars, tmp_path):
         log_every=100,
         checkpoint_every=1000,
     )
+    assert cfg.loss == LossConfig(pose_draws=128)  # the paper's weights, with the draws
     result = train(cfg, train_dir, tmp_path / "run", val_dir=test_dir, progress=False, threads=1)
     history = {v["step"]: v for v in result.val_history}
     assert sorted(history) == [0, 200, 400, 600, 800, 1000] and history[1000]["pairs"] == 200
     untrained = history[0]["median_deg"]
-    trained = float(np.mean([history[s]["median_deg"] for s in (600, 800, 1000)]))
-    assert trained < 0.75 * untrained and trained < 65, (untrained, trained)
+    late = float(np.mean([history[s]["median_deg"] for s in (800, 1000)]))
+    assert history[1000]["median_deg"] < 30 and late < 0.5 * untrained, (untrained, late, history[1000])
 
 
 def test_gradient_accumulation_averages_the_micro_batch_gradients(tiny):
