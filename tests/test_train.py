@@ -24,7 +24,7 @@ from kpn_core.cli import main as kpn_main
 from kpn_core.cli.train import ALIASES, DERIVED, flag_name, resolve_config
 from kpn_core.config import LossConfig, ModelConfig, TrainConfig, from_dict, preset, to_dict, validate_config
 from kpn_core.data import PairBatchSampler, PairDataset
-from kpn_core.metrics import rotation_errors_deg, summarize_errors
+from kpn_core.metrics import onet_flag_accuracy, rotation_errors_deg, summarize_errors
 from kpn_core.run_files import read_run_config
 from kpn_core.train import train, uses_true_flag
 
@@ -77,7 +77,8 @@ def test_run_files_and_model_info(tiny, tmp_path):
     model, info = load_model(run / "model")
     assert info["train_config"] == to_dict(cfg) and info["step"] == 6
     val = summarize_errors(rotation_errors_deg(model, PairDataset(tiny, size=16), torch.device("cpu"), max_pairs=6))
-    assert info["val"] == {"step": 6, **val}  # the saved weights' validation figures
+    acc = onet_flag_accuracy(model, PairDataset(tiny, size=16), torch.device("cpu"), max_pairs=6)
+    assert info["val"] == {"step": 6, **val, "onet_accuracy": acc}  # the saved weights' validation figures
     assert [v["step"] for v in result.val_history] == [0, 6]  # untrained figure first
     state = torch.load(run / "state.pt", weights_only=True)  # no pickled code needed
     assert state["step"] == 6 and state["world_size"] == 1
