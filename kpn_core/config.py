@@ -17,6 +17,8 @@ import typing
 from dataclasses import dataclass, field
 from typing import Any
 
+from .augment import AugmentConfig
+
 # Camera used for renders, and the distance SfM scenes are scaled to. A 20-degree
 # horizontal field of view at distance 7 frames an object whose longest side is 2
 # (the canonical frame) with a margin, like a detector crop of a real camera frame.
@@ -129,6 +131,8 @@ class TrainConfig:
         "(BN layers only)",
         TRAINABLE,
     )
+    # what is done to training views when they are loaded: a new photo behind the object, camera effects
+    augment: AugmentConfig = field(default_factory=AugmentConfig.none, metadata={"help": "training-view augmentation"})
 
 
 def to_dict(cfg: Any) -> dict:
@@ -177,7 +181,6 @@ def _typed(value: Any, tp: Any, name: str) -> Any:
     if _is(value, tp):
         return tp(value)
     raise ValueError(f"{name} must be {_KIND_A[tp]}, got {value!r}")
-
 
 
 def _is(value: Any, tp: type) -> bool:
@@ -246,6 +249,7 @@ def validate_config(cfg: TrainConfig) -> None:
         raise ValueError("onet_only trains the O-Net alone: it needs onet_mode 'joint' and not supervised")
     if cfg.flag_switch_accuracy is not None and not 0.5 <= cfg.flag_switch_accuracy <= 1.0:
         raise ValueError(f"flag_switch_accuracy must be in [0.5, 1] (or unset), got {cfg.flag_switch_accuracy}")
+    cfg.augment.validate()
     if cfg.loss.pose_draws < 1:
         raise ValueError(f"loss.pose_draws must be at least 1, got {cfg.loss.pose_draws}")
     if not cfg.supervised and cfg.model.num_keypoints < 3:
@@ -289,8 +293,10 @@ def check_model_config(cfg: ModelConfig, prefix: str = "") -> None:
         if not 1 <= v <= MAX_CHANNELS:
             raise ValueError(f"{p}{name} must be in [1, {MAX_CHANNELS}], got {v}")
     dil = cfg.dilations
-    if not isinstance(dil, (tuple, list)) or not dil or not all(
-        isinstance(d, int) and not isinstance(d, bool) and 1 <= d <= size for d in dil
+    if (
+        not isinstance(dil, (tuple, list))
+        or not dil
+        or not all(isinstance(d, int) and not isinstance(d, bool) and 1 <= d <= size for d in dil)
     ):
         raise ValueError(f"{p}dilations must be a non-empty list of integers in [1, image_size], got {dil!r}")
     if not isinstance(cfg.use_onet, bool):

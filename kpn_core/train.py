@@ -17,6 +17,7 @@ runs DistributedDataParallel; only rank 0 logs and writes.
 :func:`train_step` is one optimisation step on one batch, for the throughput
 benchmark and anyone building their own loop.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -339,9 +340,11 @@ def _open_run(cfg: TrainConfig, run: Path, resume: bool, ddp: Dist) -> dict[str,
     if not resume:
         if (run / STATE_FILE).exists() or (run / MODEL_FILE).exists():
             raise FileExistsError(f"{run} already holds a training run (resume it, or choose another output directory)")
-        foreign = sorted(
-            p.name for p in run.iterdir() if p.name not in RUN_ENTRIES and not p.name.startswith(".")
-        ) if run.is_dir() else []
+        foreign = (
+            sorted(p.name for p in run.iterdir() if p.name not in RUN_ENTRIES and not p.name.startswith("."))
+            if run.is_dir()
+            else []
+        )
         if foreign:
             raise FileExistsError(
                 f"{run} is a folder of other files ({', '.join(foreign[:3])}{', ...' if len(foreign) > 3 else ''}); "
@@ -459,7 +462,7 @@ def _train(
     progress: bool,
 ) -> TrainResult:
     state = _open_run(cfg, run, resume, ddp)
-    train_data = PairDataset(data_dir, size=cfg.model.image_size)
+    train_data = PairDataset(data_dir, size=cfg.model.image_size, augment=cfg.augment, seed=cfg.seed)
     _check_data(train_data, cfg, str(data_dir))
     data_facts = dataset_facts(train_data.data.meta)
     if state is not None and state.get("data_facts") not in (None, data_facts):

@@ -248,8 +248,8 @@ def test_cli_defaults_equal_library_defaults():
     }
     for section, cls in (("", TrainConfig), ("model", ModelConfig), ("loss", LossConfig)):
         for f in dataclasses.fields(cls):
-            if f.name in ("model", "loss") and section == "" or (section, f.name) in DERIVED:
-                continue
+            if f.name in ("model", "loss", "augment") and section == "" or (section, f.name) in DERIVED:
+                continue  # sections (augment: --augment-backgrounds, --no-augment and --config)
             assert flag_name(section, f.name) in parser_flags, f.name
     assert all(a in parser_flags for names in ALIASES.values() for a in names)
 
@@ -502,3 +502,45 @@ def test_finished_run_stores_a_keypoint_template(tiny, tmp_path):
     assert t is not None and t.shape == (TINY_MODEL.num_keypoints, 3) and torch.isfinite(t).all()
     stopped = train(tiny_config(), tiny, tmp_path / "early", progress=False, threads=1, until_step=6)
     assert template_from_info(load_model(stopped.model_path)[1], TINY_MODEL.num_keypoints) is None
+
+
+def test_augmented_training_composites_backgrounds_from_the_config(tiny_car_dataset, tmp_path, capsys):
+    """--augment-backgrounds builds AugmentConfig's defaults with those photos, is saved, and trains."""
+    from kpn_core.augment import AugmentConfig
+
+    run = tmp_path / "aug"
+    args = [
+        "train",
+        "--data",
+        str(tiny_car_dataset),
+        "--out",
+        str(run),
+        "--preset",
+        "small",
+        "--size",
+        "16",
+        "--channels",
+        "4",
+        "--onet-channels",
+        "4",
+        "--dilations",
+        "1,2",
+        "--keypoints",
+        "12",
+        "--steps",
+        "2",
+        "--batch",
+        "2",
+        "--workers",
+        "0",
+        "--threads",
+        "1",
+        "--no-progress",
+        "--augment-backgrounds",
+        "builtin",
+    ]
+    assert kpn_main(args) == 0
+    cfg = read_run_config(run)
+    assert cfg.augment == dataclasses.replace(AugmentConfig(), backgrounds="builtin")
+    assert kpn_main([*args[:4], str(tmp_path / "x"), *args[5:], "--no-augment"]) == 2  # contradictory flags
+    assert "contradict" in capsys.readouterr().err

@@ -19,6 +19,7 @@ import os
 from pathlib import Path
 from typing import Any
 
+from ..augment import AugmentConfig
 from ..config import LossConfig, ModelConfig, TrainConfig, from_dict, to_dict
 
 log = logging.getLogger(__name__)
@@ -42,7 +43,7 @@ def _fields() -> list[tuple[str, dataclasses.Field, Any]]:
     for section, cls in (("", TrainConfig), ("model", ModelConfig), ("loss", LossConfig)):
         defaults = cls()
         for f in dataclasses.fields(cls):
-            if section == "" and f.name in ("model", "loss"):
+            if section == "" and f.name in ("model", "loss", "augment"):
                 continue
             if (section, f.name) in DERIVED:
                 continue
@@ -96,6 +97,16 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         default=None,
         help="CPU threads per process (default: PyTorch's, one per core; 1 is faster on a busy machine)",
     )
+    p.add_argument(
+        "--augment-backgrounds",
+        metavar="SPEC",
+        default=None,
+        help="augment training views when they are loaded (AugmentConfig's defaults: a new photo behind the object "
+        "every time, colour, blur, noise, grey-scale, JPEG) with the photos of SPEC: builtin, a folder (the "
+        "training part of `kpn backgrounds fetch`) or none (camera effects only); other AugmentConfig fields: "
+        '--config FILE with {"augment": {...}} (default: the preset\'s, none)',
+    )
+    p.add_argument("--no-augment", action="store_true", help="no augmentation (images as stored)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--show-config", action="store_true", help="print the resolved configuration as JSON and exit")
 
@@ -139,6 +150,12 @@ def explicit_overrides(args: argparse.Namespace) -> dict[str, Any]:
             value = getattr(args, dest)
             target = out.setdefault(section, {}) if section else out
             target[f.name] = list(value) if isinstance(value, tuple) else value
+    if getattr(args, "augment_backgrounds", None) is not None and getattr(args, "no_augment", False):
+        raise ValueError("--augment-backgrounds and --no-augment contradict each other")
+    if getattr(args, "augment_backgrounds", None) is not None:
+        out["augment"] = {**to_dict(AugmentConfig()), "backgrounds": args.augment_backgrounds}
+    elif getattr(args, "no_augment", False):
+        out["augment"] = to_dict(AugmentConfig.none())
     return out
 
 
