@@ -26,6 +26,7 @@ Every step is a small function on arrays, so the same metric path scores any sou
 of keypoints: :func:`landmark_predictions` feeds the ground-truth landmarks through it
 (rotation error and 3D-SE near 0), which is how the metric code is tested.
 """
+
 from __future__ import annotations
 
 import logging
@@ -49,6 +50,7 @@ from .geometry import (
     orientation_flag,
     project,
     relative_pose,
+    rotation_distance,
     scale_intrinsics,
     transform_points,
     unproject,
@@ -65,8 +67,6 @@ from .model import KeypointNet
 log = logging.getLogger(__name__)
 
 
-
-
 @dataclass
 class ViewPredictions:
     """Keypoints of a list of views, in the pixels of the images the network saw.
@@ -77,6 +77,8 @@ class ViewPredictions:
         z: (V, N) float64 camera depth.
         flag: (V,) int orientation flags given to the keypoint network.
         K: (V, 3, 3) float64 intrinsics of those images.
+        spread: (V, N) keypoint-map spreads in pixels, or None (ground-truth "keypoints").
+        onet_uv: (V, 2, 2) O-Net front/back pixels, or None.
     """
 
     view_ids: list[str]
@@ -84,6 +86,8 @@ class ViewPredictions:
     z: np.ndarray
     flag: np.ndarray
     K: np.ndarray
+    spread: np.ndarray | None = None
+    onet_uv: np.ndarray | None = None
 
     def points_cam(self) -> np.ndarray:
         """(V, N, 3) camera-frame keypoints."""
@@ -130,7 +134,7 @@ def predict_views(
     Images are loaded with :func:`kpn_core.data.load_view` at ``size`` (as in
     training), by ``workers`` background processes when > 0.
     """
-    uv, z, flag, K = [], [], [], []
+    uv, z, flag, K, spread, onet_uv = [], [], [], [], [], []
     loader = DataLoader(_Views(dataset, view_ids, size), batch_size=batch_size, shuffle=False, num_workers=workers)
     with tqdm(total=len(loader.dataset), desc="eval", unit="view", disable=not progress, leave=False) as bar:
         for images, Ks in loader:
@@ -139,9 +143,14 @@ def predict_views(
             z.append(out["z"].detach().cpu().double().numpy())
             flag.append(out["flag"].detach().cpu().numpy().round().astype(int))
             K.append(Ks.numpy())
+            if "spread" in out:
+                spread.append(out["spread"].detach().cpu().double().numpy())
+            if "onet_uv" in out:
+                onet_uv.append(out["onet_uv"].detach().cpu().double().numpy())
             bar.update(len(images))
     arrays = (np.concatenate(x) for x in (uv, z, flag, K))
-    return ViewPredictions(list(view_ids), *arrays)
+    extra = (np.concatenate(x) if x else None for x in (spread, onet_uv))
+    return ViewPredictions(list(view_ids), *arrays, *extra)
 
 
 def landmark_predictions(dataset: Dataset, view_ids: Sequence[str], size: int | None = None) -> ViewPredictions:
@@ -165,10 +174,6 @@ def landmark_predictions(dataset: Dataset, view_ids: Sequence[str], size: int | 
         flag.append(int(orientation_flag(T, Kv)))
         K.append(Kv)
     return ViewPredictions(list(view_ids), np.stack(uv), np.stack(z), np.array(flag), np.stack(K))
-
-
-
-
 
 
 @dataclass
@@ -248,9 +253,7 @@ def evaluate_predictions(
     canonical = dataset.canonical_frame
     true_flags = None
     if canonical:
-        true_flags = np.array(
-            [int(orientation_flag(cfw[i], preds.K[i])) for i in range(len(cfw))]
-        )
+        true_flags = np.array([int(orientation_flag(cfw[i], preds.K[i])) for i in range(len(cfw))])
     orient = float((preds.flag == true_flags).mean()) if canonical and has_onet else None
 
     metrics: dict[str, Any] = {
@@ -271,6 +274,63 @@ def evaluate_predictions(
         "data": {"root": str(dataset.root), "source": dataset.meta["source"], "category": dataset.meta.get("category")},
     }
     return EvalResult(metrics, pairs, errors, preds, true_flags, dataset, size)
+
+
+def trust_metrics(
+    model: KeypointNet,
+    info: dict[str, Any],
+    dataset: Dataset,
+    preds: ViewPredictions,
+    pairs: Sequence[tuple[str, str]],
+    errors_deg: np.ndarray,
+) -> dict[str, Any]:
+    """Object-pose error (one view against its true pose) and what the confidence says.
+
+    * ``object_pose_error_deg``: rotation error of each view's ``cam_from_object``
+      (the model's keypoint template aligned to its keypoints, kpn_core.object_pose)
+      against the view's true ``cam_from_world``; only with a template and data in the
+      canonical frame.
+    * ``confidence``: per pair the lower of its two views' confidences; its Spearman
+      correlation with the pair's rotation error (negative: confident pairs err
+      less), the share of pairs at or over the model's threshold and their median
+      error. ``calibrated`` says whether the model file holds a fitted calibration.
+    """
+    from scipy.stats import spearmanr
+
+    from .confidence import ConfidenceModel, confidence_features
+    from .object_pose import object_pose, template_from_info
+    from .predict import default_model_intrinsics
+
+    out: dict[str, Any] = {}
+    template = template_from_info(info, model.cfg.num_keypoints)
+    idx = preds.index()
+    if template is not None and dataset.canonical_frame:
+        T, _ = object_pose(torch.from_numpy(preds.points_cam()), template)
+        cfw = torch.from_numpy(np.stack([dataset.views[v].cam_from_world for v in preds.view_ids]))
+        err = np.degrees(rotation_distance(T[:, :3, :3], cfw[:, :3, :3].double()).numpy())
+        out["object_pose_error_deg"] = rotation_error_summary(err)
+    if preds.spread is not None:
+        conf_model = ConfidenceModel.from_info(info)
+        V = len(preds.view_ids)
+        K = torch.from_numpy(default_model_intrinsics(model.cfg.image_size, info)).expand(V, 3, 3)
+        feats = confidence_features(
+            torch.from_numpy(preds.uv), torch.from_numpy(preds.z), torch.from_numpy(preds.spread),
+            None if preds.onet_uv is None else torch.from_numpy(preds.onet_uv), K, model.cfg.image_size,
+            template, model.cfg.depth_offset,
+        )  # fmt: skip
+        conf = conf_model.scores(feats)["confidence"].numpy()
+        pair_conf = np.minimum(conf[[idx[a] for a, _ in pairs]], conf[[idx[b] for _, b in pairs]])
+        confident = pair_conf >= conf_model.threshold
+        rho = spearmanr(pair_conf, errors_deg).statistic if len(pairs) > 2 and np.ptp(pair_conf) > 0 else None
+        out["confidence"] = {
+            "calibrated": bool(conf_model.calibration.get("fitted", False)),
+            "threshold": float(conf_model.threshold),
+            "view_mean": float(conf.mean()),
+            "spearman_vs_pair_error": None if rho is None or not np.isfinite(rho) else float(rho),
+            "pairs_confident": float(confident.mean()),
+            "median_error_confident_deg": float(np.median(errors_deg[confident])) if confident.any() else None,
+        }
+    return out
 
 
 def evaluate(
@@ -309,6 +369,7 @@ def evaluate(
     preds = predict_views(fn, dataset, view_ids, size, batch_size, progress, workers)
     seconds = time.perf_counter() - start
     result = evaluate_predictions(dataset, preds, pairs, has_onet=model.onet is not None, size=size)
+    result.metrics.update(trust_metrics(model, info or {}, dataset, preds, pairs, result.errors_deg))
     result.metrics["model"] = {"config": to_dict(model.cfg), "info": info or {}}
     result.metrics["inference"] = {
         "device": str(device),
@@ -318,7 +379,3 @@ def evaluate(
         "views_per_s": len(view_ids) / seconds if seconds > 0 else None,
     }
     return result
-
-
-
-

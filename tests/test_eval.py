@@ -1,4 +1,5 @@
 """Evaluation: the metric path against oracles (ground-truth landmarks, SciPy, naive loops), and kpn eval."""
+
 from __future__ import annotations
 
 import csv
@@ -196,8 +197,11 @@ def test_evaluate_uses_the_inference_path_of_predict(dataset):
     # two middle errors (torch.median, once used by training, takes the lower one).
     assert len(val) % 2 == 0 and np.sort(val)[len(val) // 2 - 1] < np.sort(val)[len(val) // 2] - 0.01
     summary, rot = summarize_errors(val), result.metrics["rotation_error_deg"]
-    assert summary == {"pairs": len(val), "mean_deg": pytest.approx(rot["mean"], abs=1e-3),
-                       "median_deg": pytest.approx(rot["median"], abs=1e-3)}
+    assert summary == {
+        "pairs": len(val),
+        "mean_deg": pytest.approx(rot["mean"], abs=1e-3),
+        "median_deg": pytest.approx(rot["median"], abs=1e-3),
+    }
 
 
 def test_cli_eval_writes_report(rendered, model_file, tmp_path, capsys):
@@ -252,3 +256,46 @@ def test_cli_eval_bad_data_exit_2(model_file, tmp_path, capsys):
         main(["eval", "--ckpt", str(model_file), "--data", str(tmp_path / "nope"), "--out", str(tmp_path / "r")]) == 2
     )
     assert "nope" in capsys.readouterr().err
+
+
+def test_object_pose_error_is_zero_for_keypoints_that_are_the_template(tmp_path):
+    """Oracle: one object's landmarks as keypoints and as the template give object poses equal to the truth."""
+    from helpers import write_tiny_dataset
+
+    from kpn_core.config import ModelConfig
+    from kpn_core.eval import trust_metrics
+    from kpn_core.model import KeypointNet
+    from kpn_core.object_pose import template_to_info
+
+    data = load_dataset(write_tiny_dataset(tmp_path / "one", objects=1, views=5, landmarks=6))
+    views = list(data.views)
+    preds = landmark_predictions(data, views)
+    template = torch.from_numpy(data.views[views[0]].landmarks)
+    model = KeypointNet(ModelConfig(image_size=16, channels=4, onet_channels=4, dilations=(1,), num_keypoints=6))
+    pairs = list(data.pairs)
+    errors = np.zeros(len(pairs))
+    m = trust_metrics(model, template_to_info(template), data, preds, pairs, errors)
+    assert m["object_pose_error_deg"]["median"] < 1e-4 and m["object_pose_error_deg"]["mean"] < 1e-4
+    assert "confidence" not in m  # ground-truth "keypoints" have no maps to score
+    # a wrong template (mirrored in x) gives large errors
+    mirrored = template * torch.tensor([-1.0, 1.0, 1.0], dtype=torch.float64)
+    bad = trust_metrics(model, template_to_info(mirrored), data, preds, pairs, errors)
+    assert bad["object_pose_error_deg"]["median"] > 10
+
+
+def test_evaluate_reports_object_pose_and_confidence_of_a_trained_model(tmp_path, capsys):
+    from helpers import tiny_config, write_tiny_dataset
+
+    from kpn_core.train import train
+
+    data = write_tiny_dataset(tmp_path / "d")
+    res = train(tiny_config(steps=6), data, tmp_path / "run", progress=False, threads=1)
+    model, info = load_model(res.model_path)
+    m = evaluate(model, data, info=info, progress=False, workers=0).metrics
+    assert 0 <= m["object_pose_error_deg"]["median"] <= 180
+    c = m["confidence"]
+    assert c["calibrated"] is False and 0 <= c["pairs_confident"] <= 1
+    json.dumps(m, allow_nan=False)
+    assert main(["eval", "--ckpt", str(res.model_path), "--data", str(data), "--out", str(tmp_path / "rep"),
+                 "--no-progress", "--workers", "0"]) == 0  # fmt: skip
+    assert "object pose from one view" in capsys.readouterr().out

@@ -1,4 +1,5 @@
 """``kpn eval``: the paper's pose and keypoint-consistency metrics for a model on a test set."""
+
 from __future__ import annotations
 
 import argparse
@@ -69,6 +70,16 @@ def run(args) -> int:
         f"median {r['median']:.2f} deg, acc@15 {100 * r['acc_15']:.1f}%; orientation {orient}; 3D-SE {se} "
         f"({m['inference']['views_per_s'] or 0:.1f} views/s on {args.device})"
     )
+    if "object_pose_error_deg" in m:
+        o = m["object_pose_error_deg"]
+        print(f"object pose from one view (keypoint template): rotation error mean {o['mean']:.2f} deg, "
+              f"median {o['median']:.2f} deg")  # fmt: skip
+    if "confidence" in m:
+        c = m["confidence"]
+        rho = "n/a" if c["spearman_vs_pair_error"] is None else f"{c['spearman_vs_pair_error']:.2f}"
+        med = "n/a" if c["median_error_confident_deg"] is None else f"{c['median_error_confident_deg']:.2f} deg"
+        print(f"confidence ({'calibrated' if c['calibrated'] else 'uncalibrated'}): {100 * c['pairs_confident']:.0f}% "
+              f"of pairs at or over {c['threshold']:.2f} (median error {med}); Spearman vs error {rho}")  # fmt: skip
     for p in paths.values():
         print(f"wrote {p}")
     return 0
