@@ -57,7 +57,7 @@ from kpn_core.viz import draw_points
 
 from . import conversions as conv
 from .config import PARAMETERS, NodeConfig, check_known, parse_config, parse_crop, ros_args_error
-from .pipeline import LatestSlot, ReferenceTracker, StampGate, floor_covariance
+from .pipeline import LatestSlot, ReferenceTracker, StampGate, scale_pose
 from .stats import FrameStats
 
 NODE_NAME = "keypoint_node"
@@ -77,34 +77,6 @@ def qos_profile(reliability: str, depth: int) -> QoSProfile:
 
 def stamp_seconds(header: Header) -> float:
     return header.stamp.sec + 1e-9 * header.stamp.nanosec
-
-
-@dataclasses.dataclass(frozen=True)
-class Trust:
-    """How far one frame's outputs can be trusted (kpn_core's confidence, issue 9).
-
-    ``confidence`` is NaN when the installed kpn_core gives none (then nothing is
-    gated). ``object_pose``: (4, 4) cam_from_object in object units, or None.
-    ``object_pose_cov``: (6, 6) over (rotation vector, translation), or None.
-    """
-
-    confidence: float
-    object_score: float
-    flag_score: float
-    object_pose: np.ndarray | None
-    object_pose_cov: np.ndarray | None
-
-
-def trust_of(pred: Prediction) -> Trust:
-    """The confidence fields of a Prediction (NaN / None where this kpn_core has none)."""
-    nan = float("nan")
-    return Trust(
-        confidence=float(getattr(pred, "confidence", nan)),
-        object_score=float(getattr(pred, "object_score", nan)),
-        flag_score=float(getattr(pred, "flag_score", 1.0)),
-        object_pose=getattr(pred, "object_pose", None),
-        object_pose_cov=getattr(pred, "object_pose_cov", None),
-    )
 
 
 def loss_message(missing: float, camera_hz: float, received_hz: float, reliability: str) -> str:
@@ -282,7 +254,7 @@ class KeypointNode(LifecycleNode):
         """The ``min_confidence`` parameter, negative meaning the model's own threshold."""
         if value >= 0:
             return float(value)
-        return float(getattr(self.detector, "confidence_threshold", float("nan")))
+        return float(self.detector.confidence_threshold)
 
     def _on_set_parameters(self, params: list) -> SetParametersResult:
         """Dynamic parameters change any time; the others only while unconfigured."""
@@ -447,16 +419,13 @@ class KeypointNode(LifecycleNode):
         except ValueError as e:  # e.g. CameraInfo K the detector rejects
             self._reject(kind, e)
             return
-        trust = trust_of(pred)
-        if np.isnan(trust.confidence):
-            self._notice_once("no_confidence", "this kpn_core gives no confidence: poses are not gated")
-        self._publish(msg.header, rgb, pred, trust)
+        self._publish(msg.header, rgb, pred)
         self.gate.processed(stamp)
         now = time.monotonic()
         latency = self.get_clock().now().nanoseconds * 1e-9 - stamp
         self.stats.frame_processed(now, latency, now - t_arrival)
 
-    def _publish(self, header: Header, rgb: np.ndarray, pred: Prediction, trust: Trust) -> None:
+    def _publish(self, header: Header, rgb: np.ndarray, pred: Prediction) -> None:
         """All outputs of one frame, each with the input image's header.
 
         keypoints always (with the confidence in every point); relative_pose and
@@ -465,9 +434,9 @@ class KeypointNode(LifecycleNode):
         """
         cfg = self.cfg
         scale = cfg.object_size / 2.0 if cfg.object_size > 0 else 1.0  # model units (longest side 2) -> metres
-        out = pred.scaled(scale) if scale != 1.0 else pred
-        confidence = trust.confidence
-        confident = not confidence < self.min_confidence  # NaN confidence or threshold: not gated
+        out = pred.scaled(scale) if scale != 1.0 else pred  # points, object pose and its covariance
+        confidence = float(pred.confidence)
+        confident = confidence >= self.min_confidence
         self._last_confidence = confidence
         self.pub_keypoints.publish(conv.keypoints_to_pointcloud2(out.points_cam, out.uv, header, confidence))
         object_T = None
@@ -475,21 +444,14 @@ class KeypointNode(LifecycleNode):
             self.stats.count("frames_low_confidence")
         else:
             try:
-                T, cov = self.tracker.update(out, flag_score=trust.flag_score, translation_scale=scale)
+                T, cov = self.tracker.update(pred)  # object units
             except ValueError as e:
                 self._reject("pose", e)
             else:
-                self.pub_pose.publish(conv.pose_to_msg(T, cov, header))
-            if trust.object_pose is not None and trust.object_pose_cov is not None:
-                object_T = np.array(trust.object_pose, dtype=np.float64)
-                object_T[:3, 3] *= scale
-                # (tx, ty, tz, rx, ry, rz), as kpn_core's Prediction.object_pose_cov is built on
-                # branch sci (API-issue9.md says rotation first; the implementation is ROS order).
-                cov = np.array(trust.object_pose_cov, dtype=np.float64)
-                cov[:3, :] *= scale
-                cov[:, :3] *= scale
-                cov = floor_covariance(cov, scale)
-                self.pub_object_pose.publish(conv.pose_to_msg(object_T, cov, header))
+                self.pub_pose.publish(conv.pose_to_msg(*scale_pose(T, cov, scale), header))
+            if out.object_pose is not None:  # (tx, ty, tz, rx, ry, rz) covariance, flip-inflated, floored
+                object_T = out.object_pose
+                self.pub_object_pose.publish(conv.pose_to_msg(object_T, out.object_pose_cov, header))
         if cfg.publish_markers:
             self.pub_markers.publish(self._markers(out, header, confident, confidence, object_T, scale))
         if self.pub_debug.get_subscription_count() > 0:  # the overlay costs a copy and drawing: only on demand

@@ -15,7 +15,7 @@ from typing import Generic, TypeVar
 
 import numpy as np
 
-from kpn_core.pose import pose_covariance, pose_from_keypoints
+from kpn_core.pose import inflate_for_flip, pose_covariance, pose_from_keypoints
 from kpn_core.predict import Prediction
 
 T = TypeVar("T")
@@ -102,44 +102,37 @@ class StampGate:
         self.last = None
 
 
-#: Floors of the published standard deviations: no covariance is ever zero (a zero
-#: covariance claims certainty; identical frames, or the reference frame itself, would
-#: otherwise get one). Object units (the canonical object's longest side is 2) and radians.
-MIN_TRANSLATION_STD = 1e-3
-MIN_ROTATION_STD = np.radians(0.1)
+def flip_translation_covariance(flip_probability: float, centroid_ref: np.ndarray) -> np.ndarray:
+    """The translation covariance a possible flip adds to a RELATIVE pose, (6, 6) over (t, r).
 
-
-def floor_covariance(cov: np.ndarray, translation_scale: float = 1.0) -> np.ndarray:
-    """``cov`` with its diagonal raised to at least the floor variances.
-
-    Args:
-        cov: (6, 6) over (tx, ty, tz, rx, ry, rz) (ROS PoseWithCovariance order).
-        translation_scale: output units per object unit (``object_size / 2`` for metres).
-    Returns:
-        (6, 6) symmetric, positive definite.
-    """
-    out = np.array(cov, dtype=np.float64)
-    floor = np.r_[np.full(3, (MIN_TRANSLATION_STD * translation_scale) ** 2), np.full(3, MIN_ROTATION_STD**2)]
-    d = np.diag(out)
-    out[np.diag_indices(6)] = np.maximum(d, 0.0) + floor
-    return 0.5 * (out + out.T)
-
-
-def flip_covariance(flip_probability: float, centroid: np.ndarray) -> np.ndarray:
-    """Covariance a possible orientation flip adds to a pose, (6, 6) over (t, r).
-
-    A flipped keypoint ordering gives a pose wrong by about 180 degrees about an
-    unknown axis: as a mixture, rotation vector variance ``p pi^2 / 3`` per axis (a
-    uniformly distributed axis), and the translation, which moves the object's
-    centroid ``c`` by up to ``2 |c|``, ``p 4 |c|^2 / 3`` per axis.
+    ``t = c_cur - R c_ref``: a mirrored keypoint order turns ``R`` by 180 degrees about
+    some axis ``n`` (``R_flip = 2 n n^T - I``), which moves ``t`` by
+    ``(I - R_flip) R c_ref = 2 (I - n n^T) c`` with ``c = R c_ref``. Over a uniformly
+    random axis its second moment is ``4/15 (|c|^2 I + 7 c c^T)`` (trace ``8/3 |c|^2``);
+    with probability ``p`` it adds ``p`` times that. The rotation part and the floors are
+    kpn_core.pose.inflate_for_flip's. (An object pose needs no such term: its
+    translation, the keypoints' centre, does not depend on their order.)
 
     Args:
         flip_probability: p in [0, 1].
-        centroid: (3,) the object's centre in the camera frame (output units).
+        centroid_ref: (3,) the reference keypoints' centroid rotated into the current
+            frame, ``R c_ref`` (camera frame).
     """
     p = float(np.clip(flip_probability, 0.0, 1.0))
-    c2 = float(np.sum(np.asarray(centroid, np.float64) ** 2))
-    return np.diag(np.r_[np.full(3, p * 4.0 * c2 / 3.0), np.full(3, p * np.pi**2 / 3.0)])
+    c = np.asarray(centroid_ref, np.float64)
+    out = np.zeros((6, 6))
+    out[:3, :3] = p * 4.0 / 15.0 * (c @ c * np.eye(3) + 7.0 * np.outer(c, c))
+    return out
+
+
+def scale_pose(T: np.ndarray, cov: np.ndarray, factor: float) -> tuple[np.ndarray, np.ndarray]:
+    """A pose and its (t, r) covariance with translation in units ``factor`` times smaller
+    (object units -> metres with ``factor = object_size / 2``)."""
+    T, cov = np.array(T, dtype=np.float64), np.array(cov, dtype=np.float64)
+    T[:3, 3] *= factor
+    cov[:3, :] *= factor
+    cov[:, :3] *= factor
+    return T, cov
 
 
 class ReferenceTracker:
@@ -149,14 +142,14 @@ class ReferenceTracker:
     ``mode="first"``: the first frame after construction or :meth:`reset` (motion
     since then). Only confident frames are given to :meth:`update` (the node publishes
     no pose for the others), so a reference is never a low-confidence frame. The
-    reference frame itself gets the identity with the floor covariance.
+    reference frame itself gets the identity with kpn_core's floor covariance. Object
+    units throughout (the node scales to metres with :func:`scale_pose`).
     Thread-safe, so the reset service may run beside the worker.
     """
 
     def __init__(self, mode: str = "previous") -> None:
         self._lock = threading.Lock()
         self._ref: Prediction | None = None
-        self._ref_flag = 1.0
         self.mode = mode
 
     @property
@@ -174,33 +167,31 @@ class ReferenceTracker:
         with self._lock:
             self._ref = None
 
-    def update(self, pred: Prediction, flag_score: float = 1.0, translation_scale: float = 1.0
-               ) -> tuple[np.ndarray, np.ndarray]:
+    def update(self, pred: Prediction) -> tuple[np.ndarray, np.ndarray]:
         """Motion of the object from the reference to ``pred``'s frame.
 
         Args:
-            pred: keypoints of the current, confident frame (camera frame of that image).
-            flag_score: probability that this frame's orientation flag is right; the
-                flip risk of the pair is ``1 - flag_ref * flag_cur``.
-            translation_scale: output units per object unit (for the covariance floor).
+            pred: keypoints of the current, confident frame (camera frame of that image,
+                object units); its ``flag_score`` and the reference's give the flip risk
+                of the pair, ``1 - flag_ref * flag_cur``.
         Returns:
             (T_cur_ref (4, 4) float64 with ``points_cur ~ T_cur_ref @ points_ref``,
             covariance (6, 6) over (tx, ty, tz, rx, ry, rz): the alignment residual's
-            (kpn_core.pose.pose_covariance) plus :func:`flip_covariance`, floored by
-            :func:`floor_covariance`; never zero).
+            (kpn_core.pose.pose_covariance) plus :func:`flip_translation_covariance`,
+            inflated for the flip and floored by kpn_core.pose.inflate_for_flip; never zero).
         Raises:
             ValueError: non-finite keypoints (the reference is then left unchanged).
         """
         if not np.all(np.isfinite(pred.points_cam)):
             raise ValueError("keypoints are not finite; no relative pose for this frame")
         with self._lock:
-            ref, ref_flag = self._ref, self._ref_flag
+            ref = self._ref
             if ref is None or self._mode == "previous":
-                self._ref, self._ref_flag = pred, float(flag_score)
+                self._ref = pred
         if ref is None:
-            return np.eye(4), floor_covariance(np.zeros((6, 6)), translation_scale)
+            return np.eye(4), inflate_for_flip(np.zeros((6, 6)), 0.0)
         T, rms = pose_from_keypoints(ref, pred)
-        flip = 1.0 - ref_flag * float(flag_score)
-        # A wrong R moves t = c_cur - R c_ref by up to 2 |c_ref|.
-        cov = pose_covariance(ref.points_cam, T, rms) + flip_covariance(flip, ref.points_cam.mean(axis=0))
-        return T, floor_covariance(cov, translation_scale)
+        flip = 1.0 - float(ref.flag_score) * float(pred.flag_score)
+        c = T[:3, :3] @ ref.points_cam.mean(axis=0)
+        cov = pose_covariance(ref.points_cam, T, rms) + flip_translation_covariance(flip, c)
+        return T, inflate_for_flip(cov, flip)

@@ -33,6 +33,7 @@ from rcl_interfaces.srv import DescribeParameters, GetParameters, SetParameters
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import qos_profile_sensor_data
+from scipy.spatial.transform import Rotation
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
 from std_msgs.msg import Header
 from std_srvs.srv import Trigger
@@ -977,5 +978,220 @@ def test_relative_pose_of_a_known_motion_with_the_shipped_model(client, pip_pref
             rotation_distance(torch.eye(3, dtype=torch.float64), torch.from_numpy(T_true[:3, :3])).item()
         )
         assert err < 15.0, f"relative_pose rotation is {err:.1f} deg off a {motion:.1f} deg motion"
+    finally:
+        stop_node(proc)
+
+
+# ----------------------------------------------------------------------------- trust: confidence gates the poses
+
+# scikit-image photographs without a car, none of them among the calibration negatives
+# (kpn_core.photos' builtin set: astronaut, chelsea, coffee, hubble, ihc, motorcycles, retina, rocket).
+HELD_OUT_PHOTOS = (
+    "brick",
+    "camera",
+    "clock",
+    "coins",
+    "grass",
+    "gravel",
+    "horse",
+    "moon",
+    "page",
+    "text",
+    "cell",
+    "colorwheel",
+    "logo",
+)
+
+
+def photo(name: str) -> np.ndarray:
+    """A scikit-image photograph as (H, W, 3) uint8 RGB (grey and binary ones replicated)."""
+    from skimage import data
+
+    img = getattr(data, name)()
+    if img.dtype == bool:
+        img = img.astype(np.uint8) * 255
+    if img.ndim == 2:
+        img = np.repeat(img[..., None], 3, axis=2)
+    return np.ascontiguousarray(img[..., :3]).astype(np.uint8)
+
+
+@pytest.fixture(scope="module")
+def calibrated_model(tmp_path_factory) -> Path:
+    """The shipped model with a confidence calibration and keypoint template.
+
+    The shipped file itself when it carries them; else the shipped network calibrated here
+    with kpn_core.calibrate (held-out renders of 8 procedural cars on black, the model's
+    training domain, seed 31337, and kpn_core's builtin photographs as negatives), exactly as
+    ``kpn calibrate`` does.
+    """
+    import sys
+
+    from kpn_core.calibrate import calibrate_model
+    from kpn_core.checkpoint import load_model
+    from kpn_core.confidence import INFO_KEY
+    from kpn_core.object_pose import TEMPLATE_KEY
+    from kpn_core.photos import background_files
+    from kpn_ros.config import SHIPPED_MODEL
+
+    model, info = load_model(SHIPPED_MODEL)
+    if INFO_KEY in info and TEMPLATE_KEY in info:
+        return SHIPPED_MODEL
+    sys.path.insert(0, str(Path(__file__).parent))
+    from helpers import render_tiny
+
+    tmp = tmp_path_factory.mktemp("calibration")
+    data = render_tiny(
+        tmp / "cars", models=8, pairs_per_model=4, size=model.cfg.image_size, seed=31337, backgrounds="none"
+    )
+    result = calibrate_model(
+        model, info, data, background_files("builtin"), crops_per_photo=24, max_views=512, retemplate=False, seed=0
+    )
+    return save_model(tmp / "shipped_calibrated", model, result.info)
+
+
+def test_confidence_gates_the_poses_of_photos_and_held_out_cars_at_the_models_threshold(
+    client, pip_prefix, calibrated_model, dds_env, tmp_path
+):
+    """min_confidence left at its default, the model's own threshold. Every frame gets keypoints
+    carrying its confidence; exactly the frames at or above the threshold get object_pose and
+    relative_pose, the others are counted in /diagnostics and clear the markers. Held-out
+    photographs without a car stay below it (at most 1 of 13 may not: the model's part), held-out
+    procedural cars on black mostly above; their object_pose is the Detector's own, in the camera
+    frame, in metres with object_size."""
+    from kpn_core.config import DEFAULT_CAMERA_DISTANCE, DEFAULT_FOV_DEG
+    from kpn_core.geometry import intrinsics_from_fov
+    from kpn_core.predict import Detector
+    from kpn_core.render import procedural_instance
+    from kpn_core.renderer import render_views
+
+    detector = Detector.from_checkpoint(calibrated_model)
+    threshold, size = detector.confidence_threshold, detector.size
+    K = intrinsics_from_fov(DEFAULT_FOV_DEG, size, size).numpy()
+    cams = np.stack(
+        [orbit_camera(az, 20.0, DEFAULT_CAMERA_DISTANCE) for az in (15.0, 75.0, 135.0, 195.0, 255.0, 315.0)]
+    )
+    cars = np.concatenate(
+        [render_views(procedural_instance("car", seed=424242, index=i), cams, K, size)[0] for i in range(2)]
+    )  # (12, S, S, 3): instances neither trained nor calibrated on
+    ns = "/trust"
+    proc = start_node(
+        pip_prefix,
+        [
+            "-r",
+            "__node:=kpn_trust",
+            "-r",
+            f"image:={ns}/image",
+            "-r",
+            f"camera_info:={ns}/camera_info",
+            "-r",
+            f"keypoints:={ns}/kp",
+            "-r",
+            f"relative_pose:={ns}/rel",
+            "-r",
+            f"object_pose:={ns}/obj",
+            "-r",
+            f"markers:={ns}/markers",
+            "-p",
+            f"model:={calibrated_model}",
+            "-p",
+            "object_size:=4.0",
+            "-p",
+            "image_qos.reliability:=reliable",
+            "-p",
+            "diagnostics_period:=0.5",
+        ],
+        tmp_path / "trust.log",
+    )
+    try:
+        pub = client.node.create_publisher(Image, f"{ns}/image", 10)
+        info_pub = client.node.create_publisher(CameraInfo, f"{ns}/camera_info", 10)
+        kps = client.listen(PointCloud2, f"{ns}/kp")
+        rel = client.listen(PoseWithCovarianceStamped, f"{ns}/rel")
+        obj = client.listen(PoseWithCovarianceStamped, f"{ns}/obj")
+        markers = client.listen(MarkerArray, f"{ns}/markers")
+        connect(client, proc, pub, [f"{ns}/kp"])
+        # Photos first, without CameraInfo (their sizes differ); then the cars with their K.
+        photos = [make_test_image(photo(n), "rgb8", header(i)) for i, n in enumerate(HELD_OUT_PHOTOS)]
+        for msg in photos:  # one at a time: each frame is processed
+            pub.publish(msg)
+            client.wait_for(lambda msg=msg: cv.header_key(msg.header) in by_stamp(kps), 30, "keypoints of a photo")
+        info = CameraInfo(header=header(0), width=size, height=size)
+        info.k = K.ravel()
+        send_camera_info(client, info_pub, info, "/kpn_trust")
+        car_msgs = [make_test_image(c, "rgb8", header(100 + i)) for i, c in enumerate(cars)]
+        for msg in car_msgs:
+            pub.publish(msg)
+            client.wait_for(lambda msg=msg: cv.header_key(msg.header) in by_stamp(kps), 30, "keypoints of a car")
+
+        def marker_of():
+            return {cv.header_key(a.markers[0].header): a for a in list(markers)}
+
+        client.wait_for(
+            lambda: set(map(cv.header_key, (m.header for m in photos + car_msgs))) <= set(marker_of()),
+            30,
+            "markers of every frame",
+        )
+        conf = {cv.header_key(k.header): float(cv.pointcloud2_to_structured(k)["confidence"][0]) for k in list(kps)}
+        photo_keys = [cv.header_key(m.header) for m in photos]
+        car_keys = [cv.header_key(m.header) for m in car_msgs]
+        client.wait_for(
+            lambda: len(set(car_keys) & set(by_stamp(obj))) >= sum(conf[k] >= threshold for k in car_keys),
+            30,
+            "object poses of the confident cars",
+        )
+        report = (
+            f"threshold {threshold:.3f}; photos "
+            f"{dict(zip(HELD_OUT_PHOTOS, [round(conf[k], 3) for k in photo_keys], strict=True))}; cars "
+            f"{[round(conf[k], 3) for k in car_keys]}"
+        )
+        print(report)
+        # The node's part, exactly: a frame gets both poses if and only if its published
+        # confidence reaches the threshold; a low-confidence frame clears the display.
+        for k in photo_keys + car_keys:
+            above = conf[k] >= threshold
+            assert (k in by_stamp(obj), k in by_stamp(rel)) == (above, above), (k, conf[k], report)
+        for k in photo_keys:
+            if conf[k] < threshold:
+                assert {m.ns for m in marker_of()[k].markers} <= {"kpn", "kpn/confidence"}, k
+        # The model's part (issue 9's calibration), with the thresholds stated: at most 1 of the
+        # 13 held-out photographs (8%) and at least 75% of the held-out cars over the threshold.
+        false_poses = [n for n, k in zip(HELD_OUT_PHOTOS, photo_keys, strict=True) if conf[k] >= threshold]
+        assert len(false_poses) <= 1, f"photographs without a car that got a pose: {false_poses}; " + report
+        confident = [k for k in car_keys if conf[k] >= threshold]
+        assert len(confident) >= 0.75 * len(car_keys), report
+        for msg, rgb in zip(car_msgs, cars, strict=True):
+            k = cv.header_key(msg.header)
+            if k not in confident:
+                continue
+            mine = detector(rgb, K=K)  # the node's object pose is the Detector's, in metres (x 4.0 / 2)
+            p = by_stamp(obj)[k].pose
+            R = Rotation.from_quat(
+                [p.pose.orientation.x, p.pose.orientation.y, p.pose.orientation.z, p.pose.orientation.w]
+            ).as_matrix()
+            np.testing.assert_allclose(R, mine.object_pose[:3, :3], atol=1e-4)
+            np.testing.assert_allclose(
+                [p.pose.position.x, p.pose.position.y, p.pose.position.z],
+                2.0 * mine.object_pose[:3, 3],
+                rtol=1e-4,
+                atol=1e-5,
+            )
+            C = np.asarray(p.covariance).reshape(6, 6)
+            assert np.all(np.linalg.eigvalsh(0.5 * (C + C.T)) > 0)  # never zero
+            np.testing.assert_allclose(C[3:, 3:], mine.object_pose_cov[3:, 3:], rtol=1e-4)  # rotation block unscaled
+            np.testing.assert_allclose(C[:3, :3], 4.0 * mine.object_pose_cov[:3, :3], rtol=1e-4)  # metres^2
+            axes = [m for m in marker_of()[k].markers if m.ns == "kpn/object"]
+            assert [m.type for m in axes] == [Marker.ARROW] * 3
+            a, b = (np.array([q.x, q.y, q.z]) for q in axes[0].points)
+            np.testing.assert_allclose(b - a, 2.0 * R[:, 0], atol=1e-4)  # x axis, half the object's 4 m long side
+        diags = client.listen(DiagnosticArray, "/diagnostics")
+        client.wait_for(
+            lambda: any(
+                d.status[0].name.startswith("/kpn_trust:")
+                and int(cv.diagnostic_values(d).get("frames_low_confidence", 0)) >= len(photo_keys)
+                for d in list(diags)
+            ),
+            30,
+            "frames_low_confidence in /diagnostics",
+        )
     finally:
         stop_node(proc)

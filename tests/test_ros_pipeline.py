@@ -12,16 +12,15 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from kpn_core.pose import COV_FLOOR_ROTATION, COV_FLOOR_TRANSLATION
 from kpn_core.predict import Prediction
 from kpn_ros import config
 from kpn_ros.pipeline import (
-    MIN_ROTATION_STD,
-    MIN_TRANSLATION_STD,
     LatestSlot,
     ReferenceTracker,
     StampGate,
-    flip_covariance,
-    floor_covariance,
+    flip_translation_covariance,
+    scale_pose,
 )
 from kpn_ros.stats import FrameStats, estimate_stream_loss
 
@@ -217,7 +216,7 @@ def test_reference_previous_gives_frame_to_frame_motion():
     tr = ReferenceTracker("previous")
     T, C = tr.update(prediction(P0))
     np.testing.assert_array_equal(T, np.eye(4))
-    floor = np.r_[np.full(3, MIN_TRANSLATION_STD**2), np.full(3, MIN_ROTATION_STD**2)]
+    floor = np.r_[np.full(3, COV_FLOOR_TRANSLATION), np.full(3, COV_FLOOR_ROTATION)]
     np.testing.assert_allclose(C, np.diag(floor))  # the reference itself: identity, never a zero covariance
     np.testing.assert_allclose(tr.update(prediction(P1))[0], T01, atol=1e-9)
     np.testing.assert_allclose(tr.update(prediction(P2))[0], T12, atol=1e-9)
@@ -239,10 +238,10 @@ def test_reference_covariance_grows_with_the_residual_and_nan_is_rejected():
     _, C_exact = tr.update(prediction(P1))
     noisy = P1 + np.random.default_rng(2).normal(scale=0.05, size=P1.shape)
     _, C_noisy = tr.update(prediction(noisy))
-    floor = np.r_[np.full(3, MIN_TRANSLATION_STD**2), np.full(3, MIN_ROTATION_STD**2)]
+    floor = np.r_[np.full(3, COV_FLOOR_TRANSLATION), np.full(3, COV_FLOOR_ROTATION)]
     # An exact (or identical) pair gets the floor, not zero; noise raises it above.
     np.testing.assert_allclose(np.diag(C_exact), floor, rtol=1e-6)
-    assert np.all(np.linalg.eigvalsh(C_exact) > 0) and np.all(np.diag(C_noisy) > 10 * floor)
+    assert np.all(np.linalg.eigvalsh(C_exact) > 0) and np.all(np.diag(C_noisy) > 5 * floor)
     bad = P1.copy()
     bad[3, 1] = np.nan
     with pytest.raises(ValueError, match="not finite"):
@@ -254,28 +253,40 @@ def test_reference_covariance_grows_with_the_residual_and_nan_is_rejected():
 
 def test_covariance_grows_with_flip_risk():
     tr = ReferenceTracker("first")
-    tr.update(prediction(P0), flag_score=1.0)
-    noisy = P1 + np.random.default_rng(2).normal(scale=0.05, size=P1.shape)
-    _, C_sure = tr.update(prediction(noisy), flag_score=1.0)
-    _, C_risky = tr.update(prediction(noisy), flag_score=0.7)
+    tr.update(prediction(P0))
+    noisy = prediction(P1 + np.random.default_rng(2).normal(scale=0.05, size=P1.shape))
+    _, C_sure = tr.update(noisy)
+    T, C_risky = tr.update(dataclasses.replace(noisy, flag_score=0.7))
     rot_sure, rot_risky = np.sqrt(np.diag(C_sure)[3:]), np.sqrt(np.diag(C_risky)[3:])
-    # flip risk 0.3: a mixture with a 180-degree error, rotation std sqrt(0.3 pi^2 / 3) ~ 57 degrees per axis
-    np.testing.assert_allclose(np.diag(C_risky - C_sure)[3:], 0.3 * np.pi**2 / 3, rtol=1e-9)
+    # flip risk 0.3: kpn_core's p pi^2 per rotation axis, and the translation term below
+    np.testing.assert_allclose(np.diag(C_risky - C_sure)[3:], 0.3 * np.pi**2, rtol=1e-9)
     assert np.all(rot_risky > 10 * rot_sure)
-    c = P0.mean(axis=0)
-    np.testing.assert_allclose(np.diag(C_risky - C_sure)[:3], 0.3 * 4 * c @ c / 3, rtol=1e-9)
-    # the closed form of the mixture: a 180-degree error about a uniformly random axis
-    axes = Rotation.random(20000, random_state=4).apply([0.0, 0.0, 1.0])
-    np.testing.assert_allclose(np.mean((np.pi * axes) ** 2, axis=0), np.pi**2 / 3, rtol=0.05)
-    np.testing.assert_array_equal(flip_covariance(0.0, c), np.zeros((6, 6)))
+    c = T[:3, :3] @ P0.mean(axis=0)
+    np.testing.assert_allclose((C_risky - C_sure)[:3, :3], flip_translation_covariance(0.3, c)[:3, :3], rtol=1e-9)
+    assert np.all(np.linalg.eigvalsh(C_risky) > 0)
 
 
-def test_floor_covariance_scales_translation_and_keeps_symmetry():
-    A = np.random.default_rng(5).normal(size=(6, 6)) * 1e-9
-    C = floor_covariance(A @ A.T, translation_scale=0.25)
-    np.testing.assert_allclose(np.diag(C)[:3], (0.25 * MIN_TRANSLATION_STD) ** 2, rtol=1e-3)
-    np.testing.assert_allclose(C, C.T)
-    assert np.all(np.linalg.eigvalsh(C) > 0)
+def test_flip_translation_covariance_is_the_second_moment_of_a_random_180_degree_error():
+    c = np.array([0.5, -1.0, 7.0])
+    n = Rotation.random(200000, random_state=4).apply([0.0, 0.0, 1.0])  # uniform axes
+    R_flip = 2 * n[:, :, None] * n[:, None, :] - np.eye(3)
+    err = c - np.einsum("nij,j->ni", R_flip, c)  # (I - R_flip) c
+    oracle = err.T @ err / len(err)
+    np.testing.assert_allclose(flip_translation_covariance(1.0, c)[:3, :3], oracle, rtol=0.02, atol=0.02)
+    np.testing.assert_allclose(flip_translation_covariance(0.25, c), 0.25 * flip_translation_covariance(1.0, c))
+    np.testing.assert_array_equal(flip_translation_covariance(0.0, c), np.zeros((6, 6)))
+
+
+def test_scale_pose_scales_translation_rows_and_columns():
+    A = np.random.default_rng(5).normal(size=(6, 6))
+    C = A @ A.T
+    T = np.eye(4)
+    T[:3, 3] = [1.0, 2.0, 3.0]
+    T2, C2 = scale_pose(T, C, 0.25)
+    np.testing.assert_allclose(T2[:3, 3], [0.25, 0.5, 0.75])
+    x = np.random.default_rng(6).multivariate_normal(np.zeros(6), C, size=200000) * np.r_[np.full(3, 0.25), np.ones(3)]
+    np.testing.assert_allclose(np.cov(x.T), C2, atol=0.03 * np.abs(C).max())
+    np.testing.assert_array_equal(T[:3, 3], [1.0, 2.0, 3.0])  # inputs untouched
 
 
 # ----------------------------------------------------------------------------- time
