@@ -102,6 +102,13 @@ def keypoint_spread_3d(points_obj: np.ndarray, objects: Sequence[str]) -> dict[s
     return {"3d_se": float(s.mean()), "per_keypoint": s.mean(axis=0).tolist(), "objects": len(s), "views": views}
 
 
+def spaced_indices(n: int, count: int | None) -> list[int]:
+    """All of ``range(n)``, or ``count`` of them evenly spaced (first and last included)."""
+    if count is None or count >= n:
+        return list(range(n))
+    return torch.linspace(0, n - 1, count).round().long().tolist()
+
+
 @torch.no_grad()
 def rotation_errors_deg(
     model: KeypointNet, data: PairDataset, device: torch.device, max_pairs: int | None = None, batch_size: int = 16
@@ -121,12 +128,7 @@ def rotation_errors_deg(
     """
     was_training = model.training
     model.eval()
-    n = len(data)
-    idx = (
-        list(range(n))
-        if max_pairs is None or max_pairs >= n
-        else torch.linspace(0, n - 1, max_pairs).round().long().tolist()
-    )
+    idx = spaced_indices(len(data), max_pairs)
     points_a, points_b, T_b_a = [], [], []
     loader = DataLoader(torch.utils.data.Subset(data, idx), batch_size=batch_size, shuffle=False)
     for batch in loader:
@@ -151,12 +153,7 @@ def onet_flag_accuracy(
         return None
     was_training = model.training
     model.eval()
-    n = len(data)
-    idx = (
-        list(range(n))
-        if max_pairs is None or max_pairs >= n
-        else torch.linspace(0, n - 1, max_pairs).round().long().tolist()
-    )
+    idx = spaced_indices(len(data), max_pairs)
     right = total = 0
     for batch in DataLoader(torch.utils.data.Subset(data, idx), batch_size=batch_size, shuffle=False):
         batch = to_device(batch, device, channels_last=False)
