@@ -1,4 +1,5 @@
 """Detector: input-pixel mapping under crop/resize, intrinsics, relative pose, CLI."""
+
 from __future__ import annotations
 
 import json
@@ -324,7 +325,8 @@ def test_cli_predict_writes_json_and_overlays(model_file, tmp_path, capsys):
     np.testing.assert_allclose(first["uv"], ref.uv, atol=1e-4)
     for i in range(2):
         assert cv2.imread(str(tmp_path / "ov" / f"img{i}_keypoints.png")).shape[:2] == ((40, 60), (64, 64))[i]
-    assert "img1.png: flag" in capsys.readouterr().out
+    assert "img1.png: confidence" in capsys.readouterr().out
+    assert all(0.0 <= d["confidence"] <= 1.0 for d in doc["predictions"])
 
 
 def test_cli_predict_unreadable_image_exit_2(model_file, tmp_path, capsys):

@@ -3,6 +3,7 @@
 A thin layer over :class:`kpn_core.predict.Detector`; the crop policy and the
 intrinsics are documented there.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -139,9 +140,11 @@ def run(args) -> int:
             save_png(Path(args.overlay) / name, draw_points(img, pred.uv, labels=True))
     if args.json != "-":
         for p, pred in zip(args.images, preds, strict=True):
+            pose = "" if pred.object_pose is None else f", object at {np.round(pred.object_pose[:3, 3], 2).tolist()}"
             print(
-                f"{p}: flag {pred.flag}, {pred.num_keypoints} keypoints, mean depth {pred.z.mean():.3f} "
-                f"({pred.intrinsics_source} intrinsics)"
+                f"{p}: confidence {pred.confidence:.2f} (object {pred.object_score:.2f}, flag {pred.flag_score:.2f}), "
+                f"flag {pred.flag}, {pred.num_keypoints} keypoints, mean depth {pred.z.mean():.3f} "
+                f"({pred.intrinsics_source} intrinsics){pose}"
             )
         if args.json:
             print(f"wrote {args.json}")
