@@ -232,7 +232,7 @@ def _car(rng: np.random.Generator) -> tuple[list[_Part], np.ndarray]:
     head, tail = np.array([1.0, 0.97, 0.8]), np.array([0.85, 0.05, 0.05])
     # A dark grille between the headlights (front only): another front/back cue.
     gw = 2 * ly - lw - W * rng.uniform(0.02, 0.08)
-    parts.append(_Part(_box([ld, max(gw, 0.2), lh * 0.8], [L / 2 + ld / 2 - 0.015, 0.0, lz]), np.full(3, 0.05), "flat"))
+    parts.append(_Part(_box([ld, max(gw, 0.2), lh * 0.8], [L / 2 + ld / 2 - 0.015, 0.0, lz]), np.full(3, 0.05), "grid"))
     lamp_lm = []
     for sx, col in ((1, head), (-1, tail)):
         for sy in (1, -1):
