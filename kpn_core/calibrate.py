@@ -24,11 +24,12 @@ from typing import Any
 import numpy as np
 import torch
 
-from .confidence import ConfidenceModel, auroc, calibrate, confidence_features
+from .confidence import auroc, calibrate, output_features
 from .data import load_view
 from .dataset import Dataset, load_dataset
 from .fast import compile_for_inference
 from .geometry import orientation_flag
+from .metrics import spaced_indices
 from .model import KeypointNet
 from .object_pose import template_from_info, template_from_views, template_to_info
 from .photos import load_background, random_crop
@@ -37,22 +38,10 @@ log = logging.getLogger(__name__)
 
 
 def _features(fn, model: KeypointNet, images: torch.Tensor, K: np.ndarray, template) -> dict[str, np.ndarray]:
-    """Confidence features of (B, 3, S, S) images through the inference function."""
+    """Confidence features (and the flag) of (B, 3, S, S) images through the inference function."""
     res = fn(images)
-    B = images.shape[0]
-    feats = confidence_features(
-        res["uv"].cpu(),
-        res["z"].cpu(),
-        res["spread"].cpu(),
-        res["onet_uv"].cpu() if "onet_uv" in res else None,
-        torch.from_numpy(K).expand(B, 3, 3),
-        model.cfg.image_size,
-        template,
-        model.cfg.depth_offset,
-    )
-    out = {k: v.numpy() for k, v in feats.items()}
-    out["flag"] = res["flag"].cpu().numpy()
-    return out
+    feats = output_features(res, K, model.cfg.image_size, template, model.cfg.depth_offset)
+    return {**{k: v.numpy() for k, v in feats.items()}, "flag": res["flag"].cpu().numpy()}
 
 
 def _concat(chunks: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
@@ -68,8 +57,7 @@ def view_features(
         (features of V views, (V,) bool flag right).
     """
     ids = list(dataset.views)
-    if len(ids) > max_views:
-        ids = [ids[int(i)] for i in np.linspace(0, len(ids) - 1, max_views).round()]
+    ids = [ids[i] for i in spaced_indices(len(ids), max_views)]
     S = model.cfg.image_size
     chunks, right = [], []
     for start in range(0, len(ids), batch):
@@ -157,9 +145,4 @@ def calibrate_model(
     return CalibrationResult(info, report)
 
 
-def confidence_of(info: dict[str, Any]) -> ConfidenceModel:
-    """The confidence model stored in a model file's info (or the uncalibrated default)."""
-    return ConfidenceModel.from_info(info)
-
-
-__all__ = ["CalibrationResult", "calibrate_model", "confidence_of", "photo_crops", "view_features"]
+__all__ = ["CalibrationResult", "calibrate_model", "photo_crops", "view_features"]

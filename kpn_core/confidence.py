@@ -81,6 +81,20 @@ def confidence_features(
     return feats
 
 
+def output_features(
+    out: dict[str, Tensor], K_model, image_side: int, template: Tensor | None, depth_offset: float
+) -> dict[str, Tensor]:
+    """:func:`confidence_features` of a batch of inference outputs (kpn_core.fast: ``uv``, ``z``,
+    ``spread`` and ``onet_uv`` when the model has an O-Net), with the training camera ``K_model`` (3, 3)."""
+    B = out["uv"].shape[0]
+    K = torch.as_tensor(K_model, dtype=torch.float64).expand(B, 3, 3)
+    onet_uv = out.get("onet_uv")
+    return confidence_features(
+        out["uv"].cpu(), out["z"].cpu(), out["spread"].cpu(), None if onet_uv is None else onet_uv.cpu(),
+        K, image_side, template, depth_offset,
+    )  # fmt: skip
+
+
 @dataclass
 class ConfidenceModel:
     """Two logistic models and a threshold (see the module docstring).
@@ -257,5 +271,6 @@ __all__ = [
     "balanced_threshold",
     "calibrate",
     "confidence_features",
+    "output_features",
     "fit_logistic",
 ]

@@ -297,7 +297,7 @@ def trust_metrics(
     """
     from scipy.stats import spearmanr
 
-    from .confidence import ConfidenceModel, confidence_features
+    from .confidence import ConfidenceModel, output_features
     from .object_pose import object_pose, template_from_info
     from .predict import default_model_intrinsics
 
@@ -311,13 +311,10 @@ def trust_metrics(
         out["object_pose_error_deg"] = rotation_error_summary(err)
     if preds.spread is not None:
         conf_model = ConfidenceModel.from_info(info)
-        V = len(preds.view_ids)
-        K = torch.from_numpy(default_model_intrinsics(model.cfg.image_size, info)).expand(V, 3, 3)
-        feats = confidence_features(
-            torch.from_numpy(preds.uv), torch.from_numpy(preds.z), torch.from_numpy(preds.spread),
-            None if preds.onet_uv is None else torch.from_numpy(preds.onet_uv), K, model.cfg.image_size,
-            template, model.cfg.depth_offset,
-        )  # fmt: skip
+        arrays = {"uv": preds.uv, "z": preds.z, "spread": preds.spread, "onet_uv": preds.onet_uv}
+        outputs = {k: torch.from_numpy(v) for k, v in arrays.items() if v is not None}
+        K_model = default_model_intrinsics(model.cfg.image_size, info)
+        feats = output_features(outputs, K_model, model.cfg.image_size, template, model.cfg.depth_offset)
         conf = conf_model.scores(feats)["confidence"].numpy()
         pair_conf = np.minimum(conf[[idx[a] for a, _ in pairs]], conf[[idx[b] for _, b in pairs]])
         confident = pair_conf >= conf_model.threshold

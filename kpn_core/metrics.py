@@ -141,6 +141,17 @@ def rotation_errors_deg(
     return pair_rotation_errors_deg(*(np.concatenate(x) for x in (points_a, points_b, T_b_a)))
 
 
+def flag_accuracy(onet_uv: Tensor, flag: Tensor) -> Tensor:
+    """Share of views whose O-Net flag (front right of back) equals the true ``flag``.
+
+    Args:
+        onet_uv: (B, 2, 2) predicted front/back pixel positions; flag: (B,) 0/1.
+    Returns:
+        () float in [0, 1].
+    """
+    return ((onet_uv[:, 0, 0] > onet_uv[:, 1, 0]).float() == flag).float().mean()
+
+
 @torch.no_grad()
 def onet_flag_accuracy(
     model: KeypointNet, data: PairDataset, device: torch.device, max_pairs: int | None = None, batch_size: int = 16
@@ -159,7 +170,7 @@ def onet_flag_accuracy(
         batch = to_device(batch, device, channels_last=False)
         for tag in ("a", "b"):
             uv = model.onet(batch[f"image_{tag}"])["uv"]
-            right += int(((uv[:, 0, 0] > uv[:, 1, 0]).float() == batch[f"flag_{tag}"]).sum())
+            right += float(flag_accuracy(uv, batch[f"flag_{tag}"])) * uv.shape[0]
             total += uv.shape[0]
     model.train(was_training)
     return right / total

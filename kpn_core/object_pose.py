@@ -96,9 +96,10 @@ def template_from_views(
 
     if not dataset.canonical_frame:
         raise ValueError("a keypoint template needs views in the canonical object frame (rendered data)")
+    from .metrics import spaced_indices
+
     ids = list(dataset.views) if view_ids is None else list(view_ids)
-    if len(ids) > max_views:
-        ids = [ids[int(i)] for i in np.linspace(0, len(ids) - 1, max_views).round()]
+    ids = [ids[i] for i in spaced_indices(len(ids), max_views)]
     size = size or model.cfg.image_size
     was_training = model.training
     model.eval()

@@ -44,7 +44,7 @@ import numpy as np
 import torch
 
 from .checkpoint import load_model
-from .confidence import ConfidenceModel, confidence_features
+from .confidence import ConfidenceModel, output_features
 from .config import DEFAULT_FOV_DEG
 from .data import read_rgb
 from .fast import compile_for_inference
@@ -377,18 +377,7 @@ class Detector:
 
     def _scores(self, res: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """Confidence scores of a batch of network outputs (at the network's input resolution)."""
-        B = res["uv"].shape[0]
-        K = torch.from_numpy(self.K_model).expand(B, 3, 3)
-        feats = confidence_features(
-            res["uv"].cpu(),
-            res["z"].cpu(),
-            res["spread"].cpu(),
-            res["onet_uv"].cpu() if "onet_uv" in res else None,
-            K,
-            self.size,
-            self.template,
-            self.model.cfg.depth_offset,
-        )
+        feats = output_features(res, self.K_model, self.size, self.template, self.model.cfg.depth_offset)
         return self.confidence_model.scores(feats)
 
     def _with_trust(self, pred: Prediction, scores: dict[str, float]) -> Prediction:

@@ -42,7 +42,7 @@ from .distributed import Dist, any_process, init_distributed
 from .files import OutputLock, write_text
 from .hardware import autocast_dtype, resolve_device
 from .losses import orientation_term, supervised_loss, total_loss
-from .metrics import onet_flag_accuracy, rotation_errors_deg, summarize_errors
+from .metrics import flag_accuracy, onet_flag_accuracy, rotation_errors_deg, summarize_errors
 from .model import KeypointNet, forward_pair
 from .object_pose import template_from_views, template_to_info
 from .run_files import (
@@ -107,17 +107,6 @@ def uses_true_flag(step: int, cfg: TrainConfig, switched_at: int | None = None) 
     if step < round(cfg.flag_switch_fraction * cfg.steps):
         return True
     return cfg.flag_switch_accuracy is not None and (switched_at is None or step < switched_at)
-
-
-def flag_accuracy(onet_uv: Tensor, flag: Tensor) -> Tensor:
-    """Share of views whose O-Net flag (front right of back) equals the true ``flag``.
-
-    Args:
-        onet_uv: (B, 2, 2) predicted front/back pixel positions; flag: (B,) 0/1.
-    Returns:
-        () float in [0, 1].
-    """
-    return ((onet_uv[:, 0, 0] > onet_uv[:, 1, 0]).float() == flag).float().mean()
 
 
 def forward_onet_pair(model: nn.Module, batch: dict[str, Tensor]) -> tuple[dict, dict]:
