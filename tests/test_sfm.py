@@ -531,7 +531,7 @@ def test_video_input_with_the_global_mapper(orbit_video, orbit_seq, tmp_path, ca
             "--mapper",
             "global",
             "--threads",
-            "2",
+            "1",  # GLOMAP is deterministic for a seed on one thread; on two, 1 CI run in many mis-placed a view
             "--size",
             "64",
             "--pairs",
