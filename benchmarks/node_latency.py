@@ -38,7 +38,7 @@ from sensor_msgs.msg import Image, PointCloud2
 from std_msgs.msg import Header
 
 from kpn_ros import conversions as cv
-from kpn_ros.config import DEFAULT_PRECISION, PRECISIONS, SHIPPED_MODEL
+from kpn_ros.config import DEFAULT_PRECISION, PRECISIONS, SHIPPED_MODEL, NodeConfig
 from kpn_ros.testing import make_test_image
 
 
@@ -87,6 +87,12 @@ def main(argv: list[str] | None = None) -> int:
         "loses fragmented 640x480 frames in FastDDS's UDP transport here, which is not the node's time",
     )
     p.add_argument(
+        "--depth",
+        type=int,
+        default=None,
+        help="history depth of the image publisher and of the node's input (image_qos.depth; default: the node's)",
+    )
+    p.add_argument(
         "--transport",
         default="default",
         choices=("default", "UDPv4", "SHM", "LARGE_DATA"),
@@ -94,6 +100,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     args = p.parse_args(argv)
     width, height = (int(v) for v in args.size.lower().split("x"))
+    depth = args.depth if args.depth is not None else NodeConfig().image_qos_depth
 
     tmp = tempfile.TemporaryDirectory(prefix="kpn-bench-")
     if args.untrained:
@@ -128,6 +135,8 @@ def main(argv: list[str] | None = None) -> int:
         "-p",
         f"image_qos.reliability:={args.reliability}",
         "-p",
+        f"image_qos.depth:={depth}",
+        "-p",
         "publish_markers:=false",
         "--log-level",
         "warn",
@@ -151,7 +160,7 @@ def main(argv: list[str] | None = None) -> int:
     client.create_subscription(PointCloud2, "keypoints", on_keypoints, 10)
     client.create_subscription(DiagnosticArray, "/diagnostics", diagnostics.append, 10)
     qos = (
-        QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE)
+        QoSProfile(depth=depth, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE)
         if args.reliability == "reliable"
         else qos_profile_sensor_data
     )
@@ -216,7 +225,7 @@ def main(argv: list[str] | None = None) -> int:
         f"keypoint node latency: model {model.name}, precision {args.precision}, device {args.device}, "
         f"{width}x{height} {args.encoding} at {args.rate:g} Hz for {args.duration:g} s "
         f"(after {args.warmup:g} s warm-up), "
-        f"{args.reliability}, transport {args.transport}"
+        f"{args.reliability} depth {depth}, transport {args.transport}"
     )
     rows = [
         ("frames in", f"{n_in}"),
@@ -236,7 +245,7 @@ def main(argv: list[str] | None = None) -> int:
             (
                 "node: received/dropped",
                 f"{d['frames_received']} / {d['frames_dropped']} (whole run; the rest "
-                "were replaced in DDS's depth-1 reader)",
+                f"were replaced in DDS's depth-{depth} reader)",
             )
         )
     for name, value in rows:
