@@ -7,8 +7,9 @@ The one entry point for using a trained model::
     prediction = detector(rgb_image, K=K)      # uv, z, points_cam, flag
 
 Modules, one per concept (README.md has the map): geometry, dataset (the on-disk
-format), data (torch loading); shapes, renderer, photos, render, backgrounds, augment
-(synthetic data); config, model, losses, train, run_files, distributed, finetune;
+format), data (torch loading); shapes, renderer, photos, cameras, instances,
+render_pool, render, backgrounds, augment (synthetic data); config, model, losses, train,
+run_files, distributed, finetune;
 metrics, eval, report; predict, pose, fast, fused, export, hardware; checkpoint, files,
 viz, logs; testing.
 """

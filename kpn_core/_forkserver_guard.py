@@ -1,4 +1,4 @@
-"""Imported only as a forkserver preload (``kpn_core.render``): the forkserver dies with
+"""Imported only as a forkserver preload (``kpn_core.render_pool``): the forkserver dies with
 the process that started it (:func:`kpn_core.procs.die_with_parent`).
 
 Its import has that side effect on purpose; nothing else imports this module. The

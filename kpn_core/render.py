@@ -25,8 +25,10 @@ the number of workers), and object ids contain the seed, so another seed gives a
 disjoint set of procedural instances (a held-out test set is one more command).
 
 The pyrender renderer is kpn_core.renderer and the background photos kpn_core.photos;
-this module is the dataset generator itself: its config, the camera model (with its
-domain randomisation), the per-instance jobs that worker processes run, and the preview.
+the camera model (with its domain randomisation) is kpn_core.cameras, the instances
+(ids, seeds, sidecar landmarks, materials) kpn_core.instances, and the per-instance jobs
+that worker processes run kpn_core.render_pool. This module is the dataset generator
+itself: its config, the choice of mesh files, the preview and :func:`render_dataset`.
 """
 
 from __future__ import annotations
@@ -35,13 +37,7 @@ import os
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")  # headless; must precede any OpenGL import
 
-import collections
-import concurrent.futures
 import logging
-import math
-import multiprocessing
-import zlib
-from collections.abc import Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -49,28 +45,16 @@ import cv2
 import numpy as np
 
 from . import config as kpn_config
-from .dataset import DatasetWriter, view_record
-from .geometry import intrinsics_from_fov, look_at, project, transform_points
-from .photos import background_files, composite, load_background, random_crop
-from .procs import die_with_parent
-from .renderer import Renderer, draw_lights, landmark_visibility
-from .shapes import (
-    CATEGORIES,
-    LANDMARK_NAMES,
-    MESH_SUFFIXES,
-    Instance,
-    discover_mesh_files,
-    load_mesh_file,
-    make_instance,
-)
+from .cameras import view_distance
+from .dataset import DatasetWriter
+from .geometry import project, transform_points
+from .instances import split_of
+from .photos import background_files, load_background
+from .render_pool import instance_jobs, run_jobs
+from .shapes import CATEGORIES, LANDMARK_NAMES, MESH_SUFFIXES, discover_mesh_files
 
 logger = logging.getLogger(__name__)
-# Half-width of the paper's view at the object (distance 30, 5-degree field of view):
-# its jitter of 0.2 is relative to this, and ours is rescaled to the same fraction.
 SPLITS = ("all", "train", "test")  # of mesh files (RenderConfig.split)
-PAPER_HALF_WIDTH = 30.0 * math.tan(math.radians(2.5))
-MAX_ELEVATION_DEG = 89.0  # look_at with up = +z degenerates when looking straight down
-BACKGROUNDS_PER_INSTANCE = 4  # photos an instance's views crop from
 PREVIEW_VIEWS = 32  # views on the preview sheet: both views of the first pair of each object
 
 
@@ -226,312 +210,7 @@ PLAIN_LOOK = dict(
 )
 
 
-# ----------------------------------------------------------------------------- cameras
-
-
-def intrinsics(cfg: RenderConfig, fov_deg: float | None = None) -> np.ndarray:
-    """(3, 3) float64 K of the stored images (pixel-centre convention, centred), at ``fov_deg``
-    (default: the lower end of ``cfg.fov_deg``)."""
-    return intrinsics_from_fov(cfg.fov_range[0] if fov_deg is None else fov_deg, cfg.size, cfg.size).numpy()
-
-
-def view_distance(cfg: RenderConfig, fov_deg: float) -> float:
-    """Camera distance at ``fov_deg`` before the scale draw: ``distance`` for a fixed field of view,
-    else the distance that frames the object as ``distance`` does at DEFAULT_FOV_DEG."""
-    lo, hi = cfg.fov_range
-    if lo == hi:
-        return cfg.distance
-    ref = math.tan(math.radians(kpn_config.DEFAULT_FOV_DEG) / 2)
-    return cfg.distance * ref / math.tan(math.radians(fov_deg) / 2)
-
-
-def jitter_scale(cfg: RenderConfig, distance: float | None = None, fov_deg: float | None = None) -> float:
-    """Camera shift bound in object units: ``jitter`` rescaled from the paper's framing to ours
-    (to the view's own distance and field of view when given)."""
-    d = cfg.distance if distance is None else distance
-    f = cfg.fov_range[0] if fov_deg is None else fov_deg
-    return cfg.jitter * d * math.tan(math.radians(f) / 2) / PAPER_HALF_WIDTH
-
-
-def sample_cameras(
-    rng: np.random.Generator,
-    n: int,
-    cfg: RenderConfig,
-    distance: np.ndarray | None = None,
-    fov_deg: np.ndarray | None = None,
-) -> np.ndarray:
-    """Random cam_from_world matrices, the paper's viewpoint model.
-
-    The viewing direction is uniform by area on the spherical zone between the
-    elevations ``cfg.elevation_deg`` (sin(elevation) uniform) with uniform azimuth;
-    the camera looks at the origin with up = +z, then its centre moves by
-    U[-s, s]^3 (s = :func:`jitter_scale`) while its orientation stays. ``distance``
-    and ``fov_deg`` (n,) give each view its own distance and jitter bound.
-
-    Returns:
-        (n, 4, 4) float64 cam_from_world (OpenCV axes).
-    """
-    lo, hi = (math.radians(min(e, MAX_ELEVATION_DEG)) for e in cfg.elevation_deg)
-    elev = np.arcsin(rng.uniform(math.sin(lo), math.sin(hi), n))
-    azim = rng.uniform(0.0, 2 * math.pi, n)
-    d = np.full(n, cfg.distance) if distance is None else np.asarray(distance, dtype=np.float64)
-    f = np.full(n, cfg.fov_range[0]) if fov_deg is None else np.asarray(fov_deg, dtype=np.float64)
-    eye = d[:, None] * np.stack([np.cos(elev) * np.cos(azim), np.cos(elev) * np.sin(azim), np.sin(elev)], -1)
-    bound = cfg.jitter * d * np.tan(np.radians(f) / 2) / PAPER_HALF_WIDTH
-    shift = rng.uniform(-1.0, 1.0, (n, 3)) * bound[:, None]
-    up = np.broadcast_to([0.0, 0.0, 1.0], (n, 3))
-    # the orientation looking from eye at the origin, the centre moved by shift
-    T = look_at(eye, np.zeros((n, 3)), up)
-    T[:, :3, 3] = -np.einsum("nij,nj->ni", T[:, :3, :3], eye + shift)
-    return T
-
-
-def _rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(3, 3) the smallest rotation taking unit vector a to unit vector b (Rodrigues)."""
-    v, c = np.cross(a, b), float(np.dot(a, b))
-    vx = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
-    return np.eye(3) + vx + vx @ vx / (1.0 + c)
-
-
-def sample_views(
-    cam_rng: np.random.Generator, view_rng: np.random.Generator, n: int, cfg: RenderConfig
-) -> tuple[np.ndarray, np.ndarray]:
-    """Cameras with domain randomisation: the paper's viewpoints, then lens, size, roll, off-centre.
-
-    Per view: field of view U(cfg.fov_deg), distance :func:`view_distance` divided by
-    U[1 - scale, 1 + scale], the paper's viewpoint at that distance
-    (:func:`sample_cameras`, from ``cam_rng``); then the camera turns about its own
-    centre: a roll U(roll_deg) about the optical axis, and a turn that moves the image
-    of the point it was aimed at by U[-shift, shift] x size pixels per axis. The
-    stored K and cam_from_world are exactly those rendered with.
-
-    Returns:
-        cams (n, 4, 4) float64 cam_from_world; Ks (n, 3, 3) float64.
-    """
-    lo, hi = cfg.fov_range
-    fov = view_rng.uniform(lo, hi, n) if hi > lo else np.full(n, lo)
-    scale = view_rng.uniform(1 - cfg.scale, 1 + cfg.scale, n)
-    roll = np.radians(view_rng.uniform(*cfg.roll_deg, n))
-    off = view_rng.uniform(-cfg.shift, cfg.shift, (n, 2)) * cfg.size
-    dist = np.array([view_distance(cfg, f) for f in fov]) / scale
-    T = sample_cameras(cam_rng, n, cfg, distance=dist, fov_deg=fov)
-    Ks = np.stack([intrinsics(cfg, f) for f in fov])
-    for i in range(n):
-        c, s_ = math.cos(roll[i]), math.sin(roll[i])
-        R_roll = np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
-        target = np.linalg.inv(Ks[i]) @ np.array([Ks[i][0, 2] + off[i, 0], Ks[i][1, 2] + off[i, 1], 1.0])
-        R_turn = _rotation_between(np.array([0.0, 0.0, 1.0]), target / np.linalg.norm(target))
-        R_extra = R_turn @ R_roll
-        T[i, :3, :3] = R_extra @ T[i, :3, :3]
-        T[i, :3, 3] = R_extra @ T[i, :3, 3]
-    return T, Ks
-
-
-def draw_material(rng: np.random.Generator, cfg: RenderConfig):
-    """Per-instance surface parameters (:class:`kpn_core.renderer.Material`)."""
-    from .renderer import Material
-
-    tint = 1.0 - rng.uniform(0.0, cfg.material_tint, 3) if cfg.material_tint > 0 else np.ones(3)
-    return Material(
-        tuple(float(t) for t in tint), float(rng.uniform(*cfg.roughness)), float(rng.uniform(*cfg.metallic))
-    )
-
-
-# ----------------------------------------------------------------------------- jobs
-
-
-@dataclass
-class _Job:
-    """One instance to render: all a worker needs, derived in the parent from the seed."""
-
-    index: int
-    object_id: str
-    cams: np.ndarray  # (V, 4, 4)
-    Ks: np.ndarray  # (V, 3, 3)
-    mesh_file: str | None = None
-
-
-@dataclass
-class _Result:
-    index: int
-    object_id: str
-    records: list[dict]
-    error: str | None = None
-    landmark_names: tuple[str, ...] = ()
-
-
-_WORKER: dict = {}
-
-
-def _init_worker(
-    cfg: RenderConfig, K: np.ndarray, root: str, backgrounds: list[Path], pool: bool = False, main_pid: int = 0
-) -> None:
-    """Per-process state: the EGL renderer, K, the dataset's temporary root, the background files."""
-    if pool:  # Ctrl-C reaches the whole process group; only the parent should act on it
-        import signal
-
-        # never outlive the forkserver (which dies with the main process): no orphans after a SIGKILL
-        die_with_parent(also_watch=main_pid or None)
-
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
-        # the geometry of a view is a few 4x4 products: one thread, the pool uses the cores
-        import torch
-
-        torch.set_num_threads(1)
-    # Mesa's software rasterizer (llvmpipe, used when there is no GPU) otherwise starts
-    # one thread per core in every worker; rasterizing a small image in the calling
-    # thread is faster than synchronizing them, and workers already use the cores.
-    # Only read when the first EGL display opens; a user's own setting wins.
-    os.environ.setdefault("LP_NUM_THREADS", "0")
-    _WORKER.update(cfg=cfg, K=K, root=Path(root), backgrounds=backgrounds, renderer=Renderer(cfg.size, K, cfg.distance))
-
-
-def _close_worker() -> None:
-    if "renderer" in _WORKER:
-        _WORKER.pop("renderer").close()
-
-
-def instance_seeds(seed: int, index: int) -> dict[str, np.random.SeedSequence]:
-    """The independent random streams of instance ``index`` of a dataset with ``seed``.
-
-    Keys: ``cameras``, ``shape``, ``lights``, ``backgrounds``, ``views`` (lens, size,
-    roll, off-centre draws), ``material``. Deriving everything
-    from ``SeedSequence([seed, index])`` makes a dataset independent of how
-    instances are spread over workers, and lets anyone rebuild an instance.
-    """
-    root = np.random.SeedSequence([seed, index])
-    cams, inst, views = root.spawn(3)  # spawn keys are positional: the first two are those of spawn(2)
-    shape, lights, backgrounds, material = inst.spawn(4)
-    return {
-        "cameras": cams,
-        "shape": shape,
-        "lights": lights,
-        "backgrounds": backgrounds,
-        "views": views,
-        "material": material,
-    }
-
-
-def procedural_instance(category: str, seed: int, index: int) -> Instance:
-    """Instance ``index`` of a procedural dataset rendered with ``seed`` (the same mesh and landmarks)."""
-    instance = make_instance(category, np.random.default_rng(instance_seeds(seed, index)["shape"]))
-    instance.mesh.metadata["kpn_procedural"] = True  # closed, outward-facing: one-sided rendering is safe
-    return instance
-
-
-def _render_job(job: _Job) -> _Result:
-    """Build (or load) one instance, render and write its views; returns their records."""
-    cfg: RenderConfig = _WORKER["cfg"]
-    root, renderer = _WORKER["root"], _WORKER["renderer"]
-    seeds = instance_seeds(cfg.seed, job.index)
-    if job.mesh_file is None:
-        instance = procedural_instance(cfg.category, cfg.seed, job.index)
-    else:
-        try:
-            instance = load_mesh_file(job.mesh_file)
-            instance = with_sidecar_landmarks(job.mesh_file, instance)
-        except ValueError as e:
-            return _Result(job.index, job.object_id, [], str(e))
-    light_rng = np.random.default_rng(seeds["lights"])
-    renderer.set_instance(instance, light_rng, draw_material(np.random.default_rng(seeds["material"]), cfg))
-    bg_rng = np.random.default_rng(seeds["backgrounds"])
-    files, photos = _WORKER["backgrounds"], []
-    if files:
-        picks = bg_rng.choice(len(files), size=min(BACKGROUNDS_PER_INSTANCE, len(files)), replace=False)
-        photos = [p for p in (load_background(files[i], cfg.size) for i in picks) if p is not None]
-    # Huffman-only deflate is faster than the default strategy and smaller on photos;
-    # masks (two values) compress best with the default one.
-    png_rgb = [
-        cv2.IMWRITE_PNG_COMPRESSION,
-        cfg.png_compression,
-        cv2.IMWRITE_PNG_STRATEGY,
-        cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY,
-    ]
-    png_mask = [cv2.IMWRITE_PNG_COMPRESSION, cfg.png_compression]
-    (root / "images" / job.object_id).mkdir(parents=True, exist_ok=True)
-    (root / "masks" / job.object_id).mkdir(parents=True, exist_ok=True)
-    records = []
-    digits = max(3, len(str(len(job.cams) - 1)))
-    for k, (T, K) in enumerate(zip(job.cams, job.Ks, strict=True)):
-        if k % 2 == 0:  # new lights for every pair; both views of a pair share them
-            renderer.set_lights(
-                draw_lights(light_rng, cfg.light_elevation_deg, cfg.light_intensity, cfg.light_colour, cfg.ambient)
-            )
-        view = renderer.render(T, K)
-        mask = view.mask
-        bg = random_crop(bg_rng, photos[int(bg_rng.integers(len(photos)))], cfg.size) if photos else None
-        image = composite(view.rgb, view.alpha, bg)
-        name = f"v{k:0{digits}d}.png"
-        img_rel, mask_rel = f"images/{job.object_id}/{name}", f"masks/{job.object_id}/{name}"
-        if not cv2.imwrite(str(root / img_rel), cv2.cvtColor(image, cv2.COLOR_RGB2BGR), png_rgb):
-            raise OSError(f"could not write {root / img_rel}")
-        if not cv2.imwrite(str(root / mask_rel), mask.astype(np.uint8) * 255, png_mask):
-            raise OSError(f"could not write {root / mask_rel}")
-        extra = {}
-        if instance.landmarks is not None:
-            extra["landmarks_visible"] = [bool(v) for v in landmark_visibility(instance.landmarks, T, K, view.depth)]
-        records.append(
-            view_record(
-                f"{job.object_id}-v{k:0{digits}d}", img_rel, mask_rel, K, T, job.object_id, instance.landmarks, **extra
-            )
-        )
-    return _Result(job.index, job.object_id, records, landmark_names=tuple(instance.landmark_names))
-
-
-def landmarks_file(mesh_file: str | os.PathLike) -> Path:
-    """Where the landmarks of a mesh file may be: ``NAME.landmarks.json`` beside ``NAME.EXT``."""
-    return Path(mesh_file).with_suffix(".landmarks.json")
-
-
-def with_sidecar_landmarks(mesh_file: str | os.PathLike, instance: Instance) -> Instance:
-    """``instance`` with the landmarks of its mesh file's ``NAME.landmarks.json``, if there is one.
-
-    The file holds ``{"names": [L names], "points": [[x, y, z], ...]}`` in the mesh
-    file's own coordinates; they get the same normalization as the mesh (rotation,
-    centring, scale to longest side 2), fitted from the file's vertices to the loaded
-    ones. Raises ValueError naming the file when it is malformed.
-    """
-    side = landmarks_file(mesh_file)
-    if not side.is_file():
-        return instance
-    import json
-
-    import trimesh
-
-    try:
-        data = json.loads(side.read_text())
-        names = [str(n) for n in data["names"]]
-        pts = np.asarray(data["points"], dtype=np.float64)
-    except (OSError, ValueError, KeyError, TypeError) as e:
-        raise ValueError(f"{side}: not a landmarks file ({type(e).__name__}: {e})") from None
-    if pts.ndim != 2 or pts.shape != (len(names), 3) or not np.isfinite(pts).all() or not names:
-        raise ValueError(f"{side}: needs 'names' (L) and 'points' (L, 3) finite, got {len(names)} names, {pts.shape}")
-    raw = trimesh.load(mesh_file, force="mesh", process=False)
-    used = np.unique(raw.faces)
-    X = np.concatenate([raw.vertices[used], np.ones((len(used), 1))], 1)
-    A, *_ = np.linalg.lstsq(X, instance.mesh.vertices[used], rcond=None)  # (4, 3): the normalization
-    if np.abs(X @ A - instance.mesh.vertices[used]).max() > 1e-6:
-        raise ValueError(f"{mesh_file}: could not follow the mesh normalization for its landmarks")
-    lm = np.concatenate([pts, np.ones((len(pts), 1))], 1) @ A
-    return Instance(instance.mesh, lm, tuple(names), instance.source)
-
-
-def object_id(cfg: RenderConfig, index: int, mesh_file: Path | None = None, mesh_root: Path | None = None) -> str:
-    """Instance id: ``<category>-s<seed>-<index>`` for procedural shapes (disjoint across
-    seeds), the file's path under the mesh root (slashes as '_') for mesh files."""
-    if mesh_file is None:
-        return f"{cfg.category}-s{cfg.seed}-{index:06d}"
-    rel = mesh_file.relative_to(mesh_root)
-    if rel.name == "model_normalized.obj" and rel.parent.name == "models":  # ShapeNet: <synset>/<model id>/models/
-        rel = rel.parent.parent
-    else:
-        rel = rel.with_suffix("")
-    return "_".join(rel.parts)
-
-
-def split_of(rel_path: str, test_fraction: float) -> str:
-    """``test`` or ``train`` for a mesh file, from a stable hash (CRC32) of its relative path."""
-    return "test" if zlib.crc32(rel_path.encode()) / 2**32 < test_fraction else "train"
+# ----------------------------------------------------------------------------- mesh files
 
 
 def _mesh_sources(cfg: RenderConfig) -> tuple[Path | None, list[Path | None]]:
@@ -546,54 +225,6 @@ def _mesh_sources(cfg: RenderConfig) -> tuple[Path | None, list[Path | None]]:
         where = "" if cfg.split == "all" else f" in split {cfg.split!r}"
         raise ValueError(f"--meshes {root}: no mesh files ({' '.join(MESH_SUFFIXES)}){where}")
     return root, files[: cfg.models] if cfg.models else files
-
-
-def _jobs(cfg: RenderConfig, mesh_root: Path | None, sources: list[Path | None]) -> Iterator[_Job]:
-    for i, src in enumerate(sources):
-        seeds = instance_seeds(cfg.seed, i)
-        cams, Ks = sample_views(
-            np.random.default_rng(seeds["cameras"]), np.random.default_rng(seeds["views"]), 2 * cfg.pairs_per_model, cfg
-        )
-        yield _Job(i, object_id(cfg, i, src, mesh_root), cams, Ks, None if src is None else str(src))
-
-
-def _run_jobs(cfg: RenderConfig, root: Path, backgrounds: list[Path], jobs: Iterator[_Job]) -> Iterator[_Result]:
-    """Results in job order, from this process (workers == 1) or a process pool.
-
-    Workers come from a forkserver: they start from a clean process (no inherited
-    EGL context or torch threads) and each opens its own EGL context. A worker that
-    dies makes the pool raise BrokenProcessPool instead of hanging. The forkserver
-    and the workers die with this process (``kpn_core.procs.die_with_parent``), so a
-    SIGKILL leaves no orphans.
-    """
-    K = intrinsics(cfg)
-    if cfg.workers == 1:
-        _init_worker(cfg, K, str(root), backgrounds)
-        try:
-            yield from map(_render_job, jobs)
-        finally:
-            _close_worker()
-        return
-    ctx = multiprocessing.get_context("forkserver")
-    ctx.set_forkserver_preload(["kpn_core._forkserver_guard", "kpn_core.render"])
-    with concurrent.futures.ProcessPoolExecutor(
-        cfg.workers,
-        mp_context=ctx,
-        initializer=_init_worker,
-        initargs=(cfg, K, str(root), backgrounds, True, os.getpid()),
-    ) as pool:
-        window: collections.deque = collections.deque()
-        try:
-            for job in jobs:
-                window.append(pool.submit(_render_job, job))
-                if len(window) >= 3 * cfg.workers:
-                    yield window.popleft().result()
-            while window:
-                yield window.popleft().result()
-        except BaseException:
-            for f in window:
-                f.cancel()
-            raise
 
 
 # ----------------------------------------------------------------------------- preview
@@ -717,7 +348,7 @@ def render_dataset(
             desc=f"render {cfg.category}",
         )
         with bar:
-            for res in _run_jobs(cfg, writer.root, backgrounds, _jobs(cfg, mesh_root, sources)):
+            for res in run_jobs(cfg, writer.root, backgrounds, instance_jobs(cfg, mesh_root, sources)):
                 if res.error:
                     failed.append(res.error)
                     logger.warning("skipping mesh: %s", res.error)

@@ -20,8 +20,10 @@ import trimesh
 from helpers import render_tiny
 from scipy.spatial.transform import Rotation
 
+from kpn_core import cameras as Cam
+from kpn_core import instances as Inst
 from kpn_core import render as R
-from kpn_core import renderer
+from kpn_core import render_pool, renderer
 from kpn_core.cli import build_parser
 from kpn_core.cli import main as kpn_main
 from kpn_core.cli.render import config_from_args
@@ -123,7 +125,7 @@ def _views_with_instances(category: str, data):
     for view in data.views.values():
         i = index[view.object]
         if i not in cache:
-            cache[i] = R.procedural_instance(category, seed, i)
+            cache[i] = Inst.procedural_instance(category, seed, i)
         yield view, cache[i]
 
 
@@ -212,9 +214,9 @@ def test_mesh_files_are_normalized_and_shapenet_rotated(tmp_path):
 
 def test_viewpoints_follow_the_paper_model():
     cfg = R.RenderConfig()
-    T = R.sample_cameras(np.random.default_rng(0), 4000, cfg)
+    T = Cam.sample_cameras(np.random.default_rng(0), 4000, cfg)
     C = np.stack([camera_centre(t) for t in T])
-    s = R.jitter_scale(cfg)
+    s = Cam.jitter_scale(cfg)
     assert 0.15 < s < 0.2  # the paper's 0.2 at its framing, rescaled to ours
     dist = np.linalg.norm(C, axis=1)
     assert np.all(np.abs(dist - cfg.distance) <= np.sqrt(3) * s + 1e-9)
@@ -234,7 +236,7 @@ def test_viewpoints_follow_the_paper_model():
 
 
 def test_gl_pose_inverts_the_opencv_extrinsics():
-    T = R.sample_cameras(np.random.default_rng(1), 5, R.RenderConfig())
+    T = Cam.sample_cameras(np.random.default_rng(1), 5, R.RenderConfig())
     for t in T:
         pose = renderer.gl_camera_pose(t)
         np.testing.assert_allclose(pose @ np.diag([1.0, -1, -1, 1]) @ t, np.eye(4), atol=1e-12)
@@ -290,8 +292,8 @@ def test_silhouette_and_depth_pixel_convention():
 def test_non_square_images_keep_the_camera_model():
     """A 640x480 render with an off-centre principal point: silhouette bounds = projected mesh bounds."""
     K = np.array([[520.0, 0, 300.2], [0, 520.0, 250.7], [0, 0, 1]])
-    inst = R.procedural_instance("car", 0, 0)
-    cams = R.sample_cameras(np.random.default_rng(0), 3, R.RenderConfig())
+    inst = Inst.procedural_instance("car", 0, 0)
+    cams = Cam.sample_cameras(np.random.default_rng(0), 3, R.RenderConfig())
     view = renderer.render_views(inst, cams, K, (480, 640))
     assert view.rgb.shape == (3, 480, 640, 3)
     for mask, T in zip(view.mask, cams, strict=True):
@@ -428,7 +430,7 @@ def test_another_seed_gives_disjoint_instances(tmp_path):
     d1 = load_dataset(render_tiny(tmp_path / "s1", models=2, pairs_per_model=1, size=32, seed=1, backgrounds="none"))
     assert not set(d0.objects()) & set(d1.objects())
     for i in range(2):
-        m0, m1 = R.procedural_instance("car", 0, i).mesh, R.procedural_instance("car", 1, i).mesh
+        m0, m1 = Inst.procedural_instance("car", 0, i).mesh, Inst.procedural_instance("car", 1, i).mesh
         assert m0.vertices.shape != m1.vertices.shape or np.abs(m0.vertices - m1.vertices).max() > 0.01
     pairs = ((a, b) for a in d0.views.values() for b in d1.views.values())
     assert not any(np.allclose(a.cam_from_world, b.cam_from_world) for a, b in pairs)
@@ -436,7 +438,7 @@ def test_another_seed_gives_disjoint_instances(tmp_path):
 
 def test_interrupted_run_leaves_nothing(tmp_path, monkeypatch):
     calls = []
-    real = R._render_job
+    real = render_pool._render_job
 
     def failing(job):
         calls.append(job.index)
@@ -444,7 +446,7 @@ def test_interrupted_run_leaves_nothing(tmp_path, monkeypatch):
             raise KeyboardInterrupt  # what Ctrl-C raises in the main process
         return real(job)
 
-    monkeypatch.setattr(R, "_render_job", failing)
+    monkeypatch.setattr(render_pool, "_render_job", failing)
     with pytest.raises(KeyboardInterrupt):
         render_tiny(tmp_path / "out", models=4, pairs_per_model=1, size=32)
     assert calls == [0, 1]
@@ -535,8 +537,8 @@ def test_shapenet_tree_ids_and_split(tmp_path):
     files = discover_mesh_files(root)
     assert len(files) == 12
     rel = [f.relative_to(root).as_posix() for f in files]
-    test = {r for r in rel if R.split_of(r, 0.25) == "test"}
-    train = {r for r in rel if R.split_of(r, 0.25) == "train"}
+    test = {r for r in rel if Inst.split_of(r, 0.25) == "test"}
+    train = {r for r in rel if Inst.split_of(r, 0.25) == "train"}
     assert test and train and not test & train and test | train == set(rel)
     data = load_dataset(
         render_tiny(
@@ -645,7 +647,7 @@ DR = dict(fov_deg=(15.0, 60.0), roll_deg=(-30.0, 30.0), scale=0.15, shift=0.1)
 def test_randomised_views_draw_lens_size_roll_and_offset():
     """sample_views: each K and pose follows its draw (jitter off, so the aim point is the origin)."""
     cfg = R.RenderConfig(jitter=0.0, **DR)
-    T, Ks = R.sample_views(np.random.default_rng(0), np.random.default_rng(1), 2000, cfg)
+    T, Ks = Cam.sample_views(np.random.default_rng(0), np.random.default_rng(1), 2000, cfg)
     fov = np.degrees(2 * np.arctan((cfg.size / 2) / Ks[:, 0, 0]))
     assert fov.min() >= 15 - 1e-9 and fov.max() <= 60 + 1e-9 and fov.min() < 17 and fov.max() > 58
     np.testing.assert_allclose(Ks[:, 0, 2], (cfg.size - 1) / 2)  # principal point stays centred
@@ -661,15 +663,15 @@ def test_randomised_views_draw_lens_size_roll_and_offset():
     off = (uv - (cfg.size - 1) / 2) / cfg.size
     assert np.abs(off).max() <= 0.1 + 1e-9 and np.abs(off).max() > 0.09
     # roll: the camera x axis tilts out of the horizontal by the roll angle (shift 0 to read it alone)
-    T0, _ = R.sample_views(np.random.default_rng(0), np.random.default_rng(1), 2000, R.RenderConfig(
+    T0, _ = Cam.sample_views(np.random.default_rng(0), np.random.default_rng(1), 2000, R.RenderConfig(
         jitter=0.0, fov_deg=(15.0, 60.0), roll_deg=(-30.0, 30.0), scale=0.15, shift=0.0))
     roll = np.degrees(np.arctan2(T0[:, 0, 2], -T0[:, 1, 2]))
     assert roll.min() >= -30 - 1e-6 and roll.max() <= 30 + 1e-6 and roll.min() < -28 and roll.max() > 28
     # neutral settings are the paper's camera, exactly
     neutral = R.RenderConfig(scale=0.0, shift=0.0)
-    Tn, Kn = R.sample_views(np.random.default_rng(5), np.random.default_rng(6), 10, neutral)
-    np.testing.assert_allclose(Tn, R.sample_cameras(np.random.default_rng(5), 10, neutral), atol=1e-12)
-    np.testing.assert_allclose(Kn, np.broadcast_to(R.intrinsics(neutral), (10, 3, 3)))
+    Tn, Kn = Cam.sample_views(np.random.default_rng(5), np.random.default_rng(6), 10, neutral)
+    np.testing.assert_allclose(Tn, Cam.sample_cameras(np.random.default_rng(5), 10, neutral), atol=1e-12)
+    np.testing.assert_allclose(Kn, np.broadcast_to(Cam.intrinsics(neutral), (10, 3, 3)))
 
 
 @pytest.fixture(scope="module")
@@ -710,7 +712,7 @@ def test_light_and_material_draws_stay_in_their_ranges():
         for c in (L.key_colour, L.top_colour):
             assert max(c) == pytest.approx(1.0) and min(c) >= 0.8 / 1.0 - 1e-9
         assert min(L.ambient) >= 0.15 * 0.8 - 1e-9 and max(L.ambient) <= 0.45 + 1e-9
-        m = R.draw_material(rng, R.RenderConfig())
+        m = Inst.draw_material(rng, R.RenderConfig())
         assert 0.3 <= m.roughness <= 1.0 and 0.0 <= m.metallic <= 0.3 and min(m.tint) >= 0.8
     # the default light draw is the original model (ambient, key at 35-75 degrees, white)
     L = renderer.draw_lights(np.random.default_rng(1))

@@ -928,7 +928,7 @@ def test_relative_pose_of_a_known_motion_with_the_shipped_model(client, pip_pref
     from kpn_core.checkpoint import read_header
     from kpn_core.config import DEFAULT_CAMERA_DISTANCE, DEFAULT_FOV_DEG
     from kpn_core.geometry import intrinsics_from_fov, relative_pose, rotation_distance
-    from kpn_core.render import procedural_instance
+    from kpn_core.instances import procedural_instance
     from kpn_core.renderer import render_views
     from kpn_ros.config import SHIPPED_MODEL
 
@@ -1060,8 +1060,8 @@ def test_confidence_gates_the_poses_of_photos_and_held_out_cars_at_the_models_th
     frame, in metres with object_size."""
     from kpn_core.config import DEFAULT_CAMERA_DISTANCE, DEFAULT_FOV_DEG
     from kpn_core.geometry import intrinsics_from_fov
+    from kpn_core.instances import procedural_instance
     from kpn_core.predict import Detector
-    from kpn_core.render import procedural_instance
     from kpn_core.renderer import render_views
 
     detector = Detector.from_checkpoint(calibrated_model)
