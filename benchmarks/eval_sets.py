@@ -35,7 +35,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from kpn_core.backgrounds import DEFAULT_CACHE, download_package, fetch, pool_files
+from kpn_core.backgrounds import DEFAULT_CACHE, fetch, pool_files
+from kpn_core.photo_sources import download_package
 from kpn_core.profile_cars import write_profile_cars
 from kpn_core.render import render_dataset
 

@@ -11,21 +11,17 @@ import numpy as np
 import pytest
 
 from kpn_core.backgrounds import (
-    DEBIAN_SOURCES,
     HELDOUT_FRACTION,
     MAX_SIDE,
-    Candidate,
     build_pool,
-    dep5_licences,
     fetch,
-    file_licence,
     group_key,
     is_heldout,
     photo_verdict,
     pool_files,
-    skimage_candidates,
 )
 from kpn_core.cli import main as kpn
+from kpn_core.photo_sources import DEBIAN_SOURCES, Candidate, dep5_licences, file_licence, skimage_candidates
 
 
 def _figure(size=(600, 800)) -> np.ndarray:

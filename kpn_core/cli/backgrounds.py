@@ -13,7 +13,8 @@ import collections
 import json
 from pathlib import Path
 
-from ..backgrounds import DEBIAN_SOURCES, DEFAULT_CACHE, fetch, pool_files
+from ..backgrounds import DEFAULT_CACHE, fetch, pool_files
+from ..photo_sources import DEBIAN_SOURCES
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
