@@ -68,7 +68,7 @@ def cost(variants: list[str], repeats: int, train_dir: Path) -> dict[str, dict[s
     from kpn_core.data import PairDataset, to_device
     from kpn_core.hardware import autocast_dtype
     from kpn_core.model import KeypointNet
-    from kpn_core.train import train_step
+    from kpn_core.train_step import train_step
 
     torch.set_num_threads(1)
     data = PairDataset(train_dir, size=32)

@@ -2,7 +2,7 @@
 
 Prints one JSON object per network configuration (JSON Lines) with
 ``eager_fp32_images_per_s``, ``fast_images_per_s`` and ``speedup``. Each step is
-:func:`kpn_core.train.train_step` (both views forward, the paper's losses, backward,
+:func:`kpn_core.train_step.train_step` (both views forward, the paper's losses, backward,
 gradient clipping, Adam) with the run's default loss configuration; an image is one
 view, so a batch of B pairs is 2B images. The two paths train separate copies of the
 same initial network, their steps interleaved (so that load from other processes
@@ -38,7 +38,7 @@ from kpn_core.config import DEFAULT_CAMERA_DISTANCE, DEFAULT_FOV_DEG, ModelConfi
 from kpn_core.data import to_device  # noqa: E402
 from kpn_core.geometry import intrinsics_from_fov, look_at, orientation_points, project, relative_pose, transform_points  # noqa: E402
 from kpn_core.model import KeypointNet  # noqa: E402
-from kpn_core.train import train_step  # noqa: E402
+from kpn_core.train_step import train_step  # noqa: E402
 
 
 def synthetic_batch(pairs: int, size: int, seed: int = 0) -> dict[str, torch.Tensor]:

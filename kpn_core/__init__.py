@@ -9,7 +9,7 @@ The one entry point for using a trained model::
 Modules, one per concept (README.md has the map): geometry, dataset (the on-disk
 format), data (torch loading); shapes, renderer, photos, cameras, instances,
 render_pool, render, photo_sources, backgrounds, augment (synthetic data); config, model, losses, train,
-run_files, distributed, finetune;
+train_step, train_log, run_files, distributed, finetune;
 metrics, eval, report; predict, pose, fast, fused, export, hardware; checkpoint, files,
 viz, logs; testing.
 """

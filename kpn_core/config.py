@@ -31,7 +31,7 @@ SMALL_DILATIONS = (1, 2, 4, 8, 1, 2, 4, 8)
 
 ONET_MODES = ("joint", "pretrained", "none")
 TRAIN_PRECISIONS = ("auto", "fp32", "bf16")  # autocast of a run (inference has kpn_core.fast.PRECISIONS)
-TRAINABLE = ("all", "heads", "bn")  # what fine-tuning trains (kpn_core.train.apply_trainable)
+TRAINABLE = ("all", "heads", "bn")  # what fine-tuning trains (kpn_core.train_step.apply_trainable)
 
 
 def opt(default: Any, help: str, choices: tuple | None = None) -> Any:

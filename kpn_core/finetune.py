@@ -48,7 +48,7 @@ def finetune_config(
         model_path: a model file from ``kpn train`` (its network and loss weights are kept).
         steps, lr: length and Adam learning rate of the fine-tuning run.
         trainable: what trains: ``all`` keypoint-net layers, the ``heads`` only, or the
-            BatchNorm layers only (``bn``; kpn_core.train.apply_trainable).
+            BatchNorm layers only (``bn``; kpn_core.train_step.apply_trainable).
         overrides: any other TrainConfig field (batch_size, precision, seed, ...).
     Returns:
         the run's configuration: initialised from and O-Net frozen from ``model_path``.

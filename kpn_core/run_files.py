@@ -12,7 +12,7 @@ import json
 import os
 import random
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -20,6 +20,9 @@ import torch
 from .config import TrainConfig, from_dict, to_dict
 from .files import atomic_write
 from .model import KeypointNet
+
+if TYPE_CHECKING:
+    from .distributed import Dist
 
 # Fields that may differ between a run and its resumption: they do not change the maths.
 RESUMABLE_CHANGES = frozenset({"steps", "num_workers", "log_every", "checkpoint_every", "val_every", "val_pairs"})
@@ -129,3 +132,42 @@ def tensorboard_writer(run: Path):
     except ImportError:  # tensorboard is optional; log.csv has the same numbers
         return None
     return SummaryWriter(str(run / "tb"))
+
+
+# What a run directory may hold besides the run's own files being (re)written.
+RUN_ENTRIES = {CONFIG_FILE, LOG_FILE, MODEL_FILE, STATE_FILE, "tb"}
+
+
+def dataset_facts(meta: dict) -> dict:
+    """What a resumed run's data must share with the data it was started on."""
+    return {
+        "category": meta.get("category"),
+        "source": meta.get("source"),
+        "landmark_names": list(meta.get("landmark_names", [])),
+    }
+
+
+def open_run(cfg: TrainConfig, run: Path, resume: bool, ddp: Dist) -> dict[str, Any] | None:
+    """The saved state to resume from (None for a new run), after checking that it may be."""
+    if not resume:
+        if (run / STATE_FILE).exists() or (run / MODEL_FILE).exists():
+            raise FileExistsError(f"{run} already holds a training run (resume it, or choose another output directory)")
+        foreign = (
+            sorted(p.name for p in run.iterdir() if p.name not in RUN_ENTRIES and not p.name.startswith("."))
+            if run.is_dir()
+            else []
+        )
+        if foreign:
+            raise FileExistsError(
+                f"{run} is a folder of other files ({', '.join(foreign[:3])}{', ...' if len(foreign) > 3 else ''}); "
+                f"a run directory must be new or empty"
+            )
+        return None
+    check_resumable(read_run_config(run), cfg, run)
+    state = load_run_state(run)
+    if state["world_size"] != ddp.world_size:
+        raise ValueError(
+            f"{run}: the run used {state['world_size']} processes; "
+            f"resume it with the same number (got {ddp.world_size})"
+        )
+    return state

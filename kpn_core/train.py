@@ -14,14 +14,13 @@ s from (seed, rank, s), so a run killed after a checkpoint and resumed produces 
 same weights as an uninterrupted one. Under ``torchrun`` (WORLD_SIZE > 1) the loop
 runs DistributedDataParallel; only rank 0 logs and writes.
 
-:func:`train_step` is one optimisation step on one batch, for the throughput
-benchmark and anyone building their own loop.
+:func:`kpn_core.train_step.train_step` is one optimisation step on one batch, for the
+throughput benchmark and anyone building their own loop; kpn_core.train_log writes what a
+run reports and kpn_core.run_files its files.
 """
 
 from __future__ import annotations
 
-import contextlib
-import json
 import logging
 import math
 import os
@@ -32,172 +31,30 @@ from typing import Any
 
 import torch
 import torch.distributed as dist
-from torch import Tensor, nn
+from torch import nn
 from torch.utils.data import DataLoader
 
 from .checkpoint import load_initial_weights, load_pretrained_onet, save_model
-from .config import TRAINABLE, TrainConfig, model_config_for, preset, to_dict, validate_config
+from .config import TrainConfig, model_config_for, preset, to_dict, validate_config
 from .data import PairBatchSampler, PairDataset, to_device
 from .distributed import Dist, any_process, init_distributed
-from .files import OutputLock, write_text
+from .files import OutputLock
 from .hardware import autocast_dtype, resolve_device
-from .losses import orientation_term, supervised_loss, total_loss
-from .metrics import flag_accuracy, onet_flag_accuracy, rotation_errors_deg, summarize_errors
-from .model import KeypointNet, forward_pair
+from .metrics import onet_flag_accuracy, rotation_errors_deg, summarize_errors
+from .model import KeypointNet
 from .object_pose import template_from_views, template_to_info
 from .run_files import (
-    CONFIG_FILE,
-    LOG_FILE,
     MODEL_FILE,
-    STATE_FILE,
-    CsvLog,
-    check_resumable,
-    load_run_state,
+    dataset_facts,
+    open_run,
     read_run_config,
     save_run_state,
     set_rng_state,
-    tensorboard_writer,
 )
+from .train_log import LogWindow, RunLog, describe_validation
+from .train_step import apply_trainable, set_train_mode, train_step, uses_true_flag
 
 log = logging.getLogger(__name__)
-
-
-def apply_trainable(model: KeypointNet, trainable: str) -> None:
-    """Freeze the keypoint network's parameters that ``trainable`` leaves out (fine-tuning).
-
-    ``all``: every keypoint-net parameter trains; ``heads``: only the keypoint and depth
-    heads (the backbone is frozen and keeps its batch-norm statistics); ``bn``: only
-    the batch-norm layers (their scales and shifts train, their statistics adapt).
-    """
-    if trainable not in TRAINABLE:
-        raise ValueError(f"trainable must be one of {list(TRAINABLE)}, got {trainable!r}")
-    if trainable == "heads":
-        model.backbone.requires_grad_(False)
-    elif trainable == "bn":
-        for name, p in model.named_parameters():
-            if not name.startswith("onet."):
-                p.requires_grad_(False)
-        for m in model.backbone.modules():
-            if isinstance(m, nn.modules.batchnorm._BatchNorm):
-                m.requires_grad_(True)
-
-
-def set_train_mode(model: KeypointNet, cfg: TrainConfig) -> None:
-    """model.train(), except that frozen parts (a pretrained O-Net, a frozen backbone) keep their BN statistics."""
-    model.train()
-    if cfg.onet_mode == "pretrained" and model.onet is not None:
-        model.onet.eval()
-    if cfg.trainable == "heads":
-        model.backbone.eval()
-
-
-def uses_true_flag(step: int, cfg: TrainConfig, switched_at: int | None = None) -> bool:
-    """Whether step ``step`` feeds the ground-truth orientation flag to the keypoint net.
-
-    Joint O-Net training feeds the true flag for the first ``flag_switch_fraction``
-    of the steps and the O-Net's prediction afterwards (the reference code's
-    annealed mix is rounded to 0/1, i.e. a hard switch). With
-    ``flag_switch_accuracy`` set, the switch waits further, until the loop has seen
-    the O-Net's running accuracy pass it (``switched_at``: the step it happened,
-    None: not yet). A pretrained O-Net is used from the start; without an O-Net the
-    flag channel is constant.
-    """
-    if cfg.onet_mode != "joint":
-        return False
-    if step < round(cfg.flag_switch_fraction * cfg.steps):
-        return True
-    return cfg.flag_switch_accuracy is not None and (switched_at is None or step < switched_at)
-
-
-def forward_onet_pair(model: nn.Module, batch: dict[str, Tensor]) -> tuple[dict, dict]:
-    """The O-Net alone on both views (``onet_only`` stage): dicts with ``onet_uv`` (B, 2, 2) float32."""
-    net = model.module if hasattr(model, "module") else model
-    images = torch.cat([batch["image_a"], batch["image_b"]])
-    uv = net.onet(images)["uv"].float()
-    B = batch["image_a"].shape[0]
-    return {"onet_uv": uv[:B]}, {"onet_uv": uv[B:]}
-
-
-def pair_loss(
-    out_a: dict, out_b: dict, batch: dict, cfg: TrainConfig, generator: torch.Generator | None
-) -> tuple[Tensor, dict[str, Tensor]]:
-    """The run's objective: unsupervised (paper), supervised baseline, or the O-Net's alone."""
-    train_onet = cfg.onet_mode == "joint"
-    if cfg.onet_only:
-        parts = {"orientation": orientation_term(out_a, out_b, batch, tuple(batch["image_a"].shape[-2:]))}
-        return cfg.loss.orientation * parts["orientation"], parts
-    if cfg.supervised:
-        return supervised_loss(out_a, out_b, batch, cfg.loss, orientation=train_onet)
-    return total_loss(out_a, out_b, batch, cfg.loss, generator=generator, orientation=train_onet)
-
-
-def noise_generator(seed: int, rank: int, step: int, device: torch.device) -> torch.Generator:
-    """The pose-noise generator of one step on one process: a pure function of its inputs."""
-    g = torch.Generator(device=device)
-    g.manual_seed((seed * 1_000_003 + rank) * 10_000_019 + step)
-    return g
-
-
-def train_step(
-    model: nn.Module,
-    optimizer: torch.optim.Optimizer,
-    batch: dict[str, Tensor] | list[dict[str, Tensor]],
-    step: int,
-    cfg: TrainConfig,
-    amp_dtype: torch.dtype | None = None,
-    rank: int = 0,
-    true_flag: bool | None = None,
-) -> dict[str, Tensor]:
-    """One optimisation step: forward both views, loss, backward, clip, Adam.
-
-    With a list of batches (gradient accumulation) the gradient is the mean of the
-    micro-batches' gradients, as one batch of their total size would give (batch
-    norm statistics stay per micro-batch). Under DDP only the last micro-batch
-    all-reduces.
-
-    Args:
-        model: KeypointNet (or its DDP wrapper) in training mode.
-        optimizer: over the trainable parameters.
-        batch: a PairDataset batch already on the model's device, or a list of them.
-        step: global step index (selects the flag source and the pose noise).
-        cfg: the run's config.
-        amp_dtype: autocast dtype for the network, or None for float32.
-        rank: process rank (decorrelates the pose noise across processes).
-        true_flag: feed the true orientation flag (None: :func:`uses_true_flag` of the step).
-    Returns:
-        detached scalars, means over the micro-batches: ``loss``, each loss part,
-        ``onet_accuracy`` (when the O-Net ran) and ``grad_norm`` (before clipping).
-    """
-    batches = batch if isinstance(batch, list) else [batch]
-    if true_flag is None:
-        true_flag = uses_true_flag(step, cfg)
-    device = batches[0]["image_a"].device
-    generator = noise_generator(cfg.seed, rank, step, device)
-    optimizer.zero_grad(set_to_none=True)
-    sums: dict[str, Tensor] = {}
-    for i, micro in enumerate(batches):
-        last = i == len(batches) - 1
-        sync = contextlib.nullcontext() if last or not hasattr(model, "no_sync") else model.no_sync()
-        with sync:
-            with torch.autocast(device.type, dtype=amp_dtype or torch.float32, enabled=amp_dtype is not None):
-                if cfg.onet_only:
-                    out_a, out_b = forward_onet_pair(model, micro)
-                else:
-                    out_a, out_b = forward_pair(model, micro, true_flag)
-            try:
-                total, parts = pair_loss(out_a, out_b, micro, cfg, generator)
-            except torch.linalg.LinAlgError:  # the CPU SVD of Procrustes refuses non-finite keypoints
-                raise FloatingPointError(f"non-finite keypoints at step {step}: the weights have diverged") from None
-            (total / len(batches)).backward()
-        if "onet_uv" in out_a:
-            acc = flag_accuracy(out_a["onet_uv"], micro["flag_a"]) + flag_accuracy(out_b["onet_uv"], micro["flag_b"])
-            parts = {**parts, "onet_accuracy": 0.5 * acc}
-        for k, v in {"loss": total, **parts}.items():
-            sums[k] = sums.get(k, 0.0) + v.detach() / len(batches)
-    params = [p for group in optimizer.param_groups for p in group["params"]]
-    grad_norm = torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
-    optimizer.step()
-    return {**sums, "grad_norm": grad_norm.detach()}
 
 
 @dataclass
@@ -208,15 +65,6 @@ class TrainResult:
     step: int
     val: dict[str, float] | None = None
     val_history: list[dict[str, float]] = field(default_factory=list)
-
-
-def _loss_names(cfg: TrainConfig) -> list[str]:
-    joint = cfg.onet_mode == "joint"
-    if cfg.onet_only:
-        return ["orientation"]
-    if cfg.supervised:
-        return ["landmarks"] + (["orientation"] if joint else [])
-    return ["pose", "consistency", "separation", "silhouette", "variance"] + (["orientation"] if joint else [])
 
 
 def _check_data(data: PairDataset, cfg: TrainConfig, where: str) -> None:
@@ -295,61 +143,6 @@ def train(
             dist.destroy_process_group()
 
 
-# What a run directory may hold besides the run's own files being (re)written.
-RUN_ENTRIES = {CONFIG_FILE, LOG_FILE, MODEL_FILE, STATE_FILE, "tb"}
-
-
-def validation_columns(v: dict[str, Any]) -> dict[str, float]:
-    """log.csv columns of a validation summary."""
-    names = {"median_deg": "val_median_deg", "mean_deg": "val_mean_deg", "onet_accuracy": "val_onet_accuracy"}
-    return {col: v[key] for key, col in names.items() if key in v}
-
-
-def describe_validation(v: dict[str, Any]) -> str:
-    """One line for the log: the median rotation error and/or the O-Net's flag accuracy."""
-    parts = []
-    if "median_deg" in v:
-        parts.append(f"median rotation error {v['median_deg']:.1f} deg")
-    if "onet_accuracy" in v:
-        parts.append(f"O-Net flag accuracy {100 * v['onet_accuracy']:.1f}%")
-    return ", ".join(parts) or "no validation figures"
-
-
-def dataset_facts(meta: dict) -> dict:
-    """What a resumed run's data must share with the data it was started on."""
-    return {
-        "category": meta.get("category"),
-        "source": meta.get("source"),
-        "landmark_names": list(meta.get("landmark_names", [])),
-    }
-
-
-def _open_run(cfg: TrainConfig, run: Path, resume: bool, ddp: Dist) -> dict[str, Any] | None:
-    """The saved state to resume from (None for a new run), after checking that it may be."""
-    if not resume:
-        if (run / STATE_FILE).exists() or (run / MODEL_FILE).exists():
-            raise FileExistsError(f"{run} already holds a training run (resume it, or choose another output directory)")
-        foreign = (
-            sorted(p.name for p in run.iterdir() if p.name not in RUN_ENTRIES and not p.name.startswith("."))
-            if run.is_dir()
-            else []
-        )
-        if foreign:
-            raise FileExistsError(
-                f"{run} is a folder of other files ({', '.join(foreign[:3])}{', ...' if len(foreign) > 3 else ''}); "
-                f"a run directory must be new or empty"
-            )
-        return None
-    check_resumable(read_run_config(run), cfg, run)
-    state = load_run_state(run)
-    if state["world_size"] != ddp.world_size:
-        raise ValueError(
-            f"{run}: the run used {state['world_size']} processes; "
-            f"resume it with the same number (got {ddp.world_size})"
-        )
-    return state
-
-
 def _build_model(cfg: TrainConfig, dev: torch.device) -> tuple[KeypointNet, torch.optim.Optimizer]:
     """The network (initial, fine-tuning or pretrained-O-Net weights) and Adam over its trainable parameters."""
     torch.manual_seed(cfg.seed)  # weight initialisation
@@ -369,76 +162,6 @@ def _build_model(cfg: TrainConfig, dev: torch.device) -> tuple[KeypointNet, torc
     return model, optimizer
 
 
-class _Window:
-    """Loss parts summed over the steps since the last log row (tensors: no device sync per step)."""
-
-    def __init__(self) -> None:
-        self.sums: dict[str, Tensor] = {}
-        self.steps, self.start = 0, time.perf_counter()
-
-    def add(self, parts: dict[str, Tensor]) -> None:
-        for k, v in parts.items():
-            self.sums[k] = self.sums.get(k, 0.0) + v
-        self.steps += 1
-
-    def means(self) -> dict[str, float]:
-        return {k: float(v) / self.steps for k, v in self.sums.items()}
-
-
-class _Log:
-    """Rank 0's outputs of a run: log.csv, TensorBoard and the progress bar (no-ops on other ranks)."""
-
-    def __init__(self, cfg: TrainConfig, run: Path, ddp: Dist, start_step: int, resumed: bool, progress: bool):
-        from tqdm import tqdm
-
-        self.cfg, self.ddp = cfg, ddp
-        self.csv = self.tb = self.last_val = None
-        if ddp.is_main:
-            run.mkdir(parents=True, exist_ok=True)
-            if not resumed:
-                write_text(run / CONFIG_FILE, json.dumps(to_dict(cfg), indent=2) + "\n")
-            columns = ["step", "epoch", "elapsed_s", "images_per_s", "loss", *_loss_names(cfg), "grad_norm",
-                       "true_flag", "onet_accuracy", "val_median_deg", "val_mean_deg", "val_onet_accuracy"]  # fmt: skip
-            self.csv = CsvLog(run / LOG_FILE, columns, keep_until_step=start_step if resumed else None)
-            self.tb = tensorboard_writer(run)
-        self.bar = tqdm(total=cfg.steps, initial=start_step, desc="train", disable=not (progress and ddp.is_main),
-                        dynamic_ncols=True)  # fmt: skip
-
-    def row(self, row: dict[str, Any], val: dict[str, float] | None) -> None:
-        """Append a log.csv row (and TensorBoard scalars); ``val``: this step's validation, if any."""
-        if not self.ddp.is_main:
-            return
-        if val is not None:
-            self.last_val = val
-            row.update(validation_columns(val))
-        self.csv.append(row)
-        if self.tb is not None:
-            for k, v in row.items():
-                if isinstance(v, float) and k != "elapsed_s":
-                    self.tb.add_scalar(k, v, row["step"])
-
-    def window(
-        self, step: int, epoch: int, window: _Window, elapsed: float, val: dict[str, float] | None, true_flag: bool
-    ) -> None:
-        """The row and progress-bar figures of the log window that ends at ``step``."""
-        means, seconds = window.means(), max(time.perf_counter() - window.start, 1e-9)
-        images_per_s = 2 * self.cfg.batch_size * self.cfg.accumulate * self.ddp.world_size * window.steps / seconds
-        true_flag = int(true_flag)
-        self.row({"step": step, "epoch": epoch, "elapsed_s": elapsed, "images_per_s": images_per_s,
-                  "true_flag": true_flag, **means}, val)  # fmt: skip
-        postfix = {"loss": f"{means['loss']:.3f}"}
-        if "pose" in means:
-            postfix["pose"] = f"{math.degrees(means['pose']):.1f}deg"
-        if self.last_val is not None and "median_deg" in self.last_val:
-            postfix["val"] = f"{self.last_val['median_deg']:.1f}deg"
-        self.bar.set_postfix(postfix)
-
-    def close(self) -> None:
-        self.bar.close()
-        if self.tb is not None:
-            self.tb.close()
-
-
 def _train(
     cfg: TrainConfig,
     data_dir: Path,
@@ -450,7 +173,7 @@ def _train(
     until_step: int | None,
     progress: bool,
 ) -> TrainResult:
-    state = _open_run(cfg, run, resume, ddp)
+    state = open_run(cfg, run, resume, ddp)
     train_data = PairDataset(data_dir, size=cfg.model.image_size, augment=cfg.augment, seed=cfg.seed)
     _check_data(train_data, cfg, str(data_dir))
     data_facts = dataset_facts(train_data.data.meta)
@@ -487,7 +210,7 @@ def _train(
     loader = DataLoader(train_data, batch_sampler=sampler, num_workers=cfg.num_workers,
                         pin_memory=dev.type == "cuda", persistent_workers=False)  # fmt: skip
 
-    out = _Log(cfg, run, ddp, start_step, resumed=state is not None, progress=progress)
+    out = RunLog(cfg, run, ddp, start_step, resumed=state is not None, progress=progress)
     log.info("training %s: %d pairs, %d steps of %d x %d process(es), %s, autocast %s",
              run, len(train_data), cfg.steps, cfg.batch_size, ddp.world_size, dev, amp or "off")  # fmt: skip
 
@@ -508,7 +231,7 @@ def _train(
     if start_step == 0 and (v := validate(0)) is not None:
         log.info("step 0 (untrained): %s", describe_validation(v))
         out.row({"step": 0}, v)
-    window, t0 = _Window(), time.perf_counter() - elapsed0
+    window, t0 = LogWindow(), time.perf_counter() - elapsed0
     step, model_path = start_step, run / MODEL_FILE
     batches = iter(loader)
     while step < stop:
@@ -533,7 +256,7 @@ def _train(
             val = validate(step) if validating or step == stop else None
             epoch = (step * cfg.accumulate - 1) // sampler.per_epoch
             out.window(step, epoch, window, time.perf_counter() - t0, val, true_flag)
-            window = _Window()
+            window = LogWindow()
             if (
                 cfg.onet_mode == "joint"
                 and switched_at is None
@@ -570,11 +293,6 @@ def _train(
 
 __all__ = [
     "train",
-    "train_step",
-    "pair_loss",
-    "uses_true_flag",
-    "flag_accuracy",
-    "describe_validation",
     "TrainResult",
     # where they live now, re-exported for existing callers
     "preset",

@@ -135,15 +135,15 @@ def infinite_loss_on(ranks: set[int], rank: int = 0) -> None:
     """Fault injection: from now on the training loss of process ``rank`` is infinite if it is in ``ranks``."""
     import math
 
-    from kpn_core import train
+    from kpn_core import train_step as step
 
-    pair_loss = train.pair_loss
+    pair_loss = step.pair_loss
 
     def faulty(*args, **kwargs):
         total, parts = pair_loss(*args, **kwargs)
         return (total * math.inf, parts) if rank in ranks else (total, parts)
 
-    train.pair_loss = faulty
+    step.pair_loss = faulty
 
 
 def ddp_train_process(

@@ -17,7 +17,7 @@ import torch
 from helpers import TINY_MODEL, ddp_train_process, free_port, infinite_loss_on, tiny_config, write_tiny_dataset
 from safetensors.torch import load_file
 
-from kpn_core import train as train_module
+from kpn_core import train_step as step_module
 from kpn_core.checkpoint import load_model
 from kpn_core.cli import build_parser
 from kpn_core.cli import main as kpn_main
@@ -26,7 +26,8 @@ from kpn_core.config import LossConfig, ModelConfig, TrainConfig, from_dict, pre
 from kpn_core.data import PairBatchSampler, PairDataset
 from kpn_core.metrics import onet_flag_accuracy, rotation_errors_deg, summarize_errors
 from kpn_core.run_files import read_run_config
-from kpn_core.train import train, uses_true_flag
+from kpn_core.train import train
+from kpn_core.train_step import uses_true_flag
 
 # TINY_MODEL as kpn train flags
 TINY_FLAGS = ["--size", "16", "--channels", "4", "--onet-channels", "4", "--dilations", "1,2", "--keypoints", "4"]
@@ -169,7 +170,7 @@ def test_ddp_two_processes_on_cpu(tiny, tmp_path):
 
 
 def test_non_finite_loss_stops_the_run(tiny, tmp_path, monkeypatch):
-    monkeypatch.setattr(train_module, "pair_loss", train_module.pair_loss)  # restored after the test
+    monkeypatch.setattr(step_module, "pair_loss", step_module.pair_loss)  # restored after the test
     infinite_loss_on({0})
     with pytest.raises(FloatingPointError, match="non-finite training loss between steps 0 and 1"):
         train(tiny_config(log_every=1), tiny, tmp_path / "run", progress=False, threads=1)
@@ -422,8 +423,8 @@ def test_gradient_accumulation_averages_the_micro_batch_gradients(tiny):
     """train_step over [b1, b2] leaves the mean of the two batches' gradients (a loop oracle;
     BN statistics per micro-batch, one pose-noise stream per step)."""
     from kpn_core.data import PairDataset, to_device
-    from kpn_core.model import KeypointNet
-    from kpn_core.train import forward_pair, noise_generator, pair_loss, train_step
+    from kpn_core.model import KeypointNet, forward_pair
+    from kpn_core.train_step import noise_generator, pair_loss, train_step
 
     cfg = tiny_config(onet_mode="none", accumulate=2, grad_clip=1e9)
     data = PairDataset(tiny, size=16)

@@ -219,7 +219,7 @@ def run(args: argparse.Namespace) -> int:
         return 0
     line = f"{result.model_path} (step {result.step})"
     if result.val is not None:
-        from ..train import describe_validation
+        from ..train_log import describe_validation
 
         line += f"; held-out {describe_validation(result.val)}"
     print(line)
