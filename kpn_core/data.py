@@ -16,8 +16,9 @@ from torch.utils.data import Dataset as TorchDataset
 from torch.utils.data import Sampler
 
 from .augment import AugmentConfig, augment_view, view_rng
-from .dataset import Dataset, View, check_image_file, load_dataset
+from .dataset import Dataset, View, load_dataset
 from .geometry import orientation_points, project, relative_pose, scale_intrinsics, transform_points
+from .image_files import check_image_file
 from .photos import background_files
 
 
@@ -25,7 +26,7 @@ def read_rgb(path: str | os.PathLike) -> np.ndarray:
     """(H, W, 3) uint8 RGB; raises ValueError naming the file if unreadable.
 
     Only regular files are read, and a truncated JPEG (which libjpeg would decode
-    half grey with a warning) is refused (:func:`kpn_core.dataset.check_image_file`).
+    half grey with a warning) is refused (:func:`kpn_core.image_files.check_image_file`).
     """
     check_image_file(path)
     img = cv2.imread(str(path), cv2.IMREAD_COLOR)

@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING
 import cv2
 import numpy as np
 
-from .dataset import check_image_file
+from .image_files import check_image_file
 
 if TYPE_CHECKING:  # torch is imported on use: render workers never load it
     from torch import Tensor

@@ -46,7 +46,7 @@ import numpy as np
 
 from . import config as kpn_config
 from .cameras import view_distance
-from .dataset import DatasetWriter
+from .dataset_writer import DatasetWriter
 from .geometry import project, transform_points
 from .instances import split_of
 from .photos import background_files, load_background

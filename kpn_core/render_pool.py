@@ -3,7 +3,7 @@
 The parent derives each job (its object id, cameras and intrinsics) from the seed; a
 worker builds or loads the instance, renders its views, composites them on background
 photos and writes the PNGs into the dataset's temporary root, returning the views'
-records for the parent's :class:`kpn_core.dataset.DatasetWriter`.
+records for the parent's :class:`kpn_core.dataset_writer.DatasetWriter`.
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ import cv2
 import numpy as np
 
 from .cameras import intrinsics, sample_views
-from .dataset import view_record
+from .dataset_writer import view_record
 from .instances import draw_material, instance_seeds, object_id, procedural_instance, with_sidecar_landmarks
 from .photos import composite, load_background, random_crop
 from .procs import die_with_parent

@@ -130,7 +130,7 @@ def export_dataset(
     finish,
     overwrite: bool = False,
 ) -> Path:
-    """Write a kpn dataset atomically (``kpn_core.dataset.DatasetWriter``).
+    """Write a kpn dataset atomically (``kpn_core.dataset_writer.DatasetWriter``).
 
     Args:
         out: dataset directory; nothing appears there unless everything was written.
@@ -143,7 +143,7 @@ def export_dataset(
     Returns:
         ``out``.
     """
-    from kpn_core.dataset import DatasetWriter, view_record
+    from kpn_core.dataset_writer import DatasetWriter, view_record
 
     with DatasetWriter(out, meta, overwrite=overwrite) as w:
         for view_id, rgb, mask, K, T, object_id, extra in views:

@@ -17,7 +17,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from kpn_core.dataset import check_image_file
+from kpn_core.image_files import check_image_file
 
 logger = logging.getLogger(__name__)
 

@@ -27,7 +27,7 @@ import numpy as np
 from tqdm import tqdm
 
 from kpn_core.config import DEFAULT_CAMERA_DISTANCE, ModelConfig
-from kpn_core.dataset import OutputLock
+from kpn_core.files import OutputLock
 
 from . import export
 from . import gates as G

@@ -478,7 +478,7 @@ def _(tmp):
 
 @case(2, "a folder appears at --out while the dataset is written")
 def _(tmp):
-    from kpn_core.dataset import DatasetWriter
+    from kpn_core.dataset_writer import DatasetWriter
 
     out = tmp / "out"
     user = {}
@@ -503,7 +503,7 @@ def _(tmp):
 
 @case(2, "two renders into one --out")
 def _(tmp):
-    from kpn_core.dataset import DatasetWriter
+    from kpn_core.dataset_writer import DatasetWriter
 
     out = tmp / "out"
     first = DatasetWriter(out, META)  # the first render, still writing
@@ -606,7 +606,7 @@ def _(tmp):
 
 @case(3, "disk full at commit: closing the record files fails")
 def _(tmp):
-    from kpn_core.dataset import DatasetWriter
+    from kpn_core.dataset_writer import DatasetWriter
 
     def write():
         with DatasetWriter(tmp / "out", META) as w:
@@ -621,7 +621,7 @@ def _(tmp):
 
 @case(3, "disk full during a write, then an exception: abort must still clean up")
 def _(tmp):
-    from kpn_core.dataset import DatasetWriter
+    from kpn_core.dataset_writer import DatasetWriter
 
     def write():
         with DatasetWriter(tmp / "out", META) as w:

@@ -12,7 +12,7 @@ import numpy as np
 import torch
 
 from kpn_core.config import ModelConfig, TrainConfig
-from kpn_core.dataset import DatasetWriter, view_record
+from kpn_core.dataset_writer import DatasetWriter, view_record
 from kpn_core.geometry import intrinsics_from_fov, look_at
 from kpn_core.model import KeypointNet
 

@@ -7,7 +7,8 @@ import pytest
 import torch
 
 from kpn_core.data import PairDataset
-from kpn_core.dataset import DatasetError, DatasetWriter, load_dataset, view_record
+from kpn_core.dataset import DatasetError, load_dataset
+from kpn_core.dataset_writer import DatasetWriter, view_record
 from kpn_core.geometry import intrinsics_from_fov, look_at, relative_pose
 
 META = {"image_size": [16, 16], "category": "car", "source": "render", "landmark_names": ["a", "b"], "seed": 0}

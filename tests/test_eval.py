@@ -17,7 +17,8 @@ from kpn_core.checkpoint import load_model, save_model
 from kpn_core.cli import main
 from kpn_core.config import DEFAULT_CAMERA_DISTANCE, DEFAULT_FOV_DEG
 from kpn_core.data import PairDataset
-from kpn_core.dataset import DatasetWriter, load_dataset, view_record
+from kpn_core.dataset import load_dataset
+from kpn_core.dataset_writer import DatasetWriter, view_record
 from kpn_core.eval import evaluate, evaluate_predictions, landmark_predictions
 from kpn_core.geometry import intrinsics_from_fov, look_at
 from kpn_core.metrics import (

@@ -13,7 +13,8 @@ from safetensors.torch import load_file
 from kpn_core.checkpoint import save_model
 from kpn_core.cli import main as kpn_main
 from kpn_core.config import ModelConfig, to_dict, validate_config
-from kpn_core.dataset import DatasetWriter, load_dataset, view_record
+from kpn_core.dataset import load_dataset
+from kpn_core.dataset_writer import DatasetWriter, view_record
 from kpn_core.finetune import adapt_batchnorm, finetune, finetune_config
 from kpn_core.model import KeypointNet
 from kpn_core.train import train
