@@ -13,10 +13,7 @@ from helpers import SMALL_SIZE, small_model
 from kpn_core.checkpoint import save_model
 from kpn_core.cli import main
 from kpn_core.config import DEFAULT_FOV_DEG
-from kpn_core.geometry import intrinsics_from_fov, procrustes, project
-from kpn_core.pose import pose_covariance, pose_from_keypoints
-from kpn_core.predict import (
-    Detector,
+from kpn_core.crops import (
     centre_square_crop,
     crop_and_resize,
     input_to_model_K,
@@ -25,6 +22,9 @@ from kpn_core.predict import (
     model_to_input_uv,
     square_box_around,
 )
+from kpn_core.geometry import intrinsics_from_fov, procrustes, project
+from kpn_core.pose import pose_covariance, pose_from_keypoints
+from kpn_core.predict import Detector
 
 SIZE = SMALL_SIZE
 
