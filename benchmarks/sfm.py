@@ -22,7 +22,8 @@ from pathlib import Path
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 from sfm_labels import evaluate, synthetic  # noqa: E402
-from sfm_labels.pipeline import BuildConfig, build  # noqa: E402
+from sfm_labels.build_config import BuildConfig  # noqa: E402
+from sfm_labels.pipeline import build  # noqa: E402
 
 
 def run(name: str, images: Path, truth: synthetic.GroundTruth, out: Path, args, masks: Path | None = None) -> dict:

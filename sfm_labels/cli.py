@@ -14,11 +14,12 @@ from pathlib import Path
 from kpn_core import logs
 from kpn_core.errors import run_command
 
+from .build_config import BuildConfig, check_apart
 from .camera import CAMERA_MODELS
 from .export import write_json
 from .gates import GateConfig
 from .images import InputError
-from .pipeline import BuildConfig, Refused, build, check_apart
+from .pipeline import Refused, build
 from .reconstruct import ReconstructionError
 
 EXIT_OK, EXIT_INPUT, EXIT_REFUSED, EXIT_CRASH = 0, 2, 3, 4

@@ -26,7 +26,7 @@ from kpn_core.dataset import load_dataset
 from kpn_core.geometry import relative_pose
 from sfm_labels import camera as C
 from sfm_labels import cli, evaluate, export, gates, images, normalize, reconstruct, synthetic, views
-from sfm_labels.pipeline import BuildConfig
+from sfm_labels.build_config import BuildConfig
 
 # The accuracy bar.
 MAX_MEDIAN_ROT_DEG = 0.5
