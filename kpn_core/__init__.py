@@ -7,11 +7,11 @@ The one entry point for using a trained model::
     prediction = detector(rgb_image, K=K)      # uv, z, points_cam, flag
 
 Modules, one per concept (README.md has the map): geometry, dataset (the on-disk
-format), dataset_writer, image_files, data (torch loading); shapes, renderer, photos, cameras, instances,
-render_pool, render, photo_sources, backgrounds, augment (synthetic data); config, model, losses, train,
-train_step, train_log, run_files, distributed, finetune;
-metrics, eval, report; predict, crops, pose, fast, fused, export, hardware; checkpoint, files,
-viz, logs; testing.
+format), dataset_writer, image_files, data (torch loading); shapes, renderer, photos,
+cameras, instances, render_pool, render, photo_sources, backgrounds, augment (synthetic
+data); config, model, losses, train, train_step, train_log, run_files, distributed,
+finetune; metrics, eval, report; predict, crops, pose, fast, fused, export, hardware;
+checkpoint, files, viz, logs; testing.
 """
 __version__ = "0.1.0"
 __all__ = ["Detector", "Prediction"]
