@@ -12,7 +12,7 @@ import numpy as np
 import torch
 
 from kpn_core.config import ModelConfig, TrainConfig
-from kpn_core.dataset import DatasetWriter, view_record
+from kpn_core.dataset_writer import DatasetWriter, view_record
 from kpn_core.geometry import intrinsics_from_fov, look_at
 from kpn_core.model import KeypointNet
 
@@ -135,15 +135,15 @@ def infinite_loss_on(ranks: set[int], rank: int = 0) -> None:
     """Fault injection: from now on the training loss of process ``rank`` is infinite if it is in ``ranks``."""
     import math
 
-    from kpn_core import train
+    from kpn_core import train_step as step
 
-    pair_loss = train.pair_loss
+    pair_loss = step.pair_loss
 
     def faulty(*args, **kwargs):
         total, parts = pair_loss(*args, **kwargs)
         return (total * math.inf, parts) if rank in ranks else (total, parts)
 
-    train.pair_loss = faulty
+    step.pair_loss = faulty
 
 
 def ddp_train_process(
