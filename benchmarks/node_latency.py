@@ -38,7 +38,8 @@ from sensor_msgs.msg import Image, PointCloud2
 from std_msgs.msg import Header
 
 from kpn_ros import conversions as cv
-from kpn_ros.config import DEFAULT_PRECISION, PRECISIONS, SHIPPED_MODEL, NodeConfig
+from kpn_ros import diagnostics as dg
+from kpn_ros.config import DEFAULT_PRECISION, PRECISIONS, SHIPPED_MODEL, default_values
 from kpn_ros.testing import make_test_image
 
 
@@ -100,7 +101,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     args = p.parse_args(argv)
     width, height = (int(v) for v in args.size.lower().split("x"))
-    depth = args.depth if args.depth is not None else NodeConfig().image_qos_depth
+    depth = args.depth if args.depth is not None else default_values()["image_qos.depth"]
 
     tmp = tempfile.TemporaryDirectory(prefix="kpn-bench-")
     if args.untrained:
@@ -239,7 +240,7 @@ def main(argv: list[str] | None = None) -> int:
         ("p95 by third", " / ".join(f"{percentile_ms(t, 95):.1f}" for t in thirds) + " ms"),
     ]
     if diagnostics:
-        d = cv.diagnostic_values(diagnostics[-1])
+        d = dg.diagnostic_values(diagnostics[-1])
         rows.append(("node: processing", f"{float(d['processing_mean_ms']):.1f} ms mean (arrival to publish)"))
         rows.append(
             (

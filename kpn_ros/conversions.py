@@ -19,19 +19,15 @@ Camera frame and pixels follow docs/conventions.md (OpenCV optical frame; pixel
 from __future__ import annotations
 
 import array
-from collections.abc import Mapping
 
 import cv2
 import numpy as np
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from geometry_msgs.msg import Point, PoseWithCovarianceStamped
+from geometry_msgs.msg import PoseWithCovarianceStamped
 from scipy.spatial.transform import Rotation
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2, PointField
-from std_msgs.msg import ColorRGBA, Header
-from visualization_msgs.msg import Marker, MarkerArray
+from std_msgs.msg import Header
 
 from kpn_core.geometry import crop_intrinsics, scale_intrinsics
-from kpn_core.viz import keypoint_colors
 
 # encoding -> (channels, bytes per channel, index of R, G, B in the pixel; None for mono)
 IMAGE_ENCODINGS: dict[str, tuple[int, int, tuple[int, int, int] | None]] = {
@@ -359,122 +355,9 @@ def pose_to_msg(T_b_a: np.ndarray, covariance: np.ndarray, header: Header) -> Po
     return msg
 
 
-# ----------------------------------------------------------------------------- RViz markers
-
-
-def keypoints_to_markers(
-    points_cam: np.ndarray, header: Header, diameter: float | None = None, ns: str = "kpn"
-) -> MarkerArray:
-    """RViz markers for the keypoints: a DELETEALL first, then spheres and labels.
-
-    The leading DELETEALL clears everything this publisher showed before, so a
-    keypoint that becomes non-finite (or a model with fewer keypoints) leaves no
-    stale sphere behind. Keypoint i is sphere ``id = i`` in namespace ``ns`` and its
-    colour is ``kpn_core.viz.keypoint_colors`` (the colour of every other picture),
-    as RGBA in 0-1.
-
-    Args:
-        points_cam: (N, 3) camera-frame points.
-        header: copied into every marker (frame and stamp of the image).
-        diameter: sphere size in model units; default 3% of the median depth, so
-            markers stay visible whatever the scale of the model.
-    Returns:
-        MarkerArray with 1 + 2 * (number of finite keypoints) markers.
-    """
-    pts = np.asarray(points_cam, dtype=np.float64)
-    if pts.ndim != 2 or pts.shape[1] != 3:
-        raise ValueError(f"markers need (N, 3) points, got {pts.shape}")
-    finite = np.all(np.isfinite(pts), axis=1)
-    if diameter is None:
-        diameter = 0.03 * float(np.median(np.abs(pts[finite, 2]))) if finite.any() else 0.1
-    diameter = max(float(diameter), 1e-6)
-    colors = keypoint_colors(len(pts)).astype(np.float64) / 255.0
-    clear = Marker(header=header, ns=ns, id=0, action=Marker.DELETEALL)
-    out = MarkerArray(markers=[clear])
-    for i in np.flatnonzero(finite):
-        rgba = ColorRGBA(r=float(colors[i, 0]), g=float(colors[i, 1]), b=float(colors[i, 2]), a=1.0)
-        position = Point(x=float(pts[i, 0]), y=float(pts[i, 1]), z=float(pts[i, 2]))
-        sphere = Marker(header=header, ns=ns, id=int(i), type=Marker.SPHERE, action=Marker.ADD, color=rgba)
-        sphere.pose.position = position
-        sphere.pose.orientation.w = 1.0
-        sphere.scale.x = sphere.scale.y = sphere.scale.z = diameter
-        label = Marker(header=header, ns=ns + "/labels", id=int(i), type=Marker.TEXT_VIEW_FACING, action=Marker.ADD)
-        label.pose.position = Point(x=position.x, y=position.y - diameter, z=position.z)  # above: -y is up
-        label.pose.orientation.w = 1.0
-        label.scale.z = diameter
-        label.color = rgba
-        label.text = str(int(i))
-        out.markers += [sphere, label]
-    return out
-
-
-def object_axes_markers(
-    T_cam_object: np.ndarray, header: Header, length: float, ns: str = "kpn/object"
-) -> list[Marker]:
-    """Three arrows for the object's axes (x red, y green, z blue), ids 0, 1, 2 in ``ns``.
-
-    Args:
-        T_cam_object: (4, 4) the object's pose in the camera frame (output units).
-        length: arrow length in output units.
-    """
-    T = np.asarray(T_cam_object, dtype=np.float64)
-    origin = T[:3, 3]
-    out = []
-    for i, rgb in enumerate(((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))):
-        m = Marker(header=header, ns=ns, id=i, type=Marker.ARROW, action=Marker.ADD)
-        m.pose.orientation.w = 1.0
-        tip = origin + length * T[:3, i]
-        m.points = [Point(x=float(origin[0]), y=float(origin[1]), z=float(origin[2])),
-                    Point(x=float(tip[0]), y=float(tip[1]), z=float(tip[2]))]
-        m.scale.x, m.scale.y, m.scale.z = 0.05 * length, 0.1 * length, 0.15 * length  # shaft, head diameters, head
-        m.color = ColorRGBA(r=rgb[0], g=rgb[1], b=rgb[2], a=1.0)
-        out.append(m)
-    return out
-
-
-def text_marker(text: str, position: np.ndarray, header: Header, size: float, ns: str = "kpn/confidence") -> Marker:
-    """A white view-facing text (e.g. the frame's confidence) at ``position`` (camera frame)."""
-    m = Marker(header=header, ns=ns, id=0, type=Marker.TEXT_VIEW_FACING, action=Marker.ADD, text=text)
-    m.pose.position = Point(x=float(position[0]), y=float(position[1]), z=float(position[2]))
-    m.pose.orientation.w = 1.0
-    m.scale.z = max(float(size), 1e-6)
-    m.color = ColorRGBA(r=1.0, g=1.0, b=1.0, a=1.0)
-    return m
-
-
-# ----------------------------------------------------------------------------- diagnostics
-
-DIAGNOSTIC_LEVELS = {
-    "ok": DiagnosticStatus.OK,
-    "warn": DiagnosticStatus.WARN,
-    "error": DiagnosticStatus.ERROR,
-    "stale": DiagnosticStatus.STALE,
-}
-
-
-def diagnostics_msg(
-    name: str, hardware_id: str, level: str, message: str, values: Mapping[str, object], header: Header
-) -> DiagnosticArray:
-    """One DiagnosticStatus in a DiagnosticArray, as diagnostic_aggregator expects.
-
-    Args:
-        level: ``ok`` | ``warn`` | ``error`` | ``stale``.
-        values: key -> value; floats are written with 4 significant digits.
-    """
-    if level not in DIAGNOSTIC_LEVELS:
-        raise ValueError(f"diagnostic level must be one of {sorted(DIAGNOSTIC_LEVELS)}, got {level!r}")
-    kv = [KeyValue(key=str(k), value=f"{v:.4g}" if isinstance(v, float) else str(v)) for k, v in values.items()]
-    status = DiagnosticStatus(
-        level=DIAGNOSTIC_LEVELS[level], name=name, message=message, hardware_id=hardware_id, values=kv
-    )
-    return DiagnosticArray(header=header, status=[status])
-
-
-def diagnostic_values(msg: DiagnosticArray) -> dict[str, str]:
-    """Key -> value of the first status of a DiagnosticArray (for clients and tests)."""
-    if not msg.status:
-        raise ValueError("DiagnosticArray has no status")
-    return {kv.key: kv.value for kv in msg.status[0].values}
+def stamp_seconds(header: Header) -> float:
+    """The header's stamp in seconds (float64: sub-microsecond for any stamp of this century)."""
+    return header.stamp.sec + 1e-9 * header.stamp.nanosec
 
 
 def header_key(header: Header) -> tuple[int, int, str]:

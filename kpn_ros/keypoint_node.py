@@ -16,6 +16,11 @@ the services and the lifecycle transitions. One worker thread decodes the newest
 frame (kpn_ros.conversions), runs the model (kpn_core.predict.Detector) and publishes.
 
 Topics, parameters, frames and what confidence gates: docs/ros.md.
+
+Why ~500 lines in one module: it is one class, whose lifecycle transitions, callbacks
+and worker share the node's state, and its entry point. What can be pure is elsewhere:
+parameters (config), slot / stamp gate / reference (pipeline), counters (stats),
+messages (conversions, markers, diagnostics).
 """
 from __future__ import annotations
 
@@ -35,7 +40,6 @@ import time
 import traceback
 from typing import Any
 
-import cv2
 import numpy as np
 import rclpy
 import torch
@@ -50,12 +54,12 @@ from rclpy.qos_overriding_options import QoSOverridingOptions
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
 from std_msgs.msg import Header
 from std_srvs.srv import Trigger
-from visualization_msgs.msg import Marker, MarkerArray
+from visualization_msgs.msg import MarkerArray
 
 from kpn_core.predict import Detector, Prediction
-from kpn_core.viz import draw_points
 
 from . import conversions as conv
+from . import diagnostics, markers
 from .config import PARAMETERS, NodeConfig, check_known, parse_config, parse_crop, ros_args_error
 from .pipeline import LatestSlot, ReferenceTracker, StampGate, scale_pose
 from .stats import FrameStats
@@ -73,21 +77,6 @@ def qos_profile(reliability: str, depth: int) -> QoSProfile:
         history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=_RELIABILITY[reliability],
         durability=DurabilityPolicy.VOLATILE,
     )
-
-
-def stamp_seconds(header: Header) -> float:
-    return header.stamp.sec + 1e-9 * header.stamp.nanosec
-
-
-def loss_message(missing: float, camera_hz: float, received_hz: float, reliability: str) -> str:
-    """The WARN text for frames lost before the node: what was measured, the cause, the fix."""
-    head = (f"transport loss: {100 * missing:.0f}% of the camera's frames never arrived "
-            f"(camera {camera_hz:.1f} Hz from stamps, {received_hz:.1f} Hz received)")
-    if reliability == "best_effort":
-        return (head + "; large best-effort frames lose UDP fragments: use image_qos.reliability:=reliable with a "
-                "reliable publisher, transport:=compressed, shared memory, or larger socket buffers (docs/ros.md)")
-    return (head + "; over reliable QoS this is the publisher or DDS history dropping frames: raise image_qos.depth "
-            "and the publisher's depth, or check the camera driver (docs/ros.md)")
 
 
 class KeypointNode(LifecycleNode):
@@ -285,7 +274,7 @@ class KeypointNode(LifecycleNode):
 
     def _enqueue(self, kind: str, msg: Any) -> None:
         now = time.monotonic()
-        self.stats.frame_received(now, self._slot.put((kind, msg, now)), stamp=stamp_seconds(msg.header))
+        self.stats.frame_received(now, self._slot.put((kind, msg, now)), stamp=conv.stamp_seconds(msg.header))
 
     def _on_camera_info(self, msg: CameraInfo) -> None:
         try:
@@ -310,24 +299,9 @@ class KeypointNode(LifecycleNode):
         loss = self.stats.stream_loss(now)
         errors_new = s["errors"] - self._errors_reported
         self._errors_reported = s["errors"]
-        lossy = loss.missing_share >= self.cfg.loss_warn_share  # False for NaN (no regular rate seen)
-        if errors_new:
-            level, text = "error", f"{errors_new} frames failed to process"
-        elif lossy:
-            text = loss_message(loss.missing_share, loss.camera_rate_hz, s["input_rate_hz"],
-                                self.cfg.image_qos_reliability)
-            level = "warn"
-        elif s["rejected_in_window"]:
-            level, text = "warn", f"{s['rejected_in_window']} messages rejected in the last {self.stats.window:g} s"
-        elif not self._active:
-            level, text = "ok", "inactive (lifecycle): not subscribed"
-        elif s["input_rate_hz"] == 0:
-            level, text = "ok", "waiting for images"
-        elif self._last_confidence < self.min_confidence:
-            level, text = "ok", (f"no confident object: confidence {self._last_confidence:.2f} < "
-                                 f"min_confidence {self.min_confidence:.2f}, no pose published")
-        else:
-            level, text = "ok", f"{s['processing_rate_hz']:.1f} Hz"
+        level, text = diagnostics.node_status(
+            s, loss, errors_new, self._active, self._last_confidence, self.min_confidence, self.cfg, self.stats.window
+        )
         with self._info_lock:
             intrinsics = "camera_info" if self._camera_info is not None else "model_default"
         values = {**s, "camera_rate_hz": loss.camera_rate_hz, "input_missing_share": loss.missing_share,
@@ -336,7 +310,7 @@ class KeypointNode(LifecycleNode):
                   "intrinsics": intrinsics, "model": str(self.cfg.model), "device": self.cfg.device}
         header = Header(stamp=self.get_clock().now().to_msg())
         self.pub_diagnostics.publish(
-            conv.diagnostics_msg(
+            diagnostics.diagnostics_msg(
                 f"{self.get_fully_qualified_name()}: keypoints", self.cfg.device, level, text, values, header
             )
         )
@@ -406,7 +380,7 @@ class KeypointNode(LifecycleNode):
         return True
 
     def _process(self, kind: str, msg: Any, t_arrival: float) -> None:
-        stamp = stamp_seconds(msg.header)
+        stamp = conv.stamp_seconds(msg.header)
         if not self._check_time(stamp):
             return
         rgb = self._decode(kind, msg)
@@ -453,30 +427,13 @@ class KeypointNode(LifecycleNode):
                 object_T = out.object_pose
                 self.pub_object_pose.publish(conv.pose_to_msg(object_T, out.object_pose_cov, header))
         if cfg.publish_markers:
-            self.pub_markers.publish(self._markers(out, header, confident, confidence, object_T, scale))
+            self.pub_markers.publish(
+                markers.frame_markers(out.points_cam, header, confidence, self.min_confidence, object_T,
+                                      axes_length=scale, diameter=cfg.marker_diameter)
+            )
         if self.pub_debug.get_subscription_count() > 0:  # the overlay costs a copy and drawing: only on demand
-            overlay = draw_points(rgb, out.uv, labels=True)
-            text = f"confidence {confidence:.2f}" + ("" if confident else f" < {self.min_confidence:.2f}: no pose")
-            cv2.putText(overlay, text, (5, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
+            overlay = markers.debug_overlay(rgb, out.uv, confidence, self.min_confidence)
             self.pub_debug.publish(conv.rgb_to_image(overlay, header))
-
-    def _markers(self, out: Prediction, header: Header, confident: bool, confidence: float,
-                 object_T: np.ndarray | None, scale: float) -> MarkerArray:
-        cfg = self.cfg
-        pts = out.points_cam
-        if confident:
-            arr = conv.keypoints_to_markers(pts, header, diameter=cfg.marker_diameter or None)
-        else:  # clear what the last confident frame showed; no keypoints for a frame we do not trust
-            arr = MarkerArray(markers=[Marker(header=header, ns="kpn", id=0, action=Marker.DELETEALL)])
-        if object_T is not None:
-            arr.markers += conv.object_axes_markers(object_T, header, length=scale)  # half the object's longest side
-        finite = pts[np.all(np.isfinite(pts), axis=1)]
-        if len(finite):
-            size = cfg.marker_diameter or 0.03 * float(np.median(np.abs(finite[:, 2])))
-            where = finite.mean(axis=0) - [0.0, 4 * size, 0.0]  # above the keypoints (-y is up)
-            text = f"{confidence:.2f}" if confident else f"{confidence:.2f} < {self.min_confidence:.2f}"
-            arr.markers.append(conv.text_marker(text, where, header, 2 * size))
-        return arr
 
     # ------------------------------------------------------------------ bad input, notices
 

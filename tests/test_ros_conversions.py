@@ -14,6 +14,8 @@ from visualization_msgs.msg import Marker
 
 from kpn_core.viz import keypoint_colors
 from kpn_ros import conversions as cv
+from kpn_ros import diagnostics as dg
+from kpn_ros import markers as mk
 from kpn_ros.testing import make_test_image
 
 RNG = np.random.default_rng(0)
@@ -336,7 +338,7 @@ def test_object_axes_markers_point_along_the_rotation_columns():
     T = np.eye(4)
     T[:3, :3] = Rotation.from_euler("zyx", [0.3, -0.2, 1.0]).as_matrix()
     T[:3, 3] = [0.1, -0.2, 5.0]
-    arrows = cv.object_axes_markers(T, header(1, 1, "cam"), length=2.0)
+    arrows = mk.object_axes_markers(T, header(1, 1, "cam"), length=2.0)
     assert [m.id for m in arrows] == [0, 1, 2] and all(m.type == Marker.ARROW for m in arrows)
     for i, m in enumerate(arrows):
         a, b = (np.array([p.x, p.y, p.z]) for p in m.points)
@@ -348,9 +350,24 @@ def test_object_axes_markers_point_along_the_rotation_columns():
 # ----------------------------------------------------------------------------- markers, diagnostics
 
 
+def test_frame_markers_show_keypoints_only_when_confident():
+    pts = np.array([[0.0, 0.0, 7.0], [1.0, 0.0, 7.0], [0.0, 1.0, 8.0]])
+    T = np.eye(4)
+    T[:3, 3] = [0.3, 0.3, 7.3]
+    sure = mk.frame_markers(pts, header(1, 1, "cam"), 0.9, 0.5, object_T=T, axes_length=1.0)
+    kinds = [(m.ns, m.type, m.action) for m in sure.markers]
+    assert kinds[0][2] == Marker.DELETEALL and sum(k[1] == Marker.SPHERE for k in kinds) == 3
+    assert [k[1] for k in kinds if k[0] == "kpn/object"] == [Marker.ARROW] * 3 and sure.markers[-1].text == "0.90"
+    unsure = mk.frame_markers(pts, header(1, 1, "cam"), 0.2, 0.5)
+    assert [m.action for m in unsure.markers] == [Marker.DELETEALL, Marker.ADD]  # a clear, then the text
+    assert unsure.markers[-1].text == "0.20 < 0.50"
+    text = unsure.markers[-1].pose.position
+    assert text.y < pts[:, 1].mean()  # above the keypoints: -y is up in the optical frame
+
+
 def test_markers_delete_all_first_then_coloured_spheres():
     pts = np.array([[0.0, 0.0, 7.0], [1.0, 0.0, 7.0], [np.nan, 0.0, 7.0], [0.0, 1.0, 8.0]])
-    arr = cv.keypoints_to_markers(pts, header(1, 1, "cam"))
+    arr = mk.keypoints_to_markers(pts, header(1, 1, "cam"))
     assert arr.markers[0].action == Marker.DELETEALL
     spheres = [m for m in arr.markers if m.type == Marker.SPHERE]
     assert [m.id for m in spheres] == [0, 1, 3]  # the NaN keypoint is not drawn (and was cleared)
@@ -368,8 +385,8 @@ def test_markers_delete_all_first_then_coloured_spheres():
 
 
 def test_diagnostics_msg():
-    msg = cv.diagnostics_msg("kpn: keypoints", "cpu", "warn", "2 rejected", {"rate": 29.97123, "dropped": 3}, header())
+    msg = dg.diagnostics_msg("kpn: keypoints", "cpu", "warn", "2 rejected", {"rate": 29.97123, "dropped": 3}, header())
     assert msg.status[0].level == b"\x01" and msg.status[0].name == "kpn: keypoints"
-    assert cv.diagnostic_values(msg) == {"rate": "29.97", "dropped": "3"}
+    assert dg.diagnostic_values(msg) == {"rate": "29.97", "dropped": "3"}
     with pytest.raises(ValueError, match="diagnostic level must be one of"):
-        cv.diagnostics_msg("n", "h", "bad", "", {}, header())
+        dg.diagnostics_msg("n", "h", "bad", "", {}, header())

@@ -43,6 +43,7 @@ from kpn_core.checkpoint import save_model
 from kpn_core.config import ModelConfig
 from kpn_core.model import KeypointNet
 from kpn_ros import conversions as cv
+from kpn_ros import diagnostics as dg
 from kpn_ros.testing import make_test_image
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -367,7 +368,7 @@ def send_camera_info(client: Client, info_pub, info: CameraInfo, node: str, time
 
     def uses_it():
         return any(
-            d.status[0].name.startswith(node + ":") and cv.diagnostic_values(d).get("intrinsics") == "camera_info"
+            d.status[0].name.startswith(node + ":") and dg.diagnostic_values(d).get("intrinsics") == "camera_info"
             for d in list(diags)
         )
 
@@ -492,13 +493,13 @@ def test_malformed_messages_are_dropped_and_the_next_good_frame_processed(client
     def counted():
         if not diags:
             return False
-        v = {k: int(x) for k, x in cv.diagnostic_values(diags[-1]).items() if k.startswith(("rejected_", "frames_"))}
+        v = {k: int(x) for k, x in dg.diagnostic_values(diags[-1]).items() if k.startswith(("rejected_", "frames_"))}
         return v.get("rejected_camera_info", 0) >= 1 and v.get("rejected_image", 0) + v["frames_dropped"] >= len(bad)
 
     try:
         client.wait_for(counted, 5, "rejections in /diagnostics")
     finally:
-        print(cv.diagnostic_values(diags[-1]) if diags else "no diagnostics")
+        print(dg.diagnostic_values(diags[-1]) if diags else "no diagnostics")
 
 
 def test_reset_reference_service(client, nodes):
@@ -591,7 +592,7 @@ def test_stamps_out_of_order_are_dropped_and_a_jump_back_resets_the_reference(cl
         client.wait_for(lambda msg=msg: cv.header_key(msg.header) in by_stamp(poses), 10, "relative_pose")
 
     def counted(key):
-        return lambda: bool(diags) and int(cv.diagnostic_values(diags[-1]).get(key, 0)) >= 1
+        return lambda: bool(diags) and int(dg.diagnostic_values(diags[-1]).get(key, 0)) >= 1
 
     pub.publish(late)
     client.wait_for(counted("frames_out_of_order"), 20, "frames_out_of_order in /diagnostics")
@@ -1187,7 +1188,7 @@ def test_confidence_gates_the_poses_of_photos_and_held_out_cars_at_the_models_th
         client.wait_for(
             lambda: any(
                 d.status[0].name.startswith("/kpn_trust:")
-                and int(cv.diagnostic_values(d).get("frames_low_confidence", 0)) >= len(photo_keys)
+                and int(dg.diagnostic_values(d).get("frames_low_confidence", 0)) >= len(photo_keys)
                 for d in list(diags)
             ),
             30,

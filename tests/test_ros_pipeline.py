@@ -376,3 +376,29 @@ def test_stream_loss_ignores_a_burst_among_long_gaps():
     # frames stamped microseconds apart in bursts, seconds between bursts: no camera rate
     t = np.concatenate([b + 1e-5 * np.arange(4) for b in (0.0, 1.3, 2.9, 4.2)])
     assert np.isnan(estimate_stream_loss(t).camera_rate_hz)
+
+
+def test_node_status_most_serious_first():
+    from kpn_ros.diagnostics import node_status
+    from kpn_ros.stats import StreamLoss
+
+    cfg = config.parse_config(config.default_values())
+    summary = {"input_rate_hz": 20.0, "processing_rate_hz": 19.5, "rejected_in_window": 0}
+    clean, lossy = StreamLoss(30.0, 60, 60, 0.0), StreamLoss(30.0, 40, 60, 1 / 3)
+    no_rate = StreamLoss(float("nan"), 3, 3, float("nan"))
+
+    def status(**kw):
+        args = dict(summary=summary, loss=clean, errors_new=0, active=True, last_confidence=0.9,
+                    min_confidence=0.5, cfg=cfg, window_s=5.0) | kw
+        return node_status(**args)
+
+    assert status() == ("ok", "19.5 Hz")
+    level, text = status(loss=lossy)
+    assert level == "warn" and "33% of the camera's frames never arrived" in text and "lose UDP fragments" in text
+    assert status(loss=lossy, errors_new=2) == ("error", "2 frames failed to process")
+    assert status(loss=no_rate)[0] == "ok"  # NaN share: no regular rate seen, no warning
+    assert status(summary={**summary, "rejected_in_window": 4}) == ("warn", "4 messages rejected in the last 5 s")
+    assert status(active=False) == ("ok", "inactive (lifecycle): not subscribed")
+    assert status(last_confidence=0.2)[1].startswith("no confident object: confidence 0.20 < min_confidence 0.50")
+    reliable = dataclasses.replace(cfg, image_qos_reliability="reliable")  # the default is best effort
+    assert "raise image_qos.depth" in status(loss=lossy, cfg=reliable)[1]
