@@ -59,7 +59,9 @@ def main(argv=None) -> int:
     ap.add_argument("--val-models", type=int, default=20)
     ap.add_argument("--pairs-per-model", type=int, default=10)
     ap.add_argument("--seed", type=int, default=900, help="render seed (train: seed, held out: seed + 1)")
-    ap.add_argument("--modes", default="all,heads,bn,bn_stats", help="what is trained: all, heads, bn, bn_stats")
+    ap.add_argument("--modes", default="all,heads,bn,bn_stats,vote",
+                    help="what is trained: all, heads, bn, bn_stats, or vote (all layers and the O-Net, on the flags "
+                    "of each sequence's O-Net-voted object frame: kpn_core.voted_frame)")
     ap.add_argument("--steps", default="200", help="comma list of step counts")
     ap.add_argument("--lr", type=float, default=None, help="learning rate (default: kpn finetune's)")
     ap.add_argument("--batch", type=int, default=8)
@@ -98,9 +100,10 @@ def main(argv=None) -> int:
             t = time.perf_counter()
             if mode == "bn_stats":
                 path = adapt_bn_statistics(args.model, sets["train"], run / "model.safetensors", batches=steps)
-            else:
+            else:  # "vote": all layers, and the O-Net trained on the flags of the voted object frames
                 cfg = finetune_config(args.model, steps=steps, lr=lr, batch_size=args.batch, num_workers=0,
-                                      trainable=mode, val_every=10**9, checkpoint_every=10**9)
+                                      trainable="all" if mode == "vote" else mode, onet="vote" if mode == "vote"
+                                      else "frozen", val_every=10**9, checkpoint_every=10**9)
                 result = finetune(args.model, sets["train"], run, cfg=cfg, progress=False, threads=args.threads)
                 path = result.model_path
             after = held_out_errors(path, sets["val"], args.val_pairs)

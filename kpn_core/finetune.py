@@ -8,8 +8,11 @@ labels can and cannot supervise taken into account:
 * the unsupervised losses need only the relative poses, so they apply unchanged
   (the silhouette term is zero where the dataset has no masks);
 * an SfM world frame is not the canonical object frame, so there are no true
-  orientation flags: the O-Net is loaded from the same model file and frozen, and
-  feeds the keypoint network its predicted flag, as at inference;
+  orientation flags. ``onet="frozen"``: the O-Net is loaded from the same model file
+  and frozen, and feeds the keypoint network its predicted flag, as at inference.
+  ``onet="vote"``: each sequence is first re-expressed in the object frame that agrees
+  with most of the O-Net's flags on it (kpn_core.voted_frame), and the O-Net then
+  trains on those flags with the keypoint network, which is fed them;
 * a lower learning rate and a short run keep the render-trained keypoints and adapt
   them to the camera's images rather than relearning them.
 
@@ -21,6 +24,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import os
+import tempfile
 from pathlib import Path
 
 from .checkpoint import read_header
@@ -33,6 +37,8 @@ log = logging.getLogger(__name__)
 DEFAULT_STEPS = 300  # benchmarks/finetune.py: 300 steps beat 1000 (docs/training.md)
 DEFAULT_LR = 3e-4
 DEFAULT_TRAINABLE = "all"  # chosen by benchmarks/finetune.py (docs/training.md)
+ONET_MODES = ("frozen", "vote")
+DEFAULT_ONET = "frozen"
 
 
 def finetune_config(
@@ -40,6 +46,7 @@ def finetune_config(
     steps: int = DEFAULT_STEPS,
     lr: float = DEFAULT_LR,
     trainable: str = DEFAULT_TRAINABLE,
+    onet: str = DEFAULT_ONET,
     **overrides,
 ) -> TrainConfig:
     """The TrainConfig that fine-tunes ``model_path``.
@@ -49,26 +56,35 @@ def finetune_config(
         steps, lr: length and Adam learning rate of the fine-tuning run.
         trainable: what trains: ``all`` keypoint-net layers, the ``heads`` only, or the
             BatchNorm layers only (``bn``; kpn_core.train_step.apply_trainable).
+        onet: ``frozen`` (the base model's O-Net decides the flags) or ``vote`` (the O-Net
+            trains on the flags of the voted object frames; :func:`finetune` with
+            ``vote=True`` writes them).
         overrides: any other TrainConfig field (batch_size, precision, seed, ...).
     Returns:
-        the run's configuration: initialised from and O-Net frozen from ``model_path``.
+        the run's configuration, initialised from ``model_path``.
     """
+    if onet not in ONET_MODES:
+        raise ValueError(f"onet must be one of {', '.join(ONET_MODES)}, got {onet!r}")
     model_cfg, info = read_header(model_path)
     base = TrainConfig(model=model_cfg)
     if isinstance(info.get("train_config"), dict):
         base = from_dict(TrainConfig, info["train_config"])
     path = str(model_path)
+    if onet == "vote" and not model_cfg.use_onet:
+        raise ValueError(f"{model_path}: onet 'vote' needs a model with an O-Net")
+    frozen = model_cfg.use_onet and onet == "frozen"
     cfg = dataclasses.replace(
         base,
         model=model_cfg,
         init_checkpoint=path,
-        onet_mode="pretrained" if model_cfg.use_onet else "none",
-        onet_checkpoint=path if model_cfg.use_onet else None,
+        onet_mode="joint" if onet == "vote" else "pretrained" if frozen else "none",
+        onet_checkpoint=path if frozen else None,
         supervised=False,
         steps=steps,
         lr=lr,
         trainable=trainable,
-        flag_switch_fraction=0.0,
+        flag_switch_fraction=1.0 if onet == "vote" else 0.0,  # vote: the keypoint net gets the voted flags
+        flag_switch_accuracy=None,
         checkpoint_every=min(base.checkpoint_every, 250),
         val_every=min(base.val_every, 250),
         log_every=min(base.log_every, 25),
@@ -82,6 +98,7 @@ def finetune(
     out_dir: str | os.PathLike,
     val_dir: str | os.PathLike | None = None,
     cfg: TrainConfig | None = None,
+    vote: bool | None = None,
     **train_kwargs,
 ) -> TrainResult:
     """Fine-tune a model on real (or any) labelled pairs.
@@ -93,6 +110,9 @@ def finetune(
         val_dir: optional held-out real pairs for the validation figure; validation
             at step 0 is the base model's error on them.
         cfg: the run's config; default :func:`finetune_config` of ``model_path``.
+        vote: train on the O-Net-voted object frames of ``real_dir`` (a copy written next
+            to ``out_dir`` for the run and removed after it); default: when ``cfg``
+            trains the O-Net (``finetune_config(onet="vote")``).
         train_kwargs: passed to :func:`kpn_core.train.train` (device, resume, progress, threads).
     """
     from .checkpoint import resolve_model_path
@@ -104,7 +124,19 @@ def finetune(
         log.info("%s holds %s data, not SfM labels: fine-tuning on it all the same", real_dir, data.meta["source"])
     if not data.pairs:
         raise ValueError(f"{real_dir}: the dataset has no pairs to fine-tune on")
-    return train(cfg, real_dir, out_dir, val_dir=val_dir, **train_kwargs)
+    if vote is None:
+        vote = cfg.onet_mode == "joint" and cfg.init_checkpoint is not None
+    if not vote:
+        return train(cfg, real_dir, out_dir, val_dir=val_dir, **train_kwargs)
+    from .voted_frame import voted_flag_accuracy, write_voted_dataset
+
+    out = Path(out_dir)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(prefix=f".{out.name}-voted-", dir=out.parent) as tmp:
+        votes = write_voted_dataset(model_path, real_dir, Path(tmp) / "data")
+        log.info("the base O-Net agrees with its sequences' voted fronts on %.1f%% of the views",
+                 100 * voted_flag_accuracy(votes))
+        return train(cfg, Path(tmp) / "data", out_dir, val_dir=val_dir, **train_kwargs)
 
 
 def adapt_batchnorm(

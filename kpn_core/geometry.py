@@ -344,3 +344,19 @@ def procrustes(points_a: Tensor, points_b: Tensor, weights: Tensor | None = None
     T[..., :3, 3] = t
     T[..., 3, 3] = 1.0
     return T.to(dtype)
+
+
+def ray_convergence(centers: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, float]:
+    """Least-squares point closest to a set of rays (the cameras' optical axes).
+
+    Minimises ``sum_i |(I - d_i d_i^T)(x - c_i)|^2``.
+
+    Args:
+        centers: (N, 3) ray origins; directions: (N, 3) unit directions.
+    Returns:
+        (point (3,), conditioning): conditioning is the smallest eigenvalue of the
+        normal matrix over N, in [0, 2/3]; near 0 the rays are (nearly) parallel.
+    """
+    P = np.eye(3)[None] - directions[:, :, None] * directions[:, None, :]  # (N, 3, 3)
+    A, b = P.sum(0), np.einsum("nij,nj->i", P, centers)
+    return np.linalg.lstsq(A, b, rcond=None)[0], float(np.linalg.eigvalsh(A)[0] / len(centers))

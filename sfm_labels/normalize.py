@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from kpn_core.config import DEFAULT_CAMERA_DISTANCE
+from kpn_core.geometry import ray_convergence
 
 from .reconstruct import SparseModel
 
@@ -54,22 +55,6 @@ class Similarity:
 def well_tracked(model: SparseModel, min_track: int = 3, max_error_px: float = 2.0) -> np.ndarray:
     """(P,) bool: points seen in at least ``min_track`` views with a small reprojection error."""
     return (model.track_length >= min_track) & (model.point_error <= max_error_px)
-
-
-def ray_convergence(centers: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, float]:
-    """Least-squares point closest to a set of rays (the cameras' optical axes).
-
-    Minimises ``sum_i |(I - d_i d_i^T)(x - c_i)|^2``.
-
-    Args:
-        centers: (N, 3) ray origins; directions: (N, 3) unit directions.
-    Returns:
-        (point (3,), conditioning): conditioning is the smallest eigenvalue of the
-        normal matrix over N, in [0, 2/3]; near 0 the rays are (nearly) parallel.
-    """
-    P = np.eye(3)[None] - directions[:, :, None] * directions[:, None, :]  # (N, 3, 3)
-    A, b = P.sum(0), np.einsum("nij,nj->i", P, centers)
-    return np.linalg.lstsq(A, b, rcond=None)[0], float(np.linalg.eigvalsh(A)[0] / len(centers))
 
 
 def trimmed_box_centre(X: np.ndarray, percent: float = TRIM_PERCENT) -> np.ndarray:

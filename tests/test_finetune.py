@@ -70,6 +70,19 @@ def test_finetune_changes_the_keypoint_net_and_keeps_the_onet(base, tmp_path):
     assert any(not np.array_equal(before[k].numpy(), after[k].numpy()) for k in before if k.startswith("backbone."))
 
 
+def test_vote_trains_the_onet_on_voted_frames_and_leaves_nothing_behind(base, tmp_path):
+    model_path, real = base
+    cfg = finetune_config(model_path, steps=4, batch_size=2, num_workers=0, onet="vote")
+    assert cfg.onet_mode == "joint" and cfg.onet_checkpoint is None and cfg.flag_switch_fraction == 1.0
+    result = finetune(model_path, real, tmp_path / "ft", progress=False, threads=1, cfg=cfg)
+    assert result.step == 4
+    before, after = load_file(str(model_path)), load_file(str(result.model_path))
+    assert any(not np.array_equal(before[k].numpy(), after[k].numpy()) for k in before if k.startswith("onet."))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ft"]  # the voted copy of the data is gone
+    with pytest.raises(ValueError, match="onet must be one of frozen, vote"):
+        finetune_config(model_path, onet="learn")
+
+
 def test_finetune_of_another_network_shape_names_the_difference(base, tmp_path):
     _, real = base
     other = save_model(tmp_path / "other", KeypointNet(ModelConfig(image_size=16, channels=8, onet_channels=4,

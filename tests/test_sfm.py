@@ -23,7 +23,7 @@ from scipy.spatial.transform import Rotation
 from kpn_core.config import DEFAULT_CAMERA_DISTANCE
 from kpn_core.data import PairDataset
 from kpn_core.dataset import load_dataset
-from kpn_core.geometry import relative_pose
+from kpn_core.geometry import ray_convergence, relative_pose
 from sfm_labels import camera as C
 from sfm_labels import cli, evaluate, export, gates, images, normalize, reconstruct, synthetic, views
 from sfm_labels.build_config import BuildConfig
@@ -187,11 +187,11 @@ def test_ray_convergence_finds_the_common_point():
     target = np.array([1.0, -2.0, 0.5])
     centers = np.random.default_rng(5).normal(size=(6, 3)) * 5
     d = target - centers
-    point, cond = normalize.ray_convergence(centers, d / np.linalg.norm(d, axis=1, keepdims=True))
+    point, cond = ray_convergence(centers, d / np.linalg.norm(d, axis=1, keepdims=True))
     np.testing.assert_allclose(point, target, atol=1e-9)
     assert cond > 0.05
     same = np.tile([[0.0, 0.0, 1.0]], (4, 1))
-    assert normalize.ray_convergence(centers[:4], same)[1] < 1e-9  # parallel axes: ill-posed
+    assert ray_convergence(centers[:4], same)[1] < 1e-9  # parallel axes: ill-posed
 
 
 # ----------------------------------------------------------------------------- metrics, pairs, gates

@@ -5,7 +5,7 @@ import argparse
 from pathlib import Path
 
 from ..config import TRAINABLE
-from ..finetune import DEFAULT_LR, DEFAULT_STEPS, DEFAULT_TRAINABLE
+from ..finetune import DEFAULT_LR, DEFAULT_ONET, DEFAULT_STEPS, DEFAULT_TRAINABLE, ONET_MODES
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -13,9 +13,11 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         "finetune",
         help="adapt a render-trained model to real images labelled by sfm-labels",
         description="Fine-tune a model on real view pairs with SfM camera poses (from `sfm-labels build`). "
-        "The run starts from the model's weights with its own loss weights and a lower learning rate; its O-Net "
-        "is frozen (SfM scenes have no canonical object frame, so no orientation targets). The run directory is "
-        "a normal training run: `kpn eval`, `kpn predict` and --resume work on it.",
+        "The run starts from the model's weights with its own loss weights and a lower learning rate. SfM scenes "
+        "have no canonical object frame, so no orientation targets: by default the O-Net is frozen; with "
+        "--onet vote each sequence is re-expressed in the object frame that agrees with most of the O-Net's "
+        "flags on it, and the O-Net trains on those flags. The run directory is a normal training run: "
+        "`kpn eval`, `kpn predict` and --resume work on it.",
     )
     p.add_argument(
         "--real",
@@ -34,6 +36,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--trainable", choices=TRAINABLE, default=DEFAULT_TRAINABLE,
                    help="what trains: all keypoint-net layers, the heads only, or BatchNorm only "
                         "(default: %(default)s, chosen by benchmarks/finetune.py)")
+    p.add_argument("--onet", choices=ONET_MODES, default=DEFAULT_ONET,
+                   help="frozen: the base O-Net decides the flags; vote: the O-Net trains on the flags of each "
+                        "sequence's O-Net-voted object frame (default: %(default)s)")
     p.add_argument("--batch", type=int, default=None, help="pairs per step (default: the base model's)")
     p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N (default: auto)")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
@@ -50,7 +55,7 @@ def run(args: argparse.Namespace) -> int:
 
     model = resolve_model_path(args.ckpt)
     overrides = {k: v for k, v in (("batch_size", args.batch), ("num_workers", args.workers)) if v is not None}
-    cfg = finetune_config(model, steps=args.steps, lr=args.lr, trainable=args.trainable, **overrides)
+    cfg = finetune_config(model, steps=args.steps, lr=args.lr, trainable=args.trainable, onet=args.onet, **overrides)
     result = finetune(
         model,
         args.real,
