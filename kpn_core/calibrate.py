@@ -145,4 +145,52 @@ def calibrate_model(
     return CalibrationResult(info, report)
 
 
-__all__ = ["CalibrationResult", "calibrate_model", "photo_crops", "view_features"]
+def held_out_check(
+    model: KeypointNet,
+    info: dict[str, Any],
+    data: Dataset | str | os.PathLike,
+    negatives: list[Path],
+    crops_per_photo: int = 24,
+    max_views: int = 512,
+    precision: str = "auto",
+    seed: int = 1,
+) -> dict[str, Any]:
+    """How a calibrated model's confidence separates views it was not calibrated on from photos.
+
+    Args:
+        model, info: a model file calibrated by :func:`calibrate_model` (template and confidence in ``info``).
+        data: other rendered views of the category (canonical frame); negatives: other photographs.
+    Returns:
+        ``auroc`` (object views vs photo crops, by the confidence), ``flag_auroc`` (right vs wrong
+        O-Net flags, by the flag score), the shares of views and of crops at or over the threshold,
+        and the sizes.
+    """
+    from .confidence import INFO_KEY, ConfidenceModel
+    from .predict import default_model_intrinsics
+
+    dataset = data if isinstance(data, Dataset) else load_dataset(data)
+    template = template_from_info(info, model.cfg.num_keypoints)
+    if template is None or INFO_KEY not in info:
+        raise ValueError("the model is not calibrated (run kpn calibrate first)")
+    conf = ConfidenceModel.from_info(info)
+    K_model = default_model_intrinsics(model.cfg.image_size, info)
+    fn = compile_for_inference(model, "cpu", precision)
+    pos, right = view_features(fn, model, dataset, template, K_model, max_views)
+    crops = photo_crops(negatives, model.cfg.image_size, crops_per_photo, seed)
+    neg = _concat([_features(fn, model, crops[i : i + 32], K_model, template) for i in range(0, len(crops), 32)])
+    s_pos = conf.scores({k: torch.from_numpy(v) for k, v in pos.items() if k != "flag"})
+    s_neg = conf.scores({k: torch.from_numpy(v) for k, v in neg.items() if k != "flag"})
+    c_pos, c_neg, flag = s_pos["confidence"].numpy(), s_neg["confidence"].numpy(), s_pos["flag_score"].numpy()
+    return {
+        "views": len(right),
+        "photo_crops": len(crops),
+        "auroc": auroc(c_pos, c_neg),
+        "flag_accuracy": float(right.mean()),
+        "flag_auroc": auroc(flag[right], flag[~right]) if 0 < right.sum() < len(right) else None,
+        "threshold": conf.threshold,
+        "views_over_threshold": float((c_pos >= conf.threshold).mean()),
+        "crops_over_threshold": float((c_neg >= conf.threshold).mean()),
+    }
+
+
+__all__ = ["CalibrationResult", "calibrate_model", "held_out_check", "photo_crops", "view_features"]

@@ -118,3 +118,34 @@ def test_features_of_keypoints_that_fit_the_template():
         uv[:, [1, 0, 3, 2]], z[:, [1, 0, 3, 2]], torch.full((1, 4), 1.5), onet_uv, K, S, template, 7.0
     )
     assert float(shuffled["log_template_rms"]) > float(f["log_template_rms"]) + 3
+
+
+def test_cli_calibrates_and_checks_on_other_views(tmp_path, capsys):
+    from helpers import tiny_config, write_tiny_dataset
+
+    from kpn_core.calibrate import held_out_check
+    from kpn_core.checkpoint import load_model
+    from kpn_core.cli import main as kpn_main
+    from kpn_core.photos import builtin_background_files
+    from kpn_core.train import train
+
+    data = write_tiny_dataset(tmp_path / "renders")
+    other = write_tiny_dataset(tmp_path / "other", seed=7)
+    base = train(tiny_config(steps=2), data, tmp_path / "run", progress=False, threads=1).model_path
+    model, info = load_model(base)
+    with pytest.raises(ValueError, match="not calibrated"):
+        held_out_check(model, info, other, builtin_background_files()[:2])
+
+    out = tmp_path / "calibrated.safetensors"
+    args = ["calibrate", str(base), "--data", str(data), "--out", str(out), "--crops-per-photo", "2"]
+    assert kpn_main([*args, "--check-data", str(data)]) == 0
+    report = json.loads(capsys.readouterr().out)
+    held = report["held_out"]
+    # the check on the calibration views themselves sees the same views and the same flags
+    assert held["views"] == report["views"] and held["flag_accuracy"] == report["flag_accuracy"]
+    assert held["threshold"] == report["threshold"] and 0.0 <= held["auroc"] <= 1.0
+    assert held["photo_crops"] == report["photo_crops"]  # same photos, other crops (seed + 1)
+    model, info = load_model(out)
+    again = held_out_check(model, info, other, builtin_background_files(), crops_per_photo=2)
+    assert again["views"] == 12  # the other dataset: 3 objects x 4 views
+    assert kpn_main(args) == 2 and "exists" in capsys.readouterr().err  # a model file is never overwritten

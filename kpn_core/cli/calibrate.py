@@ -17,7 +17,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         description="Run a trained model over held-out rendered views of its category (positives, with true poses) "
         "and random crops of photographs without the object (negatives); write a copy of the model file holding "
         "the keypoint template (for object poses from one image) and the confidence model with its threshold. "
-        "Prints the AUROC of the confidence for object views vs photo crops.",
+        "Prints the AUROC of the confidence for object views vs photo crops (on the data it was fitted on; "
+        "--check-data and --check-negatives give the same figures on other views and photos).",
     )
     p.add_argument("model", metavar="MODEL", help="model file: RUN/model, RUN/model.safetensors or RUN")
     p.add_argument("--data", required=True, type=Path, help="held-out rendered dataset of the model's category")
@@ -31,6 +32,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--max-views", type=int, default=512, help="rendered views used (default: 512)")
     p.add_argument("--retemplate", action="store_true", help="recompute the keypoint template even if the file has one")
     p.add_argument("--seed", type=int, default=0, help="seed of the photo crops")
+    p.add_argument("--check-data", type=Path, default=None,
+                   help="other rendered views of the category: report the held-out AUROC on them (under held_out)")
+    p.add_argument("--check-negatives", default=None,
+                   help="other photographs for the held-out check: 'builtin' or a folder (default: --negatives)")
     p.set_defaults(func=run)
     return p
 
@@ -56,5 +61,13 @@ def run(args: argparse.Namespace) -> int:
         seed=args.seed,
     )
     path = save_model(out, model, result.info)
-    print(json.dumps({"model": str(path), **result.report}, allow_nan=False))
+    report = {"model": str(path), **result.report}
+    if args.check_data:
+        from ..calibrate import held_out_check
+
+        negatives = background_files(args.check_negatives or args.negatives)
+        report["held_out"] = held_out_check(model, result.info, args.check_data, negatives,
+                                            crops_per_photo=args.crops_per_photo, max_views=args.max_views,
+                                            seed=args.seed + 1)
+    print(json.dumps(report, allow_nan=False))
     return 0
