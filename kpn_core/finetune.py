@@ -38,7 +38,7 @@ DEFAULT_STEPS = 300  # benchmarks/finetune.py: 300 steps beat 1000 (docs/trainin
 DEFAULT_LR = 3e-4
 DEFAULT_TRAINABLE = "all"  # chosen by benchmarks/finetune.py (docs/training.md)
 ONET_MODES = ("frozen", "vote")
-DEFAULT_ONET = "frozen"
+DEFAULT_ONET = "vote"  # benchmarks/finetune.py: the mean error cut 57% vs 14% frozen (docs/training.md)
 
 
 def finetune_config(
@@ -56,9 +56,9 @@ def finetune_config(
         steps, lr: length and Adam learning rate of the fine-tuning run.
         trainable: what trains: ``all`` keypoint-net layers, the ``heads`` only, or the
             BatchNorm layers only (``bn``; kpn_core.train_step.apply_trainable).
-        onet: ``frozen`` (the base model's O-Net decides the flags) or ``vote`` (the O-Net
-            trains on the flags of the voted object frames; :func:`finetune` with
-            ``vote=True`` writes them).
+        onet: ``vote`` (the O-Net trains on the flags of the voted object frames, which
+            :func:`finetune` writes) or ``frozen`` (the base model's O-Net decides the
+            flags); ignored for a model without an O-Net.
         overrides: any other TrainConfig field (batch_size, precision, seed, ...).
     Returns:
         the run's configuration, initialised from ``model_path``.
@@ -70,14 +70,14 @@ def finetune_config(
     if isinstance(info.get("train_config"), dict):
         base = from_dict(TrainConfig, info["train_config"])
     path = str(model_path)
-    if onet == "vote" and not model_cfg.use_onet:
-        raise ValueError(f"{model_path}: onet 'vote' needs a model with an O-Net")
-    frozen = model_cfg.use_onet and onet == "frozen"
+    if not model_cfg.use_onet:  # nothing to freeze or vote with: the flag channel is constant
+        onet = "none"
+    frozen = onet == "frozen"
     cfg = dataclasses.replace(
         base,
         model=model_cfg,
         init_checkpoint=path,
-        onet_mode="joint" if onet == "vote" else "pretrained" if frozen else "none",
+        onet_mode={"vote": "joint", "frozen": "pretrained", "none": "none"}[onet],
         onet_checkpoint=path if frozen else None,
         supervised=False,
         steps=steps,

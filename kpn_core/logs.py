@@ -16,12 +16,28 @@ FORMAT = "%(levelname)s %(name)s: %(message)s"
 
 
 class _Handler(logging.StreamHandler):
-    """Ours, so that a second configure() (tests call main() repeatedly) replaces it."""
+    """Ours, so that a second configure() (tests call main() repeatedly) replaces it.
+
+    It writes to whatever ``sys.stderr`` is when a record comes, not to the stream of the
+    moment it was made (which a caller that swapped stderr, such as pytest's capture, may
+    have closed since).
+    """
+
+    def __init__(self) -> None:
+        super().__init__()
+
+    @property
+    def stream(self):
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, value) -> None:  # StreamHandler.__init__ assigns it
+        pass
 
 
 def configure(level: int, fmt: str = FORMAT, packages: tuple[str, ...] = PACKAGES) -> None:
     """Send the records of ``packages`` at ``level`` and above to stderr (other loggers are left alone)."""
-    handler = _Handler(sys.stderr)
+    handler = _Handler()
     handler.setFormatter(logging.Formatter(fmt))
     for name in packages:
         logger = logging.getLogger(name)

@@ -52,7 +52,8 @@ def base(tmp_path_factory) -> tuple[Path, Path]:
 
 def test_config_starts_from_the_model_and_freezes_its_onet(base):
     model_path, _ = base
-    cfg = finetune_config(model_path, steps=7, lr=3e-5, batch_size=2)
+    assert finetune_config(model_path).onet_mode == "joint"  # the default votes the flags (below)
+    cfg = finetune_config(model_path, steps=7, lr=3e-5, batch_size=2, onet="frozen")
     assert cfg.init_checkpoint == cfg.onet_checkpoint == str(model_path)
     assert cfg.onet_mode == "pretrained" and not cfg.supervised and cfg.flag_switch_fraction == 0.0
     assert (cfg.steps, cfg.lr, cfg.batch_size) == (7, 3e-5, 2)
@@ -62,7 +63,7 @@ def test_config_starts_from_the_model_and_freezes_its_onet(base):
 def test_finetune_changes_the_keypoint_net_and_keeps_the_onet(base, tmp_path):
     model_path, real = base
     result = finetune(model_path, real, tmp_path / "ft", val_dir=real, progress=False, threads=1,
-                      cfg=finetune_config(model_path, steps=6, batch_size=2, num_workers=0))
+                      cfg=finetune_config(model_path, steps=6, batch_size=2, num_workers=0, onet="frozen"))
     assert result.step == 6 and [v["step"] for v in result.val_history][0] == 0
     before, after = load_file(str(model_path)), load_file(str(result.model_path))
     onet = [k for k in before if k.startswith("onet.")]
@@ -106,7 +107,8 @@ def test_cli_finetunes_and_reports_errors(base, tmp_path, capsys):
 @pytest.mark.parametrize("trainable", ["heads", "bn"])
 def test_trainable_parts_are_the_only_ones_that_change(base, tmp_path, trainable):
     model_path, real = base
-    cfg = finetune_config(model_path, steps=4, batch_size=2, num_workers=0, trainable=trainable, lr=1e-2)
+    cfg = finetune_config(model_path, steps=4, batch_size=2, num_workers=0, trainable=trainable, lr=1e-2,
+                          onet="frozen")
     result = finetune(model_path, real, tmp_path / "ft", cfg=cfg, progress=False, threads=1)
     before, after = load_file(str(model_path)), load_file(str(result.model_path))
     changed = {k for k in before if not np.array_equal(before[k].numpy(), after[k].numpy())}
@@ -131,9 +133,11 @@ def test_adapt_batchnorm_changes_only_batchnorm_statistics(base, tmp_path):
 
 
 # The learning test's bar: fine-tuning the shipped model on a wider field of view, relabelled as SfM
-# labels, cuts the held-out median rotation error by at least this much. Measured here: 30.4 -> 22.7
-# deg (25 %) in 200 steps, 22.5 (26 %) in 300, with the renderer's PLAIN_LOOK (docs/training.md).
+# labels, cuts the held-out median and mean rotation errors by at least this much. Measured with the
+# O-Net frozen: median 30.4 -> 22.7 deg (25 %) in 200 steps; mean cut 9-14 % (the flips stay), which is
+# why the default votes the flags (docs/training.md: 48 % / 57 % cut in benchmarks/finetune.py).
 MIN_MEDIAN_CUT = 0.15
+MIN_MEAN_CUT = 0.2
 
 
 @pytest.mark.slow
@@ -151,7 +155,9 @@ def test_finetuning_on_sfm_style_labels_cuts_the_held_out_error(tmp_path):
                           val_pairs=96)
     result = finetune(DEFAULT_MODEL, sets["train"], tmp_path / "ft", val_dir=sets["val"], cfg=cfg, progress=False,
                       threads=2)
-    before, after = result.val_history[0]["median_deg"], result.val_history[-1]["median_deg"]
-    assert result.val_history[0]["step"] == 0 and result.val_history[-1]["step"] == cfg.steps
-    print(f"held-out median {before:.1f} -> {after:.1f} deg")
-    assert after <= (1 - MIN_MEDIAN_CUT) * before, (before, after)
+    first, last = result.val_history[0], result.val_history[-1]
+    assert first["step"] == 0 and last["step"] == cfg.steps
+    print(f"held-out median {first['median_deg']:.1f} -> {last['median_deg']:.1f} deg, "
+          f"mean {first['mean_deg']:.1f} -> {last['mean_deg']:.1f}")
+    assert last["median_deg"] <= (1 - MIN_MEDIAN_CUT) * first["median_deg"], (first, last)
+    assert last["mean_deg"] <= (1 - MIN_MEAN_CUT) * first["mean_deg"], (first, last)  # the flips too (--onet vote)

@@ -14,9 +14,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         help="adapt a render-trained model to real images labelled by sfm-labels",
         description="Fine-tune a model on real view pairs with SfM camera poses (from `sfm-labels build`). "
         "The run starts from the model's weights with its own loss weights and a lower learning rate. SfM scenes "
-        "have no canonical object frame, so no orientation targets: by default the O-Net is frozen; with "
-        "--onet vote each sequence is re-expressed in the object frame that agrees with most of the O-Net's "
-        "flags on it, and the O-Net trains on those flags. The run directory is a normal training run: "
+        "have no canonical object frame, so no orientation targets: by default (--onet vote) each sequence is "
+        "re-expressed in the object frame that agrees with most of the O-Net's flags on it, and the O-Net trains "
+        "on those flags with the keypoint network; --onet frozen keeps the base O-Net. The run directory is a "
+        "normal training run: "
         "`kpn eval`, `kpn predict` and --resume work on it.",
     )
     p.add_argument(
@@ -37,8 +38,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="what trains: all keypoint-net layers, the heads only, or BatchNorm only "
                         "(default: %(default)s, chosen by benchmarks/finetune.py)")
     p.add_argument("--onet", choices=ONET_MODES, default=DEFAULT_ONET,
-                   help="frozen: the base O-Net decides the flags; vote: the O-Net trains on the flags of each "
-                        "sequence's O-Net-voted object frame (default: %(default)s)")
+                   help="vote: the O-Net trains on the flags of each sequence's O-Net-voted object frame; frozen: "
+                        "the base O-Net decides the flags (default: %(default)s, chosen by benchmarks/finetune.py)")
     p.add_argument("--batch", type=int, default=None, help="pairs per step (default: the base model's)")
     p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N (default: auto)")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
