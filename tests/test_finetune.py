@@ -1,4 +1,4 @@
-"""kpn finetune --real: starts from the base weights, freezes the O-Net, adapts to a new domain."""
+"""kpn finetune --real: starts from the base weights, votes or freezes the O-Net, adapts to a new domain."""
 from __future__ import annotations
 
 import shutil
