@@ -738,12 +738,16 @@ def test_a_real_best_effort_640x480_stream_is_diagnosed_as_transport_loss(
             pub.publish(template)
             i += 1
             time.sleep(max(0.0, start + i / 30.0 - time.monotonic()))
+        time.sleep(1.0)  # a diagnostics message that has counted every frame that arrived
         mine = [d.status[0] for d in diags if d.status[0].name.startswith("/kpn_lossy")]
         last = {kv.key: kv.value for kv in mine[-1].values}
-        arrived = float(last["input_rate_hz"]) / 30.0  # the share that reached the node in the window
+        # the share of the i frames sent that reached the node, from its own count: the oracle for the
+        # estimate from the stamps (counting arrivals per second instead misjudges a late message's window)
+        arrived = int(last["frames_received"]) / i
         estimate = float(last["input_missing_share"])
         print(
-            f"arrived {arrived:.2f}, estimated missing {estimate:.2f}, camera {last['camera_rate_hz']} Hz: "
+            f"sent {i}, arrived {arrived:.2f}, estimated missing {estimate:.2f}, "
+            f"camera {last['camera_rate_hz']} Hz: "
             f"{mine[-1].message}"
         )
         if arrived > 0.2:  # enough frames for an estimate (a regular rate is visible)
