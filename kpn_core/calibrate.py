@@ -85,6 +85,22 @@ def photo_crops(files: list[Path], size: int, per_photo: int, seed: int = 0) -> 
     return torch.from_numpy(np.stack(crops)).permute(0, 3, 1, 2).float().div_(255.0)
 
 
+def _both_sets(model, info, dataset, template, negatives, crops_per_photo, max_views, precision, seed):
+    """Features of the rendered views (and whether each flag was right) and of the photo crops.
+
+    Returns:
+        (view features, (V,) bool flag right, crop features, number of crops).
+    """
+    from .predict import default_model_intrinsics
+
+    K_model = default_model_intrinsics(model.cfg.image_size, info)
+    fn = compile_for_inference(model, "cpu", precision)
+    pos, right = view_features(fn, model, dataset, template, K_model, max_views)
+    crops = photo_crops(negatives, model.cfg.image_size, crops_per_photo, seed)
+    neg = _concat([_features(fn, model, crops[i : i + 32], K_model, template) for i in range(0, len(crops), 32)])
+    return pos, right, neg, len(crops)
+
+
 @dataclass
 class CalibrationResult:
     info: dict[str, Any]  # the model file's info with template and confidence
@@ -111,7 +127,6 @@ def calibrate_model(
     Returns:
         the updated info and a report (AUROC, threshold, flag accuracy, sizes).
     """
-    from .predict import default_model_intrinsics
 
     dataset = data if isinstance(data, Dataset) else load_dataset(data)
     if not dataset.canonical_frame:
@@ -121,11 +136,8 @@ def calibrate_model(
     if template is None:
         template = template_from_views(model, dataset, max_views=max_views)
         info.update(template_to_info(template))
-    K_model = default_model_intrinsics(model.cfg.image_size, info)
-    fn = compile_for_inference(model, "cpu", precision)
-    pos, right = view_features(fn, model, dataset, template, K_model, max_views)
-    crops = photo_crops(negatives, model.cfg.image_size, crops_per_photo, seed)
-    neg = _concat([_features(fn, model, crops[i : i + 32], K_model, template) for i in range(0, len(crops), 32)])
+    pos, right, neg, n_crops = _both_sets(model, info, dataset, template, negatives, crops_per_photo, max_views,
+                                          precision, seed)
     conf = calibrate(pos, right, neg, has_onet=model.onet is not None)
     conf.calibration.update(data=str(getattr(dataset, "root", data)), negatives=len(negatives))
     info.update(conf.to_info())
@@ -133,7 +145,7 @@ def calibrate_model(
     s = conf.scores(scored)
     report = {
         "views": len(right),
-        "photo_crops": len(crops),
+        "photo_crops": n_crops,
         "auroc": conf.calibration["auroc"],
         "threshold": conf.threshold,
         "flag_accuracy": float(right.mean()),
@@ -166,24 +178,20 @@ def held_out_check(
         and the sizes.
     """
     from .confidence import INFO_KEY, ConfidenceModel
-    from .predict import default_model_intrinsics
 
     dataset = data if isinstance(data, Dataset) else load_dataset(data)
     template = template_from_info(info, model.cfg.num_keypoints)
     if template is None or INFO_KEY not in info:
         raise ValueError("the model is not calibrated (run kpn calibrate first)")
     conf = ConfidenceModel.from_info(info)
-    K_model = default_model_intrinsics(model.cfg.image_size, info)
-    fn = compile_for_inference(model, "cpu", precision)
-    pos, right = view_features(fn, model, dataset, template, K_model, max_views)
-    crops = photo_crops(negatives, model.cfg.image_size, crops_per_photo, seed)
-    neg = _concat([_features(fn, model, crops[i : i + 32], K_model, template) for i in range(0, len(crops), 32)])
+    pos, right, neg, n_crops = _both_sets(model, info, dataset, template, negatives, crops_per_photo, max_views,
+                                          precision, seed)
     s_pos = conf.scores({k: torch.from_numpy(v) for k, v in pos.items() if k != "flag"})
     s_neg = conf.scores({k: torch.from_numpy(v) for k, v in neg.items() if k != "flag"})
     c_pos, c_neg, flag = s_pos["confidence"].numpy(), s_neg["confidence"].numpy(), s_pos["flag_score"].numpy()
     return {
         "views": len(right),
-        "photo_crops": len(crops),
+        "photo_crops": n_crops,
         "auroc": auroc(c_pos, c_neg),
         "flag_accuracy": float(right.mean()),
         "flag_auroc": auroc(flag[right], flag[~right]) if 0 < right.sum() < len(right) else None,
