@@ -85,9 +85,12 @@ def vote_front(cam_from_world: np.ndarray, K: np.ndarray, flags: np.ndarray, dir
     agree = (flags_for_directions(cam_from_world, K, centre, dirs) == flags[:, None]).mean(axis=0)
     # Every direction of the best region reproduces the same flags; its centroid is the
     # estimate farthest from the region's edges, where views start to disagree.
-    front = dirs[agree >= agree.max() - 1e-12].mean(axis=0)
-    front /= np.linalg.norm(front)
+    best = dirs[agree >= agree.max() - 1e-12]
+    front = best.mean(axis=0)
+    front /= max(float(np.linalg.norm(front)), 1e-12)
     agreement = float((flags_for_directions(cam_from_world, K, centre, front[None])[:, 0] == flags).mean())
+    if agreement < agree.max():  # the best directions form separate regions: keep one of them
+        front, agreement = best[0], float(agree.max())
     return Vote(front=front, centre=centre, agreement=agreement, views=len(flags))
 
 

@@ -7,7 +7,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from kpn_core.geometry import intrinsics_from_fov, look_at, orientation_flag, vector_angle
-from kpn_core.voted_frame import flags_for_directions, vote_front, world_from_voted
+from kpn_core.voted_frame import fibonacci_sphere, flags_for_directions, vote_front, world_from_voted
 
 
 def orbit_cameras(rng: np.random.Generator, n: int = 30) -> np.ndarray:
@@ -68,3 +68,14 @@ def test_flags_for_directions_match_orientation_flag():
         frame[:3, :3] = Rotation.align_vectors([d], [[1.0, 0.0, 0.0]])[0].as_matrix()  # object +x along d
         expected = orientation_flag(cam_from_object @ frame, K).astype(bool)
         np.testing.assert_array_equal(got[:, m], expected)
+
+
+def test_flags_no_front_explains_still_give_a_unit_front_and_the_best_agreement():
+    rng = np.random.default_rng(9)
+    cam_from_object = orbit_cameras(rng, 24)
+    K = np.tile(intrinsics_from_fov(20.0, 64, 64).numpy().astype(np.float64), (24, 1, 1))
+    flags = rng.integers(0, 2, 24).astype(bool)  # a random O-Net: no direction reproduces all of it
+    vote = vote_front(cam_from_object, K, flags)
+    assert np.linalg.norm(vote.front) == pytest.approx(1.0)
+    best = (flags_for_directions(cam_from_object, K, vote.centre, fibonacci_sphere(4096)) == flags[:, None]).mean(0)
+    assert vote.agreement == pytest.approx(best.max())  # the vote is as good as the best candidate
