@@ -101,6 +101,12 @@ def _both_sets(model, info, dataset, template, negatives, crops_per_photo, max_v
     return pos, right, neg, len(crops)
 
 
+def _scores(conf, feats: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The confidence model's scores of a feature set (its ``flag`` entry is not a feature)."""
+    out = conf.scores({k: torch.from_numpy(v) for k, v in feats.items() if k != "flag"})
+    return {k: v.numpy() for k, v in out.items()}
+
+
 @dataclass
 class CalibrationResult:
     info: dict[str, Any]  # the model file's info with template and confidence
@@ -141,18 +147,17 @@ def calibrate_model(
     conf = calibrate(pos, right, neg, has_onet=model.onet is not None)
     conf.calibration.update(data=str(getattr(dataset, "root", data)), negatives=len(negatives))
     info.update(conf.to_info())
-    scored = {k: torch.from_numpy(v) for k, v in pos.items() if k != "flag"}
-    s = conf.scores(scored)
+    s = _scores(conf, pos)
     report = {
         "views": len(right),
         "photo_crops": n_crops,
         "auroc": conf.calibration["auroc"],
         "threshold": conf.threshold,
         "flag_accuracy": float(right.mean()),
-        "flag_auroc": auroc(s["flag_score"].numpy()[right], s["flag_score"].numpy()[~right])
+        "flag_auroc": auroc(s["flag_score"][right], s["flag_score"][~right])
         if 0 < right.sum() < len(right)
         else None,
-        "views_over_threshold": float((s["confidence"].numpy() >= conf.threshold).mean()),
+        "views_over_threshold": float((s["confidence"] >= conf.threshold).mean()),
     }
     return CalibrationResult(info, report)
 
@@ -186,9 +191,8 @@ def held_out_check(
     conf = ConfidenceModel.from_info(info)
     pos, right, neg, n_crops = _both_sets(model, info, dataset, template, negatives, crops_per_photo, max_views,
                                           precision, seed)
-    s_pos = conf.scores({k: torch.from_numpy(v) for k, v in pos.items() if k != "flag"})
-    s_neg = conf.scores({k: torch.from_numpy(v) for k, v in neg.items() if k != "flag"})
-    c_pos, c_neg, flag = s_pos["confidence"].numpy(), s_neg["confidence"].numpy(), s_pos["flag_score"].numpy()
+    s_pos, s_neg = _scores(conf, pos), _scores(conf, neg)
+    c_pos, c_neg, flag = s_pos["confidence"], s_neg["confidence"], s_pos["flag_score"]
     return {
         "views": len(right),
         "photo_crops": n_crops,

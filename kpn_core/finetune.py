@@ -98,7 +98,6 @@ def finetune(
     out_dir: str | os.PathLike,
     val_dir: str | os.PathLike | None = None,
     cfg: TrainConfig | None = None,
-    vote: bool | None = None,
     **train_kwargs,
 ) -> TrainResult:
     """Fine-tune a model on real (or any) labelled pairs.
@@ -110,9 +109,9 @@ def finetune(
         val_dir: optional held-out real pairs for the validation figure; validation
             at step 0 is the base model's error on them.
         cfg: the run's config; default :func:`finetune_config` of ``model_path``.
-        vote: train on the O-Net-voted object frames of ``real_dir`` (a copy written next
-            to ``out_dir`` for the run and removed after it); default: when ``cfg``
-            trains the O-Net (``finetune_config(onet="vote")``).
+            When it trains the O-Net (``finetune_config(onet="vote")``), the run trains on
+            the O-Net-voted object frames of ``real_dir`` (a copy written next to
+            ``out_dir`` for the run and removed after it).
         train_kwargs: passed to :func:`kpn_core.train.train` (device, resume, progress, threads).
     """
     from .checkpoint import resolve_model_path
@@ -124,9 +123,7 @@ def finetune(
         log.info("%s holds %s data, not SfM labels: fine-tuning on it all the same", real_dir, data.meta["source"])
     if not data.pairs:
         raise ValueError(f"{real_dir}: the dataset has no pairs to fine-tune on")
-    if vote is None:
-        vote = cfg.onet_mode == "joint" and cfg.init_checkpoint is not None
-    if not vote:
+    if cfg.onet_mode != "joint":  # frozen or no O-Net: the SfM frames as they are
         return train(cfg, real_dir, out_dir, val_dir=val_dir, **train_kwargs)
     from .voted_frame import voted_flag_accuracy, write_voted_dataset
 

@@ -23,9 +23,6 @@ class _Handler(logging.StreamHandler):
     have closed since).
     """
 
-    def __init__(self) -> None:
-        super().__init__()
-
     @property
     def stream(self):
         return sys.stderr

@@ -17,19 +17,16 @@ object units as the model's (the front/back points at +-1 along x).
 
 from __future__ import annotations
 
-import logging
 import os
+import shutil
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 import torch
 
 from .dataset import Dataset, load_dataset
 from .dataset_writer import DatasetWriter, view_record
 from .geometry import camera_centers, project, ray_convergence, transform_points
-
-log = logging.getLogger(__name__)
 
 DIRECTIONS = 4096  # candidate front directions (a Fibonacci sphere): ~3.2 degrees apart
 
@@ -148,18 +145,16 @@ def write_voted_dataset(
     meta.update(canonical_frame=True, frame_voted_by=str(model_path), landmark_names=[])
     with DatasetWriter(out, meta) as w:
         for vid, v in sorted(data.views.items()):
-            rel = f"images/{vid.replace('/', '_')}.png"
-            w.write_image(rel, cv2.cvtColor(cv2.imread(str(v.image), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB))
+            name = vid.replace("/", "_")
+            rel = f"images/{name}{v.image.suffix}"  # the files are copied as they are: only the poses change
+            shutil.copyfile(v.image, w.path(rel))
             mask = None
             if v.mask is not None:
-                mask = f"masks/{vid.replace('/', '_')}.png"
-                w.write_image(mask, cv2.imread(str(v.mask), cv2.IMREAD_GRAYSCALE))
+                mask = f"masks/{name}{v.mask.suffix}"
+                shutil.copyfile(v.mask, w.path(mask))
             w.add_view(view_record(vid, rel, mask, v.K, v.cam_from_world @ frames[v.object], v.object, **v.extra))
         for a, b in data.pairs:
             w.add_pair(a, b)
-    share = np.mean([vt.agreement for vt in votes.values()])
-    log.info("voted object frames for %d sequences of %s: %.0f%% of the O-Net's flags agree", len(votes), src,
-             100 * share)
     return votes
 
 
