@@ -7,6 +7,7 @@ truncated model that looks valid.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 from pathlib import Path
@@ -122,15 +123,44 @@ def load_pretrained_onet(model: KeypointNet, path: str | os.PathLike) -> None:
     model.onet.requires_grad_(False)
 
 
+def dilation_scale(source: ModelConfig, target: ModelConfig) -> int | None:
+    """The factor f >= 2 by which ``target`` is ``source`` at f times the input size, else None.
+
+    That is: ``target.image_size == f * source.image_size``, every backbone dilation f times
+    the source's, and every other field equal. Such a network runs the source's filters on an
+    image f times larger: its backbone features at the pixels (f*i, f*j) of an image upsampled
+    f times (nearest) are exactly the source's at (i, j) (tests/test_checkpoint.py), so the
+    source's training carries over and only the 3x3 heads see a finer map.
+    """
+    if target.image_size % source.image_size or target.image_size <= source.image_size:
+        return None
+    f = target.image_size // source.image_size
+    theirs, ours = to_dict(source), to_dict(target)
+    scaled = dict(theirs, image_size=source.image_size * f, dilations=[d * f for d in source.dilations])
+    return f if scaled == ours else None
+
+
 def load_initial_weights(model: KeypointNet, path: str | os.PathLike) -> None:
-    """Start from the weights of a model file (fine-tuning).
+    """Start from the weights of a model file (fine-tuning, or a smaller size's model).
+
+    The file's network must have this run's shape, or be this run's at 1/f of the input size
+    with 1/f of its dilations (:func:`dilation_scale`; how a 64 px run starts from a 32 px model).
 
     Raises:
-        ValueError: the file's network has another shape than this run's.
+        ValueError: the file's network has another shape than this run's (the message names the
+            fields, and the dilations that would take a smaller model's filters to this size).
     """
     source, _ = load_model(path)
-    if source.cfg != model.cfg:
+    if source.cfg != model.cfg and dilation_scale(source.cfg, model.cfg) is None:
         theirs, ours = to_dict(source.cfg), to_dict(model.cfg)
         diff = sorted(k for k in ours if theirs.get(k) != ours[k])
-        raise ValueError(f"{path}: its network differs from this run's in {', '.join(diff)}")
+        hint = ""
+        f = model.cfg.image_size // source.cfg.image_size
+        dilated = dataclasses.replace(model.cfg, dilations=tuple(d * f for d in source.cfg.dilations))
+        if f >= 2 and dilation_scale(source.cfg, dilated):
+            hint = (
+                f" (to start a {model.cfg.image_size} px run from this {source.cfg.image_size} px model, dilate its "
+                f"filters: --dilations {','.join(str(d * f) for d in source.cfg.dilations)})"
+            )
+        raise ValueError(f"{path}: its network differs from this run's in {', '.join(diff)}{hint}")
     model.load_state_dict(source.state_dict())

@@ -1,0 +1,64 @@
+"""Starting a run from a smaller size's model: its filters dilated (kpn_core.checkpoint.dilation_scale).
+
+Oracle: the source network itself. On an image upsampled f times (nearest), a 3x3 convolution
+dilated f*d reads at the pixels (f*i, f*j) exactly the taps the source's dilation-d convolution
+reads at (i, j), zero padding included; BN (eval) and LeakyReLU are pointwise. So the dilated
+backbone's features at those pixels must equal the source's everywhere, to float precision.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from kpn_core.checkpoint import dilation_scale, load_initial_weights, save_model
+from kpn_core.config import ModelConfig
+from kpn_core.model import KeypointNet
+
+
+def _source() -> KeypointNet:
+    torch.manual_seed(0)
+    model = KeypointNet(ModelConfig(image_size=16, num_keypoints=4, channels=8, dilations=(1, 2, 4), onet_channels=4))
+    for m in model.modules():  # non-trivial BN statistics, so eval-mode BN is not the identity
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.uniform_(-0.5, 0.5)
+            m.running_var.uniform_(0.5, 2.0)
+    return model.eval()
+
+
+def _scaled(cfg: ModelConfig, f: int) -> ModelConfig:
+    return dataclasses.replace(cfg, image_size=cfg.image_size * f, dilations=tuple(d * f for d in cfg.dilations))
+
+
+@pytest.mark.parametrize("f", [2, 3])
+def test_dilated_backbone_on_an_upsampled_image_equals_the_source(tmp_path, f):
+    source = _source()
+    path = save_model(tmp_path / "small", source)
+    target = KeypointNet(_scaled(source.cfg, f))
+    load_initial_weights(target, path)
+    target.eval()
+    image = torch.rand(2, 3, 16, 16)
+    with_flag = torch.cat([image, torch.ones(2, 1, 16, 16)], dim=1)  # the keypoint backbone also sees the flag
+    up = lambda x: F.interpolate(x, scale_factor=f, mode="nearest")  # noqa: E731
+    with torch.no_grad():
+        assert torch.allclose(target.backbone(up(with_flag))[:, :, ::f, ::f], source.backbone(with_flag), atol=1e-5)
+        assert torch.allclose(target.onet.backbone(up(image))[:, :, ::f, ::f], source.onet.backbone(image), atol=1e-5)
+
+
+def test_dilation_scale_accepts_only_the_exact_scaling():
+    cfg = _source().cfg
+    assert dilation_scale(cfg, _scaled(cfg, 2)) == 2
+    assert dilation_scale(cfg, cfg) is None  # the same network is not a rescaling
+    assert dilation_scale(cfg, dataclasses.replace(cfg, image_size=32)) is None  # dilations not scaled
+    assert dilation_scale(cfg, dataclasses.replace(_scaled(cfg, 2), channels=16)) is None
+    assert dilation_scale(cfg, dataclasses.replace(cfg, image_size=24, dilations=(2, 3, 6))) is None  # not an integer
+
+
+def test_a_size_change_without_dilated_filters_names_the_dilations_to_give(tmp_path):
+    source = _source()
+    path = save_model(tmp_path / "small", source)
+    target = KeypointNet(dataclasses.replace(source.cfg, image_size=32))
+    with pytest.raises(ValueError, match=r"differs from this run's in image_size .*--dilations 2,4,8\)"):
+        load_initial_weights(target, path)
