@@ -113,12 +113,18 @@ def load_pretrained_onet(model: KeypointNet, path: str | os.PathLike) -> None:
     source, _ = load_model(path)
     if source.onet is None or model.onet is None:
         raise ValueError(f"{path}: model file has no orientation network to load")
+    theirs, ours = source.cfg, model.cfg
+    f = ours.image_size // theirs.image_size if ours.image_size % theirs.image_size == 0 else 0
+    same = list(ours.dilations) in ([d * f for d in theirs.dilations], list(theirs.dilations))  # or dilated (above)
     try:
+        if not (same and ours.onet_channels == theirs.onet_channels):
+            raise RuntimeError
         model.onet.load_state_dict(source.onet.state_dict())
     except RuntimeError:
         raise ValueError(
-            f"{path}: its O-Net (channels {source.cfg.onet_channels}, dilations {list(source.cfg.dilations)}) does not "
-            f"match this run's (channels {model.cfg.onet_channels}, dilations {list(model.cfg.dilations)})"
+            f"{path}: its O-Net (channels {theirs.onet_channels}, dilations {list(theirs.dilations)} at "
+            f"{theirs.image_size} px) does not match this run's (channels {ours.onet_channels}, dilations "
+            f"{list(ours.dilations)} at {ours.image_size} px)"
         ) from None
     model.onet.requires_grad_(False)
 

@@ -13,7 +13,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from kpn_core.checkpoint import dilation_scale, load_initial_weights, save_model
+from kpn_core.checkpoint import dilation_scale, load_initial_weights, load_pretrained_onet, save_model
 from kpn_core.config import ModelConfig
 from kpn_core.model import KeypointNet
 
@@ -62,3 +62,16 @@ def test_a_size_change_without_dilated_filters_names_the_dilations_to_give(tmp_p
     target = KeypointNet(dataclasses.replace(source.cfg, image_size=32))
     with pytest.raises(ValueError, match=r"differs from this run's in image_size .*--dilations 2,4,8\)"):
         load_initial_weights(target, path)
+
+
+def test_a_pretrained_onet_must_have_this_runs_dilations_or_their_dilated_form(tmp_path):
+    source = _source()
+    path = save_model(tmp_path / "small", source)
+    dilated = KeypointNet(_scaled(source.cfg, 2))
+    load_pretrained_onet(dilated, path)  # a 16 px O-Net's filters, dilated for 32 px
+    theirs = source.onet.state_dict()
+    assert all(torch.equal(t, theirs[k]) for k, t in dilated.onet.state_dict().items())
+    assert not any(p.requires_grad for p in dilated.onet.parameters())
+    other = KeypointNet(dataclasses.replace(source.cfg, dilations=(2, 4, 8)))  # same weight shapes, other dilations
+    with pytest.raises(ValueError, match=r"its O-Net \(channels 4, dilations \[1, 2, 4\] at 16 px\) does not match"):
+        load_pretrained_onet(other, path)
