@@ -53,6 +53,12 @@ def umask_mode(base: int = 0o666) -> int:
     return base & ~current_umask()
 
 
+def paths_overlap(a: str | os.PathLike, b: str | os.PathLike) -> bool:
+    """Whether ``a`` and ``b`` are the same path or one lies inside the other (symlinks resolved)."""
+    ra, rb = Path(os.path.realpath(a)), Path(os.path.realpath(b))
+    return ra == rb or ra.is_relative_to(rb) or rb.is_relative_to(ra)
+
+
 def atomic_write(path: str | os.PathLike, write: Callable[[Path], Any], mode: int | None = None) -> Path:
     """Call ``write(tmp_path)`` and move the file it wrote to ``path`` atomically.
 

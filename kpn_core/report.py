@@ -12,7 +12,37 @@ import numpy as np
 
 from .data import load_view
 from .eval import EvalResult
-from .files import json_text, write_bytes, write_text
+from .files import json_text, paths_overlap, write_bytes, write_text
+
+REPORT_FILES = ("metrics.json", "pairs.csv", "errors_hist.png", "keypoints_grid.png")
+
+
+def check_report_dir(out: str | os.PathLike, data: str | os.PathLike, force: bool = False) -> None:
+    """Refuse a report folder that would mix with, or write over, anything but an earlier report.
+
+    ``out`` must be new, empty, or hold only report files (replaced only with ``force``), and must
+    not be, contain or lie inside the dataset ``data`` (inputs are only read).
+
+    Raises:
+        FileExistsError: naming the folder and what is in the way.
+    """
+    out = Path(out)
+    if paths_overlap(out, data):
+        raise FileExistsError(f"{out} overlaps the dataset {data}: inputs are only read; write the report elsewhere")
+    if not os.path.lexists(out):
+        return
+    if not out.is_dir():
+        raise FileExistsError(f"{out}: exists and is not a folder")
+    names = sorted(p.name for p in out.iterdir() if not p.name.startswith("."))
+    foreign = [n for n in names if n not in REPORT_FILES]
+    if foreign:
+        more = ", ..." if len(foreign) > 3 else ""
+        raise FileExistsError(
+            f"{out} is a folder of other files ({', '.join(foreign[:3])}{more}); a report folder must be new, "
+            f"empty or an earlier report"
+        )
+    if names and not force:
+        raise FileExistsError(f"{out / names[0]} already exists (pass --force to overwrite the earlier report)")
 
 
 def write_report(result: EvalResult, out_dir: str | os.PathLike, grid: int = 32) -> dict[str, Path]:

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from kpn_core.config import ModelConfig
+from kpn_core.files import paths_overlap
 
 from . import export
 from . import gates as G
@@ -118,7 +119,7 @@ class BuildConfig:
         if self.video is not None:
             outputs["--images"] = self.images  # receives the frames
         check_apart(inputs, outputs)
-        if self.work is not None and _overlap(Path(self.work), Path(self.out)):
+        if self.work is not None and paths_overlap(Path(self.work), Path(self.out)):
             raise I.InputError(f"--work {self.work} overlaps --out {self.out}: give them separate folders")
         if os.path.lexists(self.out) and not self.force:
             raise FileExistsError(f"{self.out} already exists (pass --force to replace it)")
@@ -129,12 +130,6 @@ class BuildConfig:
 
 MAX_MARGIN = 3.0  # crop padding per side; beyond it the object is a speck in a view of background
 MAX_SIZE = 4096
-
-
-def _overlap(a: Path, b: Path) -> bool:
-    """Whether ``a`` and ``b`` are the same path or one lies inside the other (symlinks resolved)."""
-    ra, rb = Path(os.path.realpath(a)), Path(os.path.realpath(b))
-    return ra == rb or ra.is_relative_to(rb) or rb.is_relative_to(ra)
 
 
 def check_apart(inputs: dict[str, Path | None], outputs: dict[str, Path | None]) -> None:
@@ -150,7 +145,7 @@ def check_apart(inputs: dict[str, Path | None], outputs: dict[str, Path | None])
         if o is None:
             continue
         for iname, i in inputs.items():
-            if i is not None and _overlap(Path(o), Path(i)):
+            if i is not None and paths_overlap(Path(o), Path(i)):
                 raise I.InputError(
                     f"{oname} {o} overlaps {iname} {i}: inputs are only read, so outputs must lie outside them "
                     f"(and not contain them)"

@@ -585,6 +585,28 @@ def _(tmp):
     return judge(run, 2, r"is a folder of other files", keep=[keep])
 
 
+@case(2, "kpn eval --out a folder of the user's files (one named pairs.csv), even with --force")
+def _(tmp):
+    data = tiny_dataset(tmp / "ds", landmarks=0)
+    user = tmp / "docs"
+    user.mkdir()
+    (user / "pairs.csv").write_text("my,own,table\n")
+    (user / "thesis.tex").write_text("\\begin{document}")
+    keep = Snapshot(user)
+    model = model_file(tmp)
+    run = kpn("eval", "--ckpt", model, "--data", data, "--out", user, "--force", "--workers", "0", "--no-progress")
+    return judge(run, 2, r"docs is a folder of other files \(thesis\.tex\)", keep=[keep])
+
+
+@case(2, "kpn eval --out inside the dataset it evaluates")
+def _(tmp):
+    data = tiny_dataset(tmp / "ds", landmarks=0)
+    keep = Snapshot(data)
+    model = model_file(tmp)
+    run = kpn("eval", "--ckpt", model, "--data", data, "--out", data / "report", "--workers", "0", "--no-progress")
+    return judge(run, 2, r"ds/report overlaps the dataset .*ds: inputs are only read", keep=[keep])
+
+
 @case(2, "--resume on another category's data")
 def _(tmp):
     a = tiny_dataset(tmp / "a", landmarks=0)

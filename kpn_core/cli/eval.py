@@ -8,7 +8,7 @@ from pathlib import Path
 from ..checkpoint import load_model, resolve_model_path
 from ..eval import evaluate
 from ..hardware import resolve_device
-from ..report import write_report
+from ..report import check_report_dir, write_report
 from . import add_inference_flags
 
 
@@ -43,8 +43,7 @@ def run(args) -> int:
     if args.max_pairs is not None and args.max_pairs < 1:
         raise ValueError(f"--max-pairs must be at least 1, got {args.max_pairs}")
     out = Path(args.out)
-    if (out / "metrics.json").exists() and not args.force:
-        raise FileExistsError(f"{out / 'metrics.json'} already exists (pass --force to overwrite)")
+    check_report_dir(out, args.data, force=args.force)
     device = resolve_device(args.device)  # before any work: cuda without a GPU is a one-line error
     model_path = resolve_model_path(args.ckpt)
     model, info = load_model(model_path)
