@@ -144,7 +144,7 @@ def test_turntable_with_masks_is_the_objects_motion_and_without_is_refused(turnt
     focal = f"{truth.K[0, 0]:.4f}"
     rep = tmp_path / "masked.json"
     rc, line = run_cli(["build", "--images", root / "images", "--masks", root / "masks", "--out", tmp_path / "m",
-                        "--focal", focal, "--threads", "2", "--size", "64", "--report", rep], capsys)
+                        "--focal", focal, "--threads", "1", "--size", "64", "--report", rep], capsys)
     assert rc == 0, line
     r = json.loads(rep.read_text())
     assert r["input"]["feature_masks"] and r["matching"]["motion_groups"]["mixed_pair_fraction"] <= 0.5
