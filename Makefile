@@ -27,8 +27,9 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(PY) -m kpn_core.demo --out demo_out
 
+# Two workers, a module each at a time (tests/conftest.py hands out the longest first).
 test: $(STAMP)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n 2 --dist loadfile
 
 bench: $(STAMP)
 	$(PY) benchmarks/render.py

@@ -7,6 +7,16 @@ from pathlib import Path
 import pytest
 from helpers import render_tiny, write_tiny_dataset
 
+# The modules that take longest (a learning test, a fresh-venv install, real SfM), measured on
+# the 2-core machine. `make test` runs two pytest-xdist workers, one module each at a time
+# (--dist loadfile); handing these out first keeps one long module from starting last.
+LONGEST_FIRST = ("test_train.py", "test_packaging.py", "test_sfm_real.py", "test_finetune.py", "test_ros_node.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: the rest keep their order
+
 
 @pytest.fixture(scope="session")
 def tiny(tmp_path_factory) -> Path:
