@@ -21,6 +21,8 @@ from .geometry import orientation_points, project, relative_pose, scale_intrinsi
 from .image_files import check_image_file
 from .photos import background_files
 
+DECODED_CACHE_BYTES = 256 * 2**20
+
 
 def read_rgb(path: str | os.PathLike) -> np.ndarray:
     """(H, W, 3) uint8 RGB; raises ValueError naming the file if unreadable.
@@ -44,14 +46,25 @@ def read_mask(path: str | os.PathLike) -> np.ndarray:
     return m > 0
 
 
+def read_pixels(view: View) -> tuple[np.ndarray, np.ndarray]:
+    """The stored (H, W, 3) uint8 RGB image and (H, W) bool mask of a view (all True without one)."""
+    rgb = read_rgb(view.image)
+    mask = read_mask(view.mask) if view.mask is not None else np.ones(rgb.shape[:2], bool)
+    return rgb, mask
+
+
 def load_view(
     view: View,
     size: int | None = None,
     augment: AugmentConfig | None = None,
     rng: np.random.Generator | None = None,
     backgrounds: list | None = None,
+    pixels: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> dict[str, Tensor]:
     """Image, mask and camera of one view as tensors, optionally resized to size x size.
+
+    ``pixels``: the view's stored (image, mask) as :func:`read_pixels` returns them, when the
+    caller already holds them (:class:`PairDataset` keeps small datasets decoded).
 
     With ``augment`` (and its generator ``rng``), the image is made by
     :func:`kpn_core.augment.augment_view`: a new photo from ``backgrounds`` behind the
@@ -63,8 +76,7 @@ def load_view(
         when the view has no mask); ``K`` (3, 3) float32 for the returned image;
         ``cam_from_world`` (4, 4) float32.
     """
-    rgb = read_rgb(view.image)
-    mask = read_mask(view.mask) if view.mask is not None else np.ones(rgb.shape[:2], bool)
+    rgb, mask = read_pixels(view) if pixels is None else pixels
     K = torch.from_numpy(view.K)
     h, w = rgb.shape[:2]
     resize = size is not None and (h, w) != (size, size)
@@ -125,6 +137,12 @@ class PairDataset(TorchDataset):
         self._front_back = orientation_points(torch.float32)
         self.augment = augment if augment is not None and augment.active else None
         self.seed = int(seed)
+        h, w = self.data.image_size
+        # Decoded views are kept when all of them fit in DECODED_CACHE_BYTES (per loading process):
+        # reading and checking two PNGs per view is a tenth of a small network's training step.
+        self._decoded: dict[str, tuple[np.ndarray, np.ndarray]] | None = (
+            {} if len(self.data.views) * h * w * 4 <= DECODED_CACHE_BYTES else None
+        )
         self.backgrounds: list[str] = []
         if self.augment is not None:
             self.augment.validate()
@@ -144,7 +162,12 @@ class PairDataset(TorchDataset):
         return len(self.pairs)
 
     def _view(self, view: View, tag: str, rng: np.random.Generator | None) -> dict[str, Tensor]:
-        v = load_view(view, self.size, self.augment, rng, self.backgrounds)
+        pixels = None
+        if self._decoded is not None:
+            pixels = self._decoded.get(view.id)
+            if pixels is None:
+                pixels = self._decoded[view.id] = read_pixels(view)
+        v = load_view(view, self.size, self.augment, rng, self.backgrounds, pixels)
         T, K = v["cam_from_world"], v["K"]
         uv = project(transform_points(T, self._front_back), K)  # (2, 2)
         lm = (

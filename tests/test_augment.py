@@ -75,6 +75,27 @@ def test_backgrounds_change_every_epoch_and_repeat_per_seed(black_car_dataset):
         assert torch.equal(ds[2][k], ds[2 + n][k])
 
 
+@pytest.mark.parametrize("size", [None, 32])
+def test_decoded_views_give_the_same_items_as_reading_the_files(black_car_dataset, monkeypatch, size):
+    """PairDataset keeps small datasets decoded; augmentation must neither see nor leave a difference.
+
+    Every item over three epochs (each a new background and camera effects) equals the one read
+    from the files, so nothing writes into the kept arrays.
+    """
+    import kpn_core.data as data
+
+    kept = PairDataset(black_car_dataset, size=size, augment=AugmentConfig(), seed=3)
+    assert kept._decoded is not None
+    monkeypatch.setattr(data, "DECODED_CACHE_BYTES", 0)
+    read = PairDataset(black_car_dataset, size=size, augment=AugmentConfig(), seed=3)
+    assert read._decoded is None
+    n = len(kept)
+    for i in range(3 * n):
+        a, b = kept[i], read[i]
+        assert all(torch.equal(a[k], b[k]) for k in a), i
+    assert len(kept._decoded) == len(kept.data.views)
+
+
 def test_batches_do_not_depend_on_the_worker_count(black_car_dataset):
     ds = PairDataset(black_car_dataset, size=32, augment=AugmentConfig(), seed=0)
 
