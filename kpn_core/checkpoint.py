@@ -114,19 +114,29 @@ def load_pretrained_onet(model: KeypointNet, path: str | os.PathLike) -> None:
     if source.onet is None or model.onet is None:
         raise ValueError(f"{path}: model file has no orientation network to load")
     theirs, ours = source.cfg, model.cfg
-    f = ours.image_size // theirs.image_size if ours.image_size % theirs.image_size == 0 else 0
-    same = list(ours.dilations) in ([d * f for d in theirs.dilations], list(theirs.dilations))  # or dilated (above)
-    try:
-        if not (same and ours.onet_channels == theirs.onet_channels):
-            raise RuntimeError
-        model.onet.load_state_dict(source.onet.state_dict())
-    except RuntimeError:
+    dilations = tuple(ours.dilations)
+    if ours.onet_channels != theirs.onet_channels or dilations not in (
+        tuple(theirs.dilations),
+        _dilated(theirs, _size_factor(theirs, ours)),  # the same filters for an f-times image (dilation_scale)
+    ):
         raise ValueError(
             f"{path}: its O-Net (channels {theirs.onet_channels}, dilations {list(theirs.dilations)} at "
             f"{theirs.image_size} px) does not match this run's (channels {ours.onet_channels}, dilations "
             f"{list(ours.dilations)} at {ours.image_size} px)"
-        ) from None
+        )
+    model.onet.load_state_dict(source.onet.state_dict())  # same widths and depth, so the shapes match
     model.onet.requires_grad_(False)
+
+
+def _size_factor(source: ModelConfig, target: ModelConfig) -> int:
+    """f when ``target``'s input is f >= 2 times ``source``'s, else 0."""
+    f, rest = divmod(target.image_size, source.image_size)
+    return f if f >= 2 and rest == 0 else 0
+
+
+def _dilated(cfg: ModelConfig, f: int) -> tuple[int, ...]:
+    """``cfg``'s backbone dilations, f times each."""
+    return tuple(d * f for d in cfg.dilations)
 
 
 def dilation_scale(source: ModelConfig, target: ModelConfig) -> int | None:
@@ -138,12 +148,9 @@ def dilation_scale(source: ModelConfig, target: ModelConfig) -> int | None:
     f times (nearest) are exactly the source's at (i, j) (tests/test_checkpoint.py), so the
     source's training carries over and only the 3x3 heads see a finer map.
     """
-    if target.image_size % source.image_size or target.image_size <= source.image_size:
-        return None
-    f = target.image_size // source.image_size
-    theirs, ours = to_dict(source), to_dict(target)
-    scaled = dict(theirs, image_size=source.image_size * f, dilations=[d * f for d in source.dilations])
-    return f if scaled == ours else None
+    f = _size_factor(source, target)
+    scaled = dataclasses.replace(source, image_size=target.image_size, dilations=_dilated(source, f))
+    return f if f and to_dict(scaled) == to_dict(target) else None
 
 
 def load_initial_weights(model: KeypointNet, path: str | os.PathLike) -> None:
@@ -161,12 +168,11 @@ def load_initial_weights(model: KeypointNet, path: str | os.PathLike) -> None:
         theirs, ours = to_dict(source.cfg), to_dict(model.cfg)
         diff = sorted(k for k in ours if theirs.get(k) != ours[k])
         hint = ""
-        f = model.cfg.image_size // source.cfg.image_size
-        dilated = dataclasses.replace(model.cfg, dilations=tuple(d * f for d in source.cfg.dilations))
-        if f >= 2 and dilation_scale(source.cfg, dilated):
+        dilations = _dilated(source.cfg, _size_factor(source.cfg, model.cfg))
+        if dilation_scale(source.cfg, dataclasses.replace(model.cfg, dilations=dilations)):
             hint = (
                 f" (to start a {model.cfg.image_size} px run from this {source.cfg.image_size} px model, dilate its "
-                f"filters: --dilations {','.join(str(d * f) for d in source.cfg.dilations)})"
+                f"filters: --dilations {','.join(map(str, dilations))})"
             )
         raise ValueError(f"{path}: its network differs from this run's in {', '.join(diff)}{hint}")
     model.load_state_dict(source.state_dict())

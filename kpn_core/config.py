@@ -105,7 +105,8 @@ class TrainConfig:
     )
     onet_checkpoint: str | None = opt(None, "model file whose O-Net is loaded and frozen (--onet-mode pretrained)")
     init_checkpoint: str | None = opt(
-        None, "model file whose weights the run starts from (fine-tuning; same network shape)"
+        None, "model file whose weights the run starts from: the same network (fine-tuning), or one at 1/f of "
+        "the input size whose --dilations times f are this run's (a 64 px run from a 32 px model)"
     )
     flag_switch_fraction: float = opt(
         0.225, "joint O-Net: fraction of steps fed the true orientation flag (paper: 45k of 200k)"

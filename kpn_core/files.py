@@ -59,6 +59,23 @@ def paths_overlap(a: str | os.PathLike, b: str | os.PathLike) -> bool:
     return ra == rb or ra.is_relative_to(rb) or rb.is_relative_to(ra)
 
 
+def refuse_other_files(folder: str | os.PathLike, expected, requirement: str) -> list[str]:
+    """Refuse a folder holding entries other than ``expected`` (hidden ones aside).
+
+    Returns:
+        the sorted names of the entries it holds (all expected); [] for a missing folder.
+    Raises:
+        FileExistsError: ``FOLDER is a folder of other files (a, b, c, ...); REQUIREMENT``.
+    """
+    folder = Path(folder)
+    names = sorted(p.name for p in folder.iterdir() if not p.name.startswith(".")) if folder.is_dir() else []
+    foreign = [n for n in names if n not in expected]
+    if foreign:
+        more = ", ..." if len(foreign) > 3 else ""
+        raise FileExistsError(f"{folder} is a folder of other files ({', '.join(foreign[:3])}{more}); {requirement}")
+    return names
+
+
 def atomic_write(path: str | os.PathLike, write: Callable[[Path], Any], mode: int | None = None) -> Path:
     """Call ``write(tmp_path)`` and move the file it wrote to ``path`` atomically.
 

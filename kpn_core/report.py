@@ -12,9 +12,10 @@ import numpy as np
 
 from .data import load_view
 from .eval import EvalResult
-from .files import json_text, paths_overlap, write_bytes, write_text
+from .files import json_text, paths_overlap, refuse_other_files, write_bytes, write_text
 
-REPORT_FILES = ("metrics.json", "pairs.csv", "errors_hist.png", "keypoints_grid.png")
+REPORT_FILES = {"metrics": "metrics.json", "pairs": "pairs.csv", "histogram": "errors_hist.png",
+                "grid": "keypoints_grid.png"}  # what write_report writes, by its key
 
 
 def check_report_dir(out: str | os.PathLike, data: str | os.PathLike, force: bool = False) -> None:
@@ -33,14 +34,7 @@ def check_report_dir(out: str | os.PathLike, data: str | os.PathLike, force: boo
         return
     if not out.is_dir():
         raise FileExistsError(f"{out}: exists and is not a folder")
-    names = sorted(p.name for p in out.iterdir() if not p.name.startswith("."))
-    foreign = [n for n in names if n not in REPORT_FILES]
-    if foreign:
-        more = ", ..." if len(foreign) > 3 else ""
-        raise FileExistsError(
-            f"{out} is a folder of other files ({', '.join(foreign[:3])}{more}); a report folder must be new, "
-            f"empty or an earlier report"
-        )
+    names = refuse_other_files(out, REPORT_FILES.values(), "a report folder must be new, empty or an earlier report")
     if names and not force:
         raise FileExistsError(f"{out / names[0]} already exists (pass --force to overwrite the earlier report)")
 
@@ -57,7 +51,7 @@ def write_report(result: EvalResult, out_dir: str | os.PathLike, grid: int = 32)
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    paths = {"metrics": out / "metrics.json", "pairs": out / "pairs.csv", "histogram": out / "errors_hist.png"}
+    paths = {key: out / REPORT_FILES[key] for key in ("metrics", "pairs", "histogram")}
     write_text(paths["metrics"], json_text(result.metrics))  # strict JSON: an undefined figure is null
     write_text(paths["pairs"], _pairs_csv(result))
     title = f"{result.metrics['pairs']} pairs of {Path(result.dataset.root).name}"
@@ -66,7 +60,7 @@ def write_report(result: EvalResult, out_dir: str | os.PathLike, grid: int = 32)
     if grid > 0:
         from .viz import save_png
 
-        paths["grid"] = save_png(out / "keypoints_grid.png", keypoint_grid(result, grid))
+        paths["grid"] = save_png(out / REPORT_FILES["grid"], keypoint_grid(result, grid))
     return paths
 
 

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from .config import TrainConfig, from_dict, to_dict
-from .files import atomic_write
+from .files import atomic_write, refuse_other_files
 from .model import KeypointNet
 
 if TYPE_CHECKING:
@@ -152,16 +152,7 @@ def open_run(cfg: TrainConfig, run: Path, resume: bool, ddp: Dist) -> dict[str, 
     if not resume:
         if (run / STATE_FILE).exists() or (run / MODEL_FILE).exists():
             raise FileExistsError(f"{run} already holds a training run (resume it, or choose another output directory)")
-        foreign = (
-            sorted(p.name for p in run.iterdir() if p.name not in RUN_ENTRIES and not p.name.startswith("."))
-            if run.is_dir()
-            else []
-        )
-        if foreign:
-            raise FileExistsError(
-                f"{run} is a folder of other files ({', '.join(foreign[:3])}{', ...' if len(foreign) > 3 else ''}); "
-                f"a run directory must be new or empty"
-            )
+        refuse_other_files(run, RUN_ENTRIES, "a run directory must be new or empty")
         return None
     check_resumable(read_run_config(run), cfg, run)
     state = load_run_state(run)
