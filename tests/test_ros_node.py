@@ -506,11 +506,7 @@ def test_reset_reference_service(client, nodes):
     pub = client.node.create_publisher(Image, "/image", 10)
     poses = client.listen(PoseWithCovarianceStamped, "/relative_pose")
     connect(client, nodes["default"], pub, ["/relative_pose"])
-    srv = client.node.create_client(Trigger, "/keypoint_node/reset_reference")
-    assert srv.wait_for_service(timeout_sec=10)
-    future = srv.call_async(Trigger.Request())
-    client.wait_for(future.done, 10, "reset_reference response")
-    assert future.result().success
+    assert call(client, Trigger, "/keypoint_node/reset_reference", Trigger.Request()).success
     frames = [image(500), image(501)]
     for msg in frames:
         pub.publish(msg)
@@ -523,12 +519,26 @@ def test_reset_reference_service(client, nodes):
     assert np.all(np.diag(c1) >= np.diag(c0))
 
 
-def call(client: Client, srv_type, name: str, request, timeout: float = 20.0):
+def call(client: Client, srv_type, name: str, request, timeout: float = 20.0, resend_after: float = 3.0):
+    """The response to an idempotent ``request`` on service ``name``, sent again while unanswered.
+
+    A response can be lost on a loaded machine: rmw_fastrtps gives the server 100 ms to match a
+    new client's response reader, then drops the response (the node warns "failed to send
+    response (timeout)"). Asking again every ``resend_after`` s is what a robust client does.
+    """
     srv = client.node.create_client(srv_type, name)
     assert srv.wait_for_service(timeout_sec=timeout), name
-    future = srv.call_async(request)
-    client.wait_for(future.done, timeout, f"{name} response")
-    return future.result()
+    deadline = time.monotonic() + timeout
+    futures = []
+    while time.monotonic() < deadline:
+        futures.append(srv.call_async(request))
+        resend_at = min(deadline, time.monotonic() + resend_after)
+        while time.monotonic() < resend_at:
+            for future in futures:
+                if future.done():
+                    return future.result()
+            time.sleep(0.02)
+    raise AssertionError(f"timed out after {timeout} s waiting for {name} response ({len(futures)} requests)")
 
 
 def test_parameters_have_descriptors_and_are_validated_at_runtime(client, nodes):
@@ -561,11 +571,8 @@ def test_remapped_names_parameter_file_and_clean_shutdown_on_sigint(client, node
     proc = nodes["remapped"]
     connect(client, proc, pub, ["/cam/kp", "/cam/pose"])
     assert "/kpn_remapped/reset_reference" in dict(client.node.get_service_names_and_types())
-    get = client.node.create_client(GetParameters, "/kpn_remapped/get_parameters")
-    assert get.wait_for_service(timeout_sec=10)
-    future = get.call_async(GetParameters.Request(names=["reference", "image_qos.depth", "model"]))
-    client.wait_for(future.done, 10, "get_parameters")
-    values = future.result().values
+    request = GetParameters.Request(names=["reference", "image_qos.depth", "model"])
+    values = call(client, GetParameters, "/kpn_remapped/get_parameters", request).values
     assert (values[0].string_value, values[1].integer_value) == ("first", 2)  # from the parameter file
     frames = [image(600), image(601)]
     for msg in frames:
@@ -763,22 +770,46 @@ def test_a_real_best_effort_640x480_stream_is_diagnosed_as_transport_loss(
 # ----------------------------------------------------------------------------- lifecycle and start-up
 
 
-def lifecycle(client: Client, node: str, transition: str | None = None):
-    """Drive ``node`` over the standard lifecycle services: the state label after ``transition``."""
+LIFECYCLE_TARGET = {
+    "configure": "inactive",
+    "activate": "active",
+    "deactivate": "inactive",
+    "cleanup": "unconfigured",
+    "shutdown": "finalized",
+}
+
+
+def lifecycle(client: Client, node: str, transition: str | None = None, timeout: float = 60.0):
+    """Drive ``node`` over the standard lifecycle services: the state label after ``transition``.
+
+    A change_state answer can be lost like any other (see :func:`call`), but the request is not
+    idempotent; so when it goes unanswered the node's state says whether the transition was
+    made. If not, the same request is sent again: it was lost, or it failed (the state is
+    unchanged) and sending it again fails again with an answer.
+    """
     from lifecycle_msgs.msg import Transition
     from lifecycle_msgs.srv import ChangeState, GetState
 
-    if transition is not None:
-        ok = call(
-            client,
-            ChangeState,
-            f"{node}/change_state",
-            ChangeState.Request(transition=Transition(label=transition)),
-            timeout=60,
-        ).success
-        if not ok:
-            return "failed: " + call(client, GetState, f"{node}/get_state", GetState.Request()).current_state.label
-    return call(client, GetState, f"{node}/get_state", GetState.Request()).current_state.label
+    def state() -> str:
+        return call(client, GetState, f"{node}/get_state", GetState.Request(), timeout=timeout).current_state.label
+
+    if transition is None:
+        return state()
+    srv = client.node.create_client(ChangeState, f"{node}/change_state")
+    assert srv.wait_for_service(timeout_sec=timeout), node
+    request = ChangeState.Request(transition=Transition(label=transition))
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        future = srv.call_async(request)
+        answer_by = min(deadline, time.monotonic() + 5.0)
+        while not future.done() and time.monotonic() < answer_by:
+            time.sleep(0.02)
+        if future.done():
+            return state() if future.result().success else "failed: " + state()
+        now = state()  # answered after the node finished the transition
+        if now == LIFECYCLE_TARGET[transition]:
+            return now
+    raise AssertionError(f"timed out after {timeout} s waiting for {node} to {transition}")
 
 
 def test_lifecycle_transitions_over_the_standard_services(client, pip_prefix, model_path, dds_env, tmp_path):
