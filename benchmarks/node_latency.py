@@ -3,6 +3,7 @@
     .venv/bin/python benchmarks/node_latency.py                    # shipped model, 30 Hz, 20 s
     .venv/bin/python benchmarks/node_latency.py --model runs/cars/model --precision bf16
     .venv/bin/python benchmarks/node_latency.py --untrained paper  # speed only: random weights
+    .venv/bin/python benchmarks/node_latency.py --workers 1,2      # one worker against two, in one run
 
 Starts the node (``python -m kpn_ros.keypoint_node``) as a subprocess on a private
 ROS domain (localhost, UDPv4), publishes camera frames (``--size``, ``--encoding``)
@@ -14,7 +15,9 @@ one clock):
 transport in, decoding, inference, packing and transport out. The first
 ``--warmup`` seconds are not counted. Printed: frames in / out, output rate, drop
 rate, latency p50 / p95 / max, and p50 and p95 in each third of the run (a queue would
-show as growth), plus the node's own /diagnostics.
+show as growth), plus the node's own /diagnostics. ``--workers`` with several values
+(e.g. ``1,2``) starts the node once per value, one
+after another on the same machine, and prints the output rates side by side.
 """
 
 from __future__ import annotations
@@ -73,7 +76,12 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--precision", default=DEFAULT_PRECISION, choices=PRECISIONS)
     p.add_argument("--device", default="cpu")
-    p.add_argument("--num-threads", type=int, default=0, help="torch threads in the node (0: torch default)")
+    p.add_argument("--num-threads", type=int, default=0, help="torch threads in the node (0: the node's default)")
+    p.add_argument(
+        "--workers",
+        default="1",
+        help="the node's workers parameter; a comma-separated list (e.g. 1,2) runs the node once per value",
+    )
     p.add_argument("--rate", type=float, default=30.0, help="publishing rate, Hz")
     p.add_argument("--duration", type=float, default=20.0, help="measured seconds")
     p.add_argument("--warmup", type=float, default=3.0, help="seconds published before measuring")
@@ -100,21 +108,42 @@ def main(argv: list[str] | None = None) -> int:
         help="FASTDDS_BUILTIN_TRANSPORTS (default: FastDDS's own, shared memory between local processes)",
     )
     args = p.parse_args(argv)
+    try:
+        workers = [int(w) for w in args.workers.split(",")]
+    except ValueError:
+        p.error(f"--workers: expected integers separated by commas, got {args.workers!r}")
+    tmp = tempfile.TemporaryDirectory(prefix="kpn-bench-")
+    try:
+        if args.untrained:
+            model = untrained_model(args.untrained, Path(tmp.name))
+        else:
+            model = Path(args.model) if args.model else SHIPPED_MODEL
+            if not model.exists():
+                print(
+                    f"error: {model}: no such model (pass --model PATH, or --untrained paper for speed alone)",
+                    file=sys.stderr,
+                )
+                return 2
+        rates = {}
+        for n in workers:
+            rate = measure(args, model, n)
+            if rate is None:
+                return 1
+            rates[n] = rate
+    finally:
+        tmp.cleanup()
+    if len(rates) > 1:
+        first = workers[0]
+        print("output rate by workers (one after another in this run): " + ", ".join(
+            f"{n}: {r:.1f} Hz ({r / rates[first]:.2f}x)" for n, r in rates.items()
+        ))
+    return 0
+
+
+def measure(args: argparse.Namespace, model: Path, workers: int) -> float | None:
+    """Run the node with ``workers``, print its table; the output rate (Hz), None on failure."""
     width, height = (int(v) for v in args.size.lower().split("x"))
     depth = args.depth if args.depth is not None else default_values()["image_qos.depth"]
-
-    tmp = tempfile.TemporaryDirectory(prefix="kpn-bench-")
-    if args.untrained:
-        model = untrained_model(args.untrained, Path(tmp.name))
-    else:
-        model = Path(args.model) if args.model else SHIPPED_MODEL
-        if not model.exists():
-            print(
-                f"error: {model}: no such model (pass --model PATH, or --untrained paper for speed alone)",
-                file=sys.stderr,
-            )
-            return 2
-
     dds = {"ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}
     if args.transport != "default":
         dds["FASTDDS_BUILTIN_TRANSPORTS"] = args.transport
@@ -133,6 +162,8 @@ def main(argv: list[str] | None = None) -> int:
         f"device:={args.device}",
         "-p",
         f"num_threads:={args.num_threads}",
+        "-p",
+        f"workers:={workers}",
         "-p",
         f"image_qos.reliability:={args.reliability}",
         "-p",
@@ -185,10 +216,10 @@ def main(argv: list[str] | None = None) -> int:
         while pub.get_subscription_count() == 0 or client.count_publishers("keypoints") == 0:
             if node.poll() is not None:
                 print(f"error: the node exited with {node.returncode}", file=sys.stderr)
-                return 1
+                return None
             if time.monotonic() > deadline:
                 print("error: the node did not come up within 60 s", file=sys.stderr)
-                return 1
+                return None
             time.sleep(0.05)
         period = 1.0 / args.rate
         t_start = time.time()
@@ -211,7 +242,6 @@ def main(argv: list[str] | None = None) -> int:
             node.wait(timeout=15)
         except subprocess.TimeoutExpired:
             node.kill()
-        tmp.cleanup()
 
     with lock:
         n_in = sum(t_measure <= t < t_end for t in sent.values())
@@ -226,7 +256,7 @@ def main(argv: list[str] | None = None) -> int:
         f"keypoint node latency: model {model.name}, precision {args.precision}, device {args.device}, "
         f"{width}x{height} {args.encoding} at {args.rate:g} Hz for {args.duration:g} s "
         f"(after {args.warmup:g} s warm-up), "
-        f"{args.reliability} depth {depth}, transport {args.transport}"
+        f"{args.reliability} depth {depth}, transport {args.transport}, workers {workers}"
     )
     rows = [
         ("frames in", f"{n_in}"),
@@ -251,7 +281,7 @@ def main(argv: list[str] | None = None) -> int:
         )
     for name, value in rows:
         print(f"  {name:<24}{value}")
-    return 0
+    return n_out / args.duration
 
 
 if __name__ == "__main__":

@@ -59,7 +59,10 @@ PARAMETERS: tuple[Param, ...] = (
     Param("device", "cpu", "torch device: cpu, cuda or cuda:N"),
     Param("precision", DEFAULT_PRECISION, "inference path of kpn_core.fast: " + ", ".join(PRECISIONS),
           choices=PRECISIONS),
-    Param("num_threads", 0, "torch CPU threads; 0 keeps torch's default"),
+    Param("num_threads", 0, "torch CPU threads; 0: torch's default with one worker, the cores shared out "
+          "between several"),
+    Param("workers", 1, "frames processed at once, each on its own thread, outputs in input order "
+          "(more than 1 pays where cores are spare; docs/ros.md, Benchmark)"),
     Param("crop", "center", "object region given to the network: center (largest centred square), "
           "full (whole frame, resized without keeping the aspect ratio) or x0,y0,w,h in input pixels"),
     Param("reference", "previous", "relative_pose is from this frame to the current one: previous | first "
@@ -104,6 +107,7 @@ class NodeConfig:
     device: str = _D["device"]
     precision: str = _D["precision"]
     num_threads: int = _D["num_threads"]
+    workers: int = _D["workers"]
     crop: str = _D["crop"]
     reference: str = _D["reference"]
     transport: str = _D["transport"]
@@ -252,7 +256,7 @@ def parse_config(values: dict[str, Any]) -> NodeConfig:
     if not _DEVICE_RE.match(v["device"]):
         raise ValueError(f"parameter device: expected cpu, cuda or cuda:N, got {v['device']!r}")
     parse_crop(v["crop"], 1, 1)  # syntax only; the box may reach past any frame (filled with black)
-    for name in ("image_qos.depth", "output_qos.depth", "min_image_size"):
+    for name in ("image_qos.depth", "output_qos.depth", "min_image_size", "workers"):
         if v[name] < 1:
             raise ValueError(f"parameter {name}: must be at least 1, got {v[name]}")
     if v["num_threads"] < 0:
@@ -272,6 +276,25 @@ def parse_config(values: dict[str, Any]) -> NodeConfig:
     fields = {p.field: type(p.default)(v[p.name]) for p in PARAMETERS}
     fields["model"] = resolve_model(v["model"])
     return NodeConfig(**fields)
+
+
+def worker_plan(workers: int, num_threads: int, device: str, cores: int) -> int | None:
+    """The torch CPU threads to set for ``workers`` frames at once, or None to keep torch's default.
+
+    Args:
+        workers, num_threads: the parameters (``num_threads`` 0: automatic).
+        device: the ``device`` parameter.
+        cores: CPU cores this process may use (``len(os.sched_getaffinity(0))``).
+    Returns:
+        ``num_threads`` when given; with several workers on the CPU, the cores shared out
+        between them (several workers each with every core's threads would oversubscribe
+        the cores); otherwise None (one worker, or a GPU).
+    """
+    if num_threads:
+        return num_threads
+    if workers > 1 and not device.startswith("cuda"):
+        return max(1, max(1, cores) // workers)
+    return None
 
 
 def params_yaml(node_name: str = "/**") -> str:

@@ -60,8 +60,8 @@ from kpn_core.predict import Detector, Prediction
 
 from . import conversions as conv
 from . import diagnostics, markers
-from .config import PARAMETERS, NodeConfig, check_known, parse_config, parse_crop, ros_args_error
-from .pipeline import LatestSlot, ReferenceTracker, StampGate, scale_pose
+from .config import PARAMETERS, NodeConfig, check_known, parse_config, parse_crop, ros_args_error, worker_plan
+from .pipeline import InOrder, LatestSlot, ReferenceTracker, StampGate, scale_pose
 from .stats import FrameStats
 
 NODE_NAME = "keypoint_node"
@@ -109,7 +109,10 @@ class KeypointNode(LifecycleNode):
         self._inputs: list = []
         self._outputs: list = []
         self._slot: LatestSlot[tuple[str, Any, float]] = LatestSlot()
-        self._worker: threading.Thread | None = None
+        self._in_order = InOrder()
+        self._num_workers = 1
+        self._workers: list[threading.Thread] = []
+        self._notice_lock = threading.Lock()  # the throttled warnings and notices of every worker
         self._info_lock = threading.Lock()
         self._camera_info: tuple[np.ndarray, tuple[int, int]] | None = None
         self._said: set[str] = set()  # one-time notices already given
@@ -131,8 +134,9 @@ class KeypointNode(LifecycleNode):
                 if not torch.cuda.is_available() or index >= torch.cuda.device_count():
                     n = torch.cuda.device_count()
                     raise ValueError(f"parameter device: {cfg.device} requested but torch sees {n} CUDA devices")
-            if cfg.num_threads:
-                torch.set_num_threads(cfg.num_threads)
+            threads = worker_plan(cfg.workers, cfg.num_threads, cfg.device, len(os.sched_getaffinity(0)))
+            if threads:
+                torch.set_num_threads(threads)
             detector = Detector.from_checkpoint(cfg.model, device=cfg.device, precision=cfg.precision)
             if detector.num_keypoints < 3:
                 raise ValueError(
@@ -144,7 +148,7 @@ class KeypointNode(LifecycleNode):
             self.get_logger().error(self.configure_error)
             return TransitionCallbackReturn.FAILURE
         self.configure_error = None
-        self.cfg, self.detector = cfg, detector
+        self.cfg, self.detector, self._num_workers = cfg, detector, cfg.workers
         self.min_confidence = self._resolve_min_confidence(cfg.min_confidence)
         self.tracker = ReferenceTracker(cfg.reference)
         self.gate = StampGate(cfg.time_jump_threshold)
@@ -165,12 +169,13 @@ class KeypointNode(LifecycleNode):
         self._diagnostics_timer = self.create_timer(cfg.diagnostics_period, self._publish_diagnostics)
         self.get_logger().info(
             f"configured: model {cfg.model} ({detector.num_keypoints} keypoints, {detector.size}x{detector.size}, "
-            f"{cfg.device}, {cfg.precision}), min_confidence {self.min_confidence:.3g}"
+            f"{cfg.device}, {cfg.precision}), {cfg.workers} worker(s) of {torch.get_num_threads()} thread(s), "
+            f"min_confidence {self.min_confidence:.3g}"
         )
         return TransitionCallbackReturn.SUCCESS
 
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
-        """Subscribe to the image (one transport) and the camera info; start the worker."""
+        """Subscribe to the image (one transport) and the camera info; start the workers."""
         cfg = self.cfg
         qin = qos_profile(cfg.image_qos_reliability, cfg.image_qos_depth)
         # The standard ROS 2 mechanism on top: -p qos_overrides./TOPIC.subscription.reliability:=...
@@ -185,15 +190,20 @@ class KeypointNode(LifecycleNode):
             topic = image_topic
             self._inputs = [self.create_subscription(Image, "image", lambda m: self._enqueue("image", m), **sub)]
         self._inputs.append(self.create_subscription(CameraInfo, "camera_info", self._on_camera_info, **sub))
-        self._slot = LatestSlot()
-        self._worker = threading.Thread(target=self._work, args=(self._slot,), name="kpn_inference", daemon=True)
+        self._slot, self._in_order = LatestSlot(), InOrder()
+        self._workers = [
+            threading.Thread(target=self._work, args=(self._slot, self._in_order), name=f"kpn_inference_{i}",
+                             daemon=True)
+            for i in range(self._num_workers)
+        ]
         self._active = True
-        self._worker.start()
+        for worker in self._workers:
+            worker.start()
         self.get_logger().info(f"active: listening on {topic} ({cfg.transport})")
         return super().on_activate(state)
 
     def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
-        """Unsubscribe and stop the worker (it finishes the frame it is on)."""
+        """Unsubscribe and stop the workers (each finishes the frame it is on)."""
         self._stop_processing()
         self.get_logger().info("inactive: not subscribed")
         return super().on_deactivate(state)
@@ -219,10 +229,14 @@ class KeypointNode(LifecycleNode):
         for s in self._inputs:
             self.destroy_subscription(s)
         self._inputs = []
+        self._join_workers()
+
+    def _join_workers(self) -> None:
         self._slot.close()
-        if self._worker is not None and self._worker is not threading.current_thread():
-            self._worker.join(timeout=10.0)
-        self._worker = None
+        for worker in self._workers:
+            if worker is not threading.current_thread():
+                worker.join(timeout=10.0)
+        self._workers = []
 
     def _release(self) -> None:
         if self.cfg is None:
@@ -317,20 +331,29 @@ class KeypointNode(LifecycleNode):
 
     # ------------------------------------------------------------------ worker thread
 
-    def _work(self, slot: LatestSlot) -> None:
+    def _work(self, slot: LatestSlot, in_order: InOrder) -> None:
+        """One worker: take the newest frame, compute it (alongside the other workers),
+        then publish it in its turn, so that outputs leave in the order frames were taken."""
         while not slot.closed:
-            item = slot.take(timeout=0.5)
-            if item is None:
+            taken = slot.take_numbered(timeout=0.5)
+            if taken is None:
                 continue
-            try:
-                self._process(*item)
-            except Exception:  # noqa: BLE001  a bug must not silently end the stream: count, report, go on
-                if slot.closed or not self.context.ok():
-                    return  # deactivating or shutting down
-                self.stats.error()
-                self.get_logger().error(
-                    f"processing a frame failed:\n{traceback.format_exc()}", throttle_duration_sec=10.0
-                )
+            number, (kind, msg, t_arrival) = taken
+            result = self._guarded(self._infer, kind, msg)
+            with in_order.turn(number):  # entered also for a rejected frame: the next ones wait for it
+                if result is not None:
+                    self._guarded(self._emit, msg.header, *result, t_arrival)
+
+    def _guarded(self, step, *args):
+        """``step(*args)``; a bug must not silently end the stream: count, report, go on (None)."""
+        try:
+            return step(*args)
+        except Exception:  # noqa: BLE001
+            if self._slot.closed or not self.context.ok():
+                return None  # deactivating or shutting down
+            self.stats.error()
+            self.get_logger().error(f"processing a frame failed:\n{traceback.format_exc()}", throttle_duration_sec=10.0)
+            return None
 
     def _decode(self, kind: str, msg: Any) -> np.ndarray | None:
         """RGB of an Image / CompressedImage message, or None (counted) if it is bad."""
@@ -379,21 +402,25 @@ class KeypointNode(LifecycleNode):
                                  "reference reset")
         return True
 
-    def _process(self, kind: str, msg: Any, t_arrival: float) -> None:
-        stamp = conv.stamp_seconds(msg.header)
-        if not self._check_time(stamp):
-            return
+    def _infer(self, kind: str, msg: Any) -> tuple[np.ndarray, Prediction] | None:
+        """The frame's RGB and prediction, or None when it is bad input (counted). Runs in parallel."""
         rgb = self._decode(kind, msg)
         if rgb is None:
-            return
+            return None
         height, width = rgb.shape[:2]
         K = self._intrinsics_for(width, height)
         try:
-            pred = self.detector(rgb, K=K, crop=parse_crop(self.cfg.crop, height, width))
+            return rgb, self.detector(rgb, K=K, crop=parse_crop(self.cfg.crop, height, width))
         except ValueError as e:  # e.g. CameraInfo K the detector rejects
             self._reject(kind, e)
+            return None
+
+    def _emit(self, header: Header, rgb: np.ndarray, pred: Prediction, t_arrival: float) -> None:
+        """Publish a computed frame unless it is out of order. Runs in frame order, one at a time."""
+        stamp = conv.stamp_seconds(header)
+        if not self._check_time(stamp):
             return
-        self._publish(msg.header, rgb, pred)
+        self._publish(header, rgb, pred)
         self.gate.processed(stamp)
         now = time.monotonic()
         latency = self.get_clock().now().nanoseconds * 1e-9 - stamp
@@ -444,27 +471,28 @@ class KeypointNode(LifecycleNode):
 
     def _warn_throttled(self, kind: str, text: str) -> None:
         now = time.monotonic()
-        last, suppressed = self._last_warning.get(kind, (-np.inf, 0))
-        if now - last < WARN_PERIOD_S:
-            self._last_warning[kind] = (last, suppressed + 1)
-            return
+        with self._notice_lock:
+            last, suppressed = self._last_warning.get(kind, (-np.inf, 0))
+            if now - last < WARN_PERIOD_S:
+                self._last_warning[kind] = (last, suppressed + 1)
+                return
+            self._last_warning[kind] = (now, 0)
         more = f" ({suppressed} more since the last warning)" if suppressed else ""
         self.get_logger().warning(text + more)
-        self._last_warning[kind] = (now, 0)
 
     def _notice_once(self, key: str, text: str) -> None:
-        if key not in self._said:
+        with self._notice_lock:
+            if key in self._said:
+                return
             self._said.add(key)
-            self.get_logger().info(text)
+        self.get_logger().info(text)
 
     # ------------------------------------------------------------------ shutdown
 
     def close(self) -> None:
-        """Stop the worker (finishing its current frame) and destroy the node."""
+        """Stop the workers (each finishing its current frame) and destroy the node."""
         self._active = False
-        self._slot.close()
-        if self._worker is not None:
-            self._worker.join(timeout=10.0)
+        self._join_workers()
         self.destroy_node()
 
 

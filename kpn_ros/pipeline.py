@@ -5,11 +5,15 @@ Frames go through a one-element slot: the subscription callback puts the newest
 message there (replacing, and counting as dropped, one the worker has not taken
 yet) and the worker thread takes it. So when frames come faster than the model,
 the worker always runs on the newest one and latency stays bounded by one
-inference instead of growing with a queue.
+inference instead of growing with a queue. Several workers may take from the slot
+(``workers`` parameter): each take is numbered, and :class:`InOrder` lets their
+outputs leave in that order.
 """
 from __future__ import annotations
 
+import contextlib
 import threading
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Generic, TypeVar
 
@@ -28,6 +32,7 @@ class LatestSlot(Generic[T]):
         self._item: T | None = None
         self._cond = threading.Condition()
         self._closed = False
+        self._taken = 0
 
     def put(self, item: T) -> bool:
         """Store ``item``; True when it replaced one nobody had taken (a dropped frame)."""
@@ -44,6 +49,16 @@ class LatestSlot(Generic[T]):
             item, self._item = self._item, None
             return item
 
+    def take_numbered(self, timeout: float | None = None) -> tuple[int, T] | None:
+        """Like :meth:`take`, with the item's take number (0, 1, 2, ... in the order taken)."""
+        with self._cond:
+            self._cond.wait_for(lambda: self._item is not None or self._closed, timeout=timeout)
+            if self._item is None:
+                return None
+            item, self._item = self._item, None
+            number, self._taken = self._taken, self._taken + 1
+            return number, item
+
     def close(self) -> None:
         """Wake every waiting :meth:`take` (they return None from then on)."""
         with self._cond:
@@ -54,6 +69,34 @@ class LatestSlot(Generic[T]):
     @property
     def closed(self) -> bool:
         return self._closed
+
+
+class InOrder:
+    """A section that threads enter in the order of their numbers 0, 1, 2, ...
+
+    Workers compute frames concurrently, but outputs must leave in the order the frames
+    were taken (time never goes backwards and ``previous`` poses chain frame to frame):
+    ``with in_order.turn(n):`` waits until the sections of every number below ``n``
+    have run. Every number must have its turn exactly once, also for a frame that was
+    rejected or failed (enter and leave at once), or the numbers after it wait forever.
+    """
+
+    def __init__(self) -> None:
+        self._next = 0
+        self._cond = threading.Condition()
+
+    @contextlib.contextmanager
+    def turn(self, number: int) -> Iterator[None]:
+        with self._cond:
+            if number < self._next:
+                raise ValueError(f"turn {number} was already taken (next is {self._next})")
+            self._cond.wait_for(lambda: self._next == number)
+        try:
+            yield
+        finally:
+            with self._cond:
+                self._next += 1
+                self._cond.notify_all()
 
 
 @dataclass(frozen=True)

@@ -269,6 +269,10 @@ def nodes(pip_prefix, model_path, dds_env, tmp_path_factory):
             "diagnostics_period:=0.5",
             "-p",
             "image_qos.reliability:=reliable",
+            "-p",
+            "workers:=2",
+            "-p",
+            "num_threads:=1",
         ],
         logs / "default.log",
     )
@@ -432,6 +436,25 @@ def test_keypoints_pose_markers_and_debug_image_for_each_frame(client, nodes):
     assert len(by_stamp(kps)) == len(kps)  # one output per frame
     first = markers[0].markers
     assert first[0].action == Marker.DELETEALL and sum(m.type == Marker.SPHERE for m in first) == NUM_KEYPOINTS
+
+
+def test_a_burst_leaves_in_stamp_order_from_several_workers(client, nodes):
+    assert "2 worker(s) of 1 thread(s)" in node_output(nodes["default"])  # -p workers:=2 on 2 cores
+    assert "1 worker(s)" in node_output(nodes["remapped"])  # the default
+    pub = client.node.create_publisher(Image, "/image", 10)
+    kps = client.listen(PointCloud2, "/keypoints")
+    poses = client.listen(PoseWithCovarianceStamped, "/relative_pose")
+    connect(client, nodes["default"], pub, ["/keypoints", "/relative_pose"])
+    kps.clear()
+    burst = [image(900 + i) for i in range(30)]  # back to back: the workers overlap, some frames are replaced
+    for msg in burst:
+        pub.publish(msg)
+    last = cv.header_key(burst[-1].header)
+    client.wait_for(lambda: last in by_stamp(kps), 20, "keypoints of the burst's last frame")
+    sent = {cv.header_key(m.header) for m in burst}
+    got = [cv.header_key(m.header) for m in kps if cv.header_key(m.header) in sent]
+    assert len(got) >= 2 and got == sorted(got) and len(set(got)) == len(got)  # in stamp order, each once
+    client.wait_for(lambda: last in by_stamp(poses), 10, "relative_pose of the last frame")
 
 
 def test_camera_info_gives_the_points_its_intrinsics(client, nodes):

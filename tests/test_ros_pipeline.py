@@ -16,6 +16,7 @@ from kpn_core.pose import COV_FLOOR_ROTATION, COV_FLOOR_TRANSLATION
 from kpn_core.predict import Prediction
 from kpn_ros import config
 from kpn_ros.pipeline import (
+    InOrder,
     LatestSlot,
     ReferenceTracker,
     StampGate,
@@ -112,6 +113,7 @@ def test_empty_override_on_the_command_line_is_named():
         ("image_qos.depth", 0, "parameter image_qos.depth: must be at least 1, got 0"),
         ("output_qos.depth", -3, "parameter output_qos.depth"),
         ("num_threads", -1, "parameter num_threads"),
+        ("workers", 0, "parameter workers: must be at least 1, got 0"),
         ("diagnostics_period", 0.0, "parameter diagnostics_period"),
         ("time_jump_threshold", 0.0, "parameter time_jump_threshold: must be > 0"),
         ("min_image_size", 0, "parameter min_image_size: must be at least 1"),
@@ -156,6 +158,56 @@ def test_latest_slot_keeps_only_the_newest_and_counts_replacements():
     assert slot.take(timeout=0) == 2
     assert slot.take(timeout=0) is None
     assert slot.put(3) is False
+
+
+@pytest.mark.parametrize(
+    "workers, num_threads, device, cores, expected",
+    [
+        (1, 0, "cpu", 16, None),  # one worker keeps torch's default threads
+        (2, 0, "cpu", 2, 1),  # two workers on 2 cores: one thread each
+        (2, 0, "cpu", 16, 8),  # the cores shared out
+        (3, 0, "cpu", 2, 1),  # more workers than cores: at least one thread each
+        (2, 0, "cuda:0", 16, None),  # a GPU: torch's default
+        (2, 4, "cpu", 2, 4),  # num_threads given: kept
+    ],
+)
+def test_worker_plan(workers, num_threads, device, cores, expected):
+    assert config.worker_plan(workers, num_threads, device, cores) == expected
+
+
+def test_take_numbered_counts_takes_not_puts():
+    slot: LatestSlot[str] = LatestSlot()
+    slot.put("a")
+    slot.put("b")  # replaces a: never taken, so it gets no number
+    assert slot.take_numbered(timeout=0) == (0, "b")
+    assert slot.take_numbered(timeout=0) is None
+    slot.put("c")
+    assert slot.take_numbered(timeout=0) == (1, "c")
+
+
+def test_in_order_runs_sections_in_number_order_whatever_order_work_ends():
+    in_order = InOrder()
+    ran: list[int] = []
+    # Number 0 computes longest and 3 shortest: the sections must still run 0, 1, 2, 3.
+    def worker(number: int, compute_s: float) -> None:
+        time.sleep(compute_s)
+        with in_order.turn(number):
+            ran.append(number)
+
+    threads = [threading.Thread(target=worker, args=(n, 0.2 - 0.05 * n)) for n in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(5)
+    assert ran == [0, 1, 2, 3]
+    # A section that raises still passes the turn on; a number already taken is refused.
+    with pytest.raises(RuntimeError), in_order.turn(4):
+        raise RuntimeError("frame failed")
+    with in_order.turn(5):
+        ran.append(5)
+    assert ran[-1] == 5
+    with pytest.raises(ValueError, match="turn 2 was already taken"), in_order.turn(2):
+        pass
 
 
 def test_latest_slot_wakes_a_waiting_taker_and_close_releases_it():

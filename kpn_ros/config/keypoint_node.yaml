@@ -9,8 +9,11 @@
     device: "cpu"
     # inference path of kpn_core.fast: auto, fp32, fp32-fast, bf16, onnx
     precision: "auto"
-    # torch CPU threads; 0 keeps torch's default
+    # torch CPU threads; 0: torch's default with one worker, the cores shared out between several
     num_threads: 0
+    # frames processed at once, each on its own thread, outputs in input order (more than 1 pays where cores are
+    # spare; docs/ros.md, Benchmark)
+    workers: 1
     # object region given to the network: center (largest centred square), full (whole frame, resized without
     # keeping the aspect ratio) or x0,y0,w,h in input pixels
     crop: "center"
