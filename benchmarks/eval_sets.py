@@ -9,7 +9,10 @@ Sets (every one on the *held-out* part of the background pool, never seen in tra
 * ``a-heldout``: procedural cars of a seed no training set uses (``--seed``, default 1014), the
   render defaults (20-degree lens, size +-15%, off-centre +-10%, random lights and materials).
 * ``b-fov40``, ``b-fov15-60``, ``b-roll30``: the same cars at a 40-degree lens, at a lens drawn
-  per view in 15-60 degrees, and with +-30 degrees of camera roll.
+  per view in 15-60 degrees, and with +-30 degrees of camera roll. Through every lens the car
+  fills the crop as it does in ``a-heldout`` (as a detector's box would crop it: the camera
+  closer, so perspective is stronger); ``b-fov40-far`` keeps the 20-degree lens's distance, so
+  the car fills half the crop's width (a test of scale, not of the lens).
 * ``c-profile-cars``: cars the generator did not make: extruded side silhouettes of six real body
   types in two colours (:mod:`kpn_core.profile_cars`), with the twelve car landmarks.
 * ``c-trigger-cars`` (``--trigger``): the nine rally car meshes of Debian's ``trigger-rally-data``
@@ -36,6 +39,8 @@ import cv2
 import numpy as np
 
 from kpn_core.backgrounds import DEFAULT_CACHE, fetch, pool_files
+from kpn_core.cameras import framing_distance
+from kpn_core.config import DEFAULT_CAMERA_DISTANCE
 from kpn_core.photo_sources import download_package
 from kpn_core.profile_cars import write_profile_cars
 from kpn_core.render import render_dataset
@@ -140,7 +145,10 @@ def main() -> int:
     procedural = dict(common, models=args.models, pairs_per_model=args.pairs, seed=args.seed)
     sets = {
         "a-heldout": procedural,
-        "b-fov40": dict(procedural, fov_deg=40.0),
+        # A fixed lens keeps kpn render's distance; the car framed as at 20 degrees needs it closer
+        # (a range of lenses, as b-fov15-60, is framed so per view).
+        "b-fov40": dict(procedural, fov_deg=40.0, distance=framing_distance(DEFAULT_CAMERA_DISTANCE, 40.0)),
+        "b-fov40-far": dict(procedural, fov_deg=40.0),
         "b-fov15-60": dict(procedural, fov_deg=(15.0, 60.0)),
         "b-roll30": dict(procedural, roll_deg=(-30.0, 30.0)),
     }

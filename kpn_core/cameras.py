@@ -31,14 +31,20 @@ def intrinsics(cfg: RenderConfig, fov_deg: float | None = None) -> np.ndarray:
     return intrinsics_from_fov(cfg.fov_range[0] if fov_deg is None else fov_deg, cfg.size, cfg.size).numpy()
 
 
+def framing_distance(distance: float, fov_deg: float) -> float:
+    """The camera distance at which a ``fov_deg`` lens frames the object as ``distance`` does
+    through the DEFAULT_FOV_DEG lens: ``distance * tan(DEFAULT_FOV_DEG / 2) / tan(fov_deg / 2)``."""
+    ref = math.tan(math.radians(kpn_config.DEFAULT_FOV_DEG) / 2)
+    return distance * ref / math.tan(math.radians(fov_deg) / 2)
+
+
 def view_distance(cfg: RenderConfig, fov_deg: float) -> float:
     """Camera distance at ``fov_deg`` before the scale draw: ``distance`` for a fixed field of view,
-    else the distance that frames the object as ``distance`` does at DEFAULT_FOV_DEG."""
+    else the :func:`framing_distance` of ``distance``."""
     lo, hi = cfg.fov_range
     if lo == hi:
         return cfg.distance
-    ref = math.tan(math.radians(kpn_config.DEFAULT_FOV_DEG) / 2)
-    return cfg.distance * ref / math.tan(math.radians(fov_deg) / 2)
+    return framing_distance(cfg.distance, fov_deg)
 
 
 def jitter_scale(cfg: RenderConfig, distance: float | None = None, fov_deg: float | None = None) -> float:

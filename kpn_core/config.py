@@ -32,6 +32,7 @@ SMALL_DILATIONS = (1, 2, 4, 8, 1, 2, 4, 8)
 ONET_MODES = ("joint", "pretrained", "none")
 TRAIN_PRECISIONS = ("auto", "fp32", "bf16")  # autocast of a run (inference has kpn_core.fast.PRECISIONS)
 TRAINABLE = ("all", "heads", "bn")  # what fine-tuning trains (kpn_core.train_step.apply_trainable)
+LR_SCHEDULES = ("constant", "cosine")  # TrainConfig.lr_schedule (kpn_core.train_step.learning_rate)
 
 
 def opt(default: Any, help: str, choices: tuple | None = None) -> Any:
@@ -96,7 +97,17 @@ class TrainConfig:
     steps: int = opt(200_000, "optimisation steps")
     batch_size: int = opt(8, "pairs per step and process (the paper: 8 x 32 replicas)")
     accumulate: int = opt(1, "micro-batches of --batch pairs per step (gradient accumulation: effective batch x this)")
-    lr: float = opt(1e-3, "Adam learning rate (constant)")
+    lr: float = opt(1e-3, "Adam learning rate (the whole run with --lr-schedule constant; the start with cosine)")
+    lr_schedule: str = opt(
+        "constant",
+        "constant (the paper's) or cosine: after --lr-decay-start steps the rate falls along half a cosine to "
+        "--lr-min-ratio x --lr at the last step",
+        LR_SCHEDULES,
+    )
+    lr_decay_start: int = opt(
+        0, "cosine schedule: steps at the full rate before it starts to fall (--steps or more: never)"
+    )
+    lr_min_ratio: float = opt(0.05, "cosine schedule: the last step's rate as a fraction of --lr")
     grad_clip: float = opt(5.0, "clip the global gradient norm to this")
     onet_mode: str = opt(
         "joint",
@@ -240,6 +251,10 @@ def validate_config(cfg: TrainConfig) -> None:
             raise ValueError(f"{name} must be at least 1, got {getattr(cfg, name)}")
     if not (cfg.lr > 0 and cfg.grad_clip > 0):
         raise ValueError(f"lr and grad_clip must be positive, got lr={cfg.lr}, grad_clip={cfg.grad_clip}")
+    if cfg.lr_decay_start < 0:
+        raise ValueError(f"lr_decay_start must be >= 0, got {cfg.lr_decay_start}")
+    if not 0.0 < cfg.lr_min_ratio <= 1.0:
+        raise ValueError(f"lr_min_ratio must be in (0, 1], got {cfg.lr_min_ratio}")
     if not 0.0 <= cfg.flag_switch_fraction <= 1.0:
         raise ValueError(f"flag_switch_fraction must be in [0, 1], got {cfg.flag_switch_fraction}")
     if cfg.num_workers < 0:
@@ -324,7 +339,7 @@ def check_loss_config(cfg: LossConfig, prefix: str = "loss.") -> None:
 
 def check_train_numbers(cfg: TrainConfig) -> None:
     """Finite learning rate and clip, and the model and loss sections in range."""
-    for name in ("lr", "grad_clip", "flag_switch_fraction"):
+    for name in ("lr", "grad_clip", "flag_switch_fraction", "lr_min_ratio"):
         _number(getattr(cfg, name), name)
     check_model_config(cfg.model, "model.")
     check_loss_config(cfg.loss, "loss.")

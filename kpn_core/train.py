@@ -52,7 +52,7 @@ from .run_files import (
     set_rng_state,
 )
 from .train_log import LogWindow, RunLog, describe_validation
-from .train_step import apply_trainable, set_train_mode, train_step, uses_true_flag
+from .train_step import apply_trainable, learning_rate, set_train_mode, train_step, uses_true_flag
 
 log = logging.getLogger(__name__)
 
@@ -237,6 +237,8 @@ def _train(
     while step < stop:
         micro = [to_device(next(batches), dev, cfg.channels_last) for _ in range(cfg.accumulate)]
         true_flag = uses_true_flag(step, cfg, switched_at)
+        for group in optimizer.param_groups:  # a function of the step: a resumed run follows the same schedule
+            group["lr"] = learning_rate(step, cfg)
         parts = train_step(net, optimizer, micro, step, cfg, amp, ddp.rank, true_flag)
         if "onet_accuracy" in parts:  # a tensor: no device sync in the hot path
             onet_acc_ema = 0.98 * onet_acc_ema + 0.02 * parts["onet_accuracy"]

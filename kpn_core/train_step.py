@@ -11,6 +11,7 @@ the objective of a pair (:func:`pair_loss`) and the step's pose noise
 from __future__ import annotations
 
 import contextlib
+import math
 
 import torch
 from torch import Tensor, nn
@@ -157,3 +158,19 @@ def train_step(
     grad_norm = torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
     optimizer.step()
     return {**sums, "grad_norm": grad_norm.detach()}
+
+
+def learning_rate(step: int, cfg: TrainConfig) -> float:
+    """Adam's rate at 0-based ``step`` of a run of ``cfg.steps`` steps.
+
+    ``constant``: ``cfg.lr``. ``cosine``: ``cfg.lr`` until ``lr_decay_start``, then
+    ``lr_min + (lr - lr_min) (1 + cos(pi t)) / 2`` with ``t`` going from 0 there to 1 at
+    the last step (``steps - 1``), where ``lr_min = lr_min_ratio * lr``.
+    """
+    if cfg.lr_schedule == "constant":
+        return cfg.lr
+    last = cfg.steps - 1
+    span = last - cfg.lr_decay_start
+    t = 0.0 if span <= 0 else min(1.0, max(0.0, (step - cfg.lr_decay_start) / span))
+    low = cfg.lr_min_ratio * cfg.lr
+    return low + (cfg.lr - low) * 0.5 * (1.0 + math.cos(math.pi * t))

@@ -641,6 +641,15 @@ def test_cli_defaults_are_the_config_defaults():
 # ----------------------------------------------------------------------------- domain randomisation
 
 
+def test_framing_distance_keeps_the_objects_size_in_the_frame():
+    from kpn_core.cameras import framing_distance
+
+    assert framing_distance(7.0, 20.0) == pytest.approx(7.0)  # the default lens: unchanged
+    for fov in (15.0, 40.0, 60.0):  # half-width of the frame at the object: d tan(fov / 2), as at 20 degrees
+        d = framing_distance(7.0, fov)
+        assert d * np.tan(np.radians(fov / 2)) == pytest.approx(7.0 * np.tan(np.radians(10.0)))
+
+
 DR = dict(fov_deg=(15.0, 60.0), roll_deg=(-30.0, 30.0), scale=0.15, shift=0.1)
 
 

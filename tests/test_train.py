@@ -44,9 +44,12 @@ def test_resume_continues_exactly(tiny, tmp_path):
     """24 steps straight == 4 steps, stop, resume 20: identical weights, optimizer state and losses.
 
     The stop falls before the orientation-flag switch (step 5 of 24) and the resumed
-    part crosses an epoch boundary (18 steps per epoch), with pose noise on.
+    part crosses an epoch boundary (18 steps per epoch), with pose noise on and the
+    learning rate falling along the cosine schedule from step 2.
     """
-    cfg = tiny_config()
+    from kpn_core.train_step import learning_rate
+
+    cfg = tiny_config(lr_schedule="cosine", lr_decay_start=2, lr_min_ratio=0.1)
     assert not uses_true_flag(round(0.225 * 24), cfg) and uses_true_flag(4, cfg)
     straight = train(cfg, tiny, tmp_path / "straight", progress=False, threads=1)
     first = train(cfg, tiny, tmp_path / "killed", progress=False, threads=1, until_step=4)
@@ -60,6 +63,8 @@ def test_resume_continues_exactly(tiny, tmp_path):
     sa = torch.load(tmp_path / "straight" / "state.pt", weights_only=True)
     sb = torch.load(tmp_path / "killed" / "state.pt", weights_only=True)
     state_a, state_b = sa["optimizer"]["state"], sb["optimizer"]["state"]
+    lrs = {sa["optimizer"]["param_groups"][0]["lr"], sb["optimizer"]["param_groups"][0]["lr"]}
+    assert lrs == {learning_rate(23, cfg)} and learning_rate(23, cfg) == pytest.approx(0.1 * cfg.lr)
     assert sorted(state_a) == sorted(state_b) == sorted(sa["optimizer"]["param_groups"][0]["params"])  # every parameter
     for i in state_a:
         assert state_a[i].keys() == state_b[i].keys() == {"step", "exp_avg", "exp_avg_sq"}
@@ -131,6 +136,9 @@ def test_sampler_is_deterministic_sharded_and_resumable():
         ({"steps": 0}, "steps"),
         ({"lr": -1.0}, "lr"),
         ({"flag_switch_fraction": 1.5}, "flag_switch_fraction"),
+        ({"lr_schedule": "linear"}, "lr_schedule must be one of"),
+        ({"lr_decay_start": -1}, "lr_decay_start must be >= 0"),
+        ({"lr_min_ratio": 0.0}, "lr_min_ratio must be in"),
         ({"num_workers": -1}, "num_workers"),
         ({"model": dataclasses.replace(TINY_MODEL, num_keypoints=2)}, "num_keypoints"),
     ],
@@ -138,6 +146,20 @@ def test_sampler_is_deterministic_sharded_and_resumable():
 def test_validate_config_names_the_bad_setting(change, culprit):
     with pytest.raises(ValueError, match=culprit):
         validate_config(tiny_config(**change))
+
+
+def test_learning_rate_schedule():
+    from kpn_core.train_step import learning_rate
+
+    constant = tiny_config(steps=101, lr=1e-3)
+    assert {learning_rate(s, constant) for s in (0, 50, 100)} == {1e-3}
+    cfg = dataclasses.replace(constant, lr_schedule="cosine", lr_decay_start=20, lr_min_ratio=0.1)
+    lr = [learning_rate(s, cfg) for s in range(101)]
+    assert lr[0] == lr[20] == 1e-3  # full rate until the decay starts
+    assert lr[60] == pytest.approx(0.5 * (1e-3 + 1e-4))  # half way down the cosine: the mean of the ends
+    assert lr[100] == pytest.approx(1e-4)  # the last step: lr_min_ratio x lr
+    assert all(a >= b for a, b in zip(lr[:-1], lr[1:], strict=True))  # never rises
+    assert learning_rate(0, dataclasses.replace(cfg, steps=21)) == 1e-3  # no room to decay: the full rate
 
 
 def test_flag_schedule():
@@ -329,7 +351,7 @@ def test_cli_help_and_choices_come_from_the_config_fields():
     sub = build_parser()._subparsers._group_actions[0].choices["train"]
     actions = {a.dest: a for a in sub._actions}
     assert tuple(actions["onet_mode"].choices) == ONET_MODES and tuple(actions["precision"].choices) == TRAIN_PRECISIONS
-    assert actions["lr"].help == "Adam learning rate (constant) (default: 0.001)"
+    assert actions["lr"].help.startswith("Adam learning rate (the whole run with --lr-schedule constant")
     assert actions["model__num_keypoints"].help.startswith("number of keypoints N")
 
 
