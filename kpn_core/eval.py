@@ -340,6 +340,7 @@ def evaluate(
     max_pairs: int | None = None,
     progress: bool = True,
     workers: int = 2,
+    onet_mirror: bool = False,
 ) -> EvalResult:
     """Evaluate a model on a dataset's pairs, as ``kpn eval`` does.
 
@@ -353,6 +354,7 @@ def evaluate(
         info: checkpoint facts to record under ``metrics["model"]``.
         max_pairs: evaluate only the first pairs (quick looks).
         workers: image-loading processes (0: load in this process).
+        onet_mirror: the flag from mirror-averaged O-Net points (as ``Detector(onet_mirror=True)``).
     Returns:
         an :class:`EvalResult`; ``result.metrics`` is the metrics.json dict.
     """
@@ -360,7 +362,7 @@ def evaluate(
     pairs = _pairs_of(dataset, max_pairs)
     view_ids = list(dict.fromkeys(v for p in pairs for v in p))
     size = int(model.cfg.image_size)
-    fn = compile_for_inference(model, device, precision)
+    fn = compile_for_inference(model, device, precision, onet_mirror=onet_mirror)
     log.info("evaluating %d pairs (%d views) of %s on %s", len(pairs), len(view_ids), dataset.root, device)
     start = time.perf_counter()
     preds = predict_views(fn, dataset, view_ids, size, batch_size, progress, workers)
@@ -371,6 +373,7 @@ def evaluate(
     result.metrics["inference"] = {
         "device": str(device),
         "precision": precision,
+        "onet_mirror": onet_mirror,
         "batch_size": batch_size,
         "seconds": seconds,  # image loading included
         "views_per_s": len(view_ids) / seconds if seconds > 0 else None,

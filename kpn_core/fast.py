@@ -66,6 +66,7 @@ def compile_for_inference(
     calibration_images: Tensor | None = None,
     num_threads: int | None = None,
     warmup: tuple[int, int, int] | None = None,
+    onet_mirror: bool = False,
 ) -> InferenceFn:
     """A callable mapping images to keypoints.
 
@@ -82,6 +83,9 @@ def compile_for_inference(
             ONNX Runtime gets the same count.
         warmup: optional (B, H, W): run one dummy batch now, so that the first real frame
             does not pay for oneDNN primitive creation or ONNX Runtime's first run.
+        onet_mirror: the flag from the O-Net's points averaged with those of the mirrored
+            image (:func:`kpn_core.model.mirror_averaged_uv`; twice the O-Net's cost; not
+            with ``onnx``).
     Returns:
         fn(images (B, 3, H, W) float in [0, 1]) -> dict with ``uv`` (B, N, 2) pixels,
         ``z`` (B, N), ``flag`` (B,), ``spread`` (B, N) keypoint-map spreads in pixels and,
@@ -90,6 +94,10 @@ def compile_for_inference(
     device = torch.device(device)
     precision = resolve_precision(precision, device)
     has_onet = model.onet is not None
+    if onet_mirror and not has_onet:
+        raise ValueError("onet_mirror needs a model with an O-Net")
+    if onet_mirror and precision == "onnx":
+        raise ValueError("onet_mirror is not available with precision 'onnx' (the exported graph has one O-Net pass)")
     if num_threads is not None:
         torch.set_num_threads(num_threads)
     if device.type == "cuda":
@@ -98,7 +106,7 @@ def compile_for_inference(
 
     if precision == "fp32":
         model = model.to(device).eval()
-        net: Callable[[Tensor], dict[str, Tensor]] = model
+        net: Callable[[Tensor], dict[str, Tensor]] = model.forward_mirrored_flag if onet_mirror else model
     elif precision == "onnx":
         if device.type != "cpu":
             raise ValueError(f"precision 'onnx' runs on the CPU (ONNX Runtime); got device {device}")
@@ -115,6 +123,7 @@ def compile_for_inference(
             guard_px=guard_px,
             calibration_images=calibration_images,
             device=device,
+            onet_mirror=onet_mirror,
         )
 
     @torch.inference_mode()

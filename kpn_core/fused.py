@@ -32,7 +32,7 @@ from torch import Tensor, nn
 from torch.nn.utils.fusion import fuse_conv_bn_weights
 
 from .geometry import pixel_grid
-from .model import DilatedBackbone, KeypointNet, OrientationNet, expected_uv, spatial_softmax
+from .model import DilatedBackbone, KeypointNet, OrientationNet, expected_uv, mirror_averaged_onet_uv, spatial_softmax
 from .photos import CALIBRATION_PHOTOS, sample_photos
 
 logger = logging.getLogger(__name__)
@@ -281,8 +281,12 @@ class FastKeypointNet(nn.Module):
         shift_coef: float | None = None,
         calibration_images: Tensor | None = None,
         device: str | torch.device = "cpu",
+        onet_mirror: bool = False,
     ):
         super().__init__()
+        if onet_mirror and model.onet is None:
+            raise ValueError("onet_mirror needs a model with an O-Net")
+        self.onet_mirror = onet_mirror
         fuse = fuse and _onednn_fusion_available()
         low = dtype != torch.float32
         self.dtype = dtype
@@ -335,14 +339,21 @@ class FastKeypointNet(nn.Module):
         """
         if self.onet is None:  # as KeypointNet.forward without an O-Net: constant flag channel
             return torch.zeros(x.shape[0], device=x.device), torch.zeros(x.shape[0], 2, 2, device=x.device)
-        uv = self.onet(x)
+        uv = self._onet_uv(self.onet, x)
         if self.onet_check is not None:
             margin = uv[:, 0, 0] - uv[:, 1, 0]
             idx = (margin.abs() < self.flag_margin_px).nonzero().squeeze(1)
             self.last_rechecks["flag"] = len(idx)  # a device sync, but the flag decides everything downstream
             if len(idx):
-                uv = uv.index_put((idx,), self.onet_check(images[idx].contiguous(memory_format=torch.channels_last)))
+                check = self._onet_uv(self.onet_check, images[idx].contiguous(memory_format=torch.channels_last))
+                uv = uv.index_put((idx,), check)
         return (uv[:, 0, 0] > uv[:, 1, 0]).float(), uv
+
+    def _onet_uv(self, onet: nn.Module, x: Tensor) -> Tensor:
+        """(B, 2, 2) front/back pixels of ``onet``, mirror-averaged with ``onet_mirror``."""
+        if not self.onet_mirror:
+            return onet(x)
+        return mirror_averaged_onet_uv(lambda im: onet(im.contiguous(memory_format=torch.channels_last)), x)
 
     def forward(self, images: Tensor) -> dict[str, Tensor]:
         """

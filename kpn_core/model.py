@@ -12,6 +12,8 @@ Pixel coordinates follow kpn_core.geometry: (0, 0) is the centre of the top-left
 """
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -86,6 +88,35 @@ class OrientationNet(nn.Module):
         return {"uv": uv, "prob": prob, "flag": flag}
 
 
+def mirror_averaged_uv(uv: Tensor, uv_mirrored: Tensor, width: int) -> Tensor:
+    """O-Net points of images averaged with those of their left-right mirror images.
+
+    A mirrored car faces the other way: its front and back points, mapped back into the
+    original image (``u -> width - 1 - u``, pixel centres at integers), estimate the
+    original's. The flag of the mean, ``u_front > u_back``, is the sign of
+    ``m(x) - m(mirror(x))`` with ``m = u_front - u_back``, so the mirror image of an input
+    gets exactly the opposite flag (benchmarks/onet_mirror.py: 3-4 points of flag accuracy
+    on held-out photo renders, for twice the O-Net's cost).
+
+    Args:
+        uv: (B, 2, 2) front and back (u, v) of the images.
+        uv_mirrored: (B, 2, 2) the same of the mirrored images (``images.flip(-1)``).
+        width: image width in pixels.
+    Returns:
+        (B, 2, 2).
+    """
+    back = torch.stack([(width - 1) - uv_mirrored[..., 0], uv_mirrored[..., 1]], dim=-1)
+    return 0.5 * (uv + back)
+
+
+def mirror_averaged_onet_uv(onet_uv: Callable[[Tensor], Tensor], images: Tensor) -> Tensor:
+    """(B, 2, 2) :func:`mirror_averaged_uv` of ``onet_uv`` (images -> (B, 2, 2) front/back
+    pixels) on (B, 3, H, W) images and their mirrors, in one call of batch 2B."""
+    B, W = images.shape[0], images.shape[-1]
+    uv = onet_uv(torch.cat([images, images.flip(-1)]))
+    return mirror_averaged_uv(uv[:B], uv[B:], W)
+
+
 class KeypointNet(nn.Module):
     """The keypoint network, conditioned on an orientation flag, plus its O-Net."""
 
@@ -120,6 +151,14 @@ class KeypointNet(nn.Module):
             "z": z,
             "prob": prob,
         }
+
+    def forward_mirrored_flag(self, image: Tensor) -> dict[str, Tensor]:
+        """:meth:`forward` with the flag of the O-Net's :func:`mirror_averaged_onet_uv` (inference)."""
+        if self.onet is None:
+            raise ValueError("mirror averaging needs a model with an O-Net")
+        uv = mirror_averaged_onet_uv(lambda x: self.onet(x)["uv"], image)
+        flag = (uv[:, 0, 0] > uv[:, 1, 0]).float()
+        return {**self.keypoints(image, flag), "flag": flag, "onet_uv": uv}
 
     def forward(self, image: Tensor, flag: Tensor | None = None) -> dict[str, Tensor]:
         """Keypoints of a batch; the flag comes from the O-Net unless given.

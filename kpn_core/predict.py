@@ -190,7 +190,9 @@ class Detector:
     """A trained KeypointNet wrapped for images of any size.
 
     Call it with one (H, W, 3) uint8 RGB image or a list of them; see the module
-    docstring for the crop policy and the intrinsics.
+    docstring for the crop policy and the intrinsics. ``onet_mirror``: the orientation
+    flag from the O-Net's points averaged with those of the mirrored crop
+    (:func:`kpn_core.model.mirror_averaged_uv`: fewer flips, twice the O-Net's cost).
 
     Attributes:
         size: S, the side of the network input.
@@ -206,6 +208,7 @@ class Detector:
         device: str | torch.device = "cpu",
         precision: str = "auto",
         batch_size: int = 16,
+        onet_mirror: bool = False,
     ):
         self.model = model
         self.info = dict(info or {})
@@ -218,15 +221,21 @@ class Detector:
         self.template = template_from_info(self.info, self.num_keypoints)  # (N, 3) float64, or None
         self.confidence_model = ConfidenceModel.from_info(self.info)
         self.confidence_threshold = float(self.confidence_model.threshold)
-        self._fn = compile_for_inference(model, self.device, precision)
+        self.onet_mirror = bool(onet_mirror)
+        self._fn = compile_for_inference(model, self.device, precision, onet_mirror=self.onet_mirror)
 
     @classmethod
     def from_checkpoint(
-        cls, path: str | os.PathLike, device: str | torch.device = "cpu", precision: str = "auto", batch_size: int = 16
+        cls,
+        path: str | os.PathLike,
+        device: str | torch.device = "cpu",
+        precision: str = "auto",
+        batch_size: int = 16,
+        onet_mirror: bool = False,
     ) -> Detector:
         """Load ``RUN/model``, ``RUN/model.safetensors`` or a run directory ``RUN``."""
         model, info = load_model(path, device="cpu")
-        return cls(model, info, device=device, precision=precision, batch_size=batch_size)
+        return cls(model, info, device=device, precision=precision, batch_size=batch_size, onet_mirror=onet_mirror)
 
     def __call__(self, images, K=None, crop=None):
         """Keypoints of one image or a list of images.

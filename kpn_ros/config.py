@@ -59,6 +59,8 @@ PARAMETERS: tuple[Param, ...] = (
     Param("device", "cpu", "torch device: cpu, cuda or cuda:N"),
     Param("precision", DEFAULT_PRECISION, "inference path of kpn_core.fast: " + ", ".join(PRECISIONS),
           choices=PRECISIONS),
+    Param("onet_mirror", False, "orientation flag from the O-Net's points averaged with the mirrored crop's: "
+          "fewer flipped poses, twice the O-Net's cost (not with precision onnx)"),
     Param("num_threads", 0, "torch CPU threads; 0: torch's default with one worker, the cores shared out "
           "between several"),
     Param("workers", 1, "frames processed at once, each on its own thread, outputs in input order "
@@ -106,6 +108,7 @@ class NodeConfig:
     model: Path
     device: str = _D["device"]
     precision: str = _D["precision"]
+    onet_mirror: bool = _D["onet_mirror"]
     num_threads: int = _D["num_threads"]
     workers: int = _D["workers"]
     crop: str = _D["crop"]

@@ -137,7 +137,9 @@ class KeypointNode(LifecycleNode):
             threads = worker_plan(cfg.workers, cfg.num_threads, cfg.device, len(os.sched_getaffinity(0)))
             if threads:
                 torch.set_num_threads(threads)
-            detector = Detector.from_checkpoint(cfg.model, device=cfg.device, precision=cfg.precision)
+            detector = Detector.from_checkpoint(
+                cfg.model, device=cfg.device, precision=cfg.precision, onet_mirror=cfg.onet_mirror
+            )
             if detector.num_keypoints < 3:
                 raise ValueError(
                     f"parameter model: {cfg.model} predicts {detector.num_keypoints} keypoints; relative_pose needs 3"

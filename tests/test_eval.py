@@ -233,6 +233,12 @@ def test_cli_eval_writes_report(rendered, model_file, tmp_path, capsys):
     assert "--force" in capsys.readouterr().err
     assert main([*base, "--force", "--max-pairs", "2"]) == 0
     assert json.loads((out / "metrics.json").read_text())["pairs"] == 2
+    # --onet-mirror: the flags of the mirror-averaged O-Net, recorded with the inference settings
+    assert main([*base, "--force", "--onet-mirror"]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    mirrored = evaluate(load_model(model_file)[0], dataset, progress=False, workers=0, onet_mirror=True).metrics
+    assert m["inference"]["onet_mirror"] is True and m["orientation_accuracy"] == mirrored["orientation_accuracy"]
+    assert m["rotation_error_deg"] == pytest.approx(mirrored["rotation_error_deg"], abs=1e-9)
 
 
 def test_cli_eval_defaults_equal_the_library_defaults():

@@ -25,7 +25,7 @@ from kpn_core.fused import (
     shift_coefficients,
     space_to_batch,
 )
-from kpn_core.model import spatial_softmax
+from kpn_core.model import mirror_averaged_uv, spatial_softmax
 from kpn_core.photos import CALIBRATION_PHOTOS, SAMPLE_PHOTOS, sample_photos
 from kpn_core.testing import stand_in_model
 
@@ -194,6 +194,40 @@ def test_fp32_is_the_eager_model_and_precisions_are_validated(paper128):
         compile_for_inference(model, "cpu", "fp64")
     with pytest.raises(ValueError, match=r"\(3, 128, 128\)"):
         compile_for_inference(model, "cpu", "fp32-fast")(images[0])
+
+
+def test_mirror_averaged_uv_of_a_mirror_exact_onet_is_its_own_output():
+    uv = torch.tensor([[[10.0, 5.0], [50.0, 7.0]], [[3.0, 60.0], [0.0, 0.0]]])  # (B, front/back, u/v)
+    on_mirror = torch.stack([63.0 - uv[..., 0], uv[..., 1]], dim=-1)  # the same points seen in the mirror image
+    assert torch.equal(mirror_averaged_uv(uv, on_mirror, 64), uv)
+    assert torch.equal(mirror_averaged_uv(uv, uv, 64)[..., 0], torch.full((2, 2), 31.5))  # no evidence: centre
+
+
+def test_mirror_averaged_flag_is_opposite_on_mirrored_images_and_fast_matches_eager():
+    images = photos(64, PHOTOS[:4])
+    model = stand_in_model(ModelConfig.small(), images)
+    eager = compile_for_inference(model, "cpu", "fp32", onet_mirror=True)
+    a, b = eager(images), eager(images.flip(-1))
+
+    def margin(out):
+        return out["onet_uv"][:, 0, 0] - out["onet_uv"][:, 1, 0]
+
+    # A mirrored image is the same evidence read the other way: the margin negates, the flag flips.
+    torch.testing.assert_close(margin(b), -margin(a), rtol=0, atol=1e-4)
+    clear = margin(a).abs() > 1e-3
+    assert clear.sum() >= 3 and torch.equal(b["flag"][clear], 1.0 - a["flag"][clear])
+    # Only the flag's evidence changes: with the same flag, the keypoints are the plain model's.
+    plain = compile_for_inference(model, "cpu", "fp32")(images)
+    same = a["flag"] == plain["flag"]
+    assert same.any() and max_uv_diff({"uv": a["uv"][same]}, {"uv": plain["uv"][same]}).max() < 1e-5
+    out = compile_for_inference(model, "cpu", "fp32-fast", onet_mirror=True)(images)
+    assert max_uv_diff(out, a).max() < 1e-2 and torch.equal(out["flag"], a["flag"])
+    torch.testing.assert_close(out["onet_uv"], a["onet_uv"], rtol=0, atol=1e-2)
+    with pytest.raises(ValueError, match="onnx"):
+        compile_for_inference(model, "cpu", "onnx", onet_mirror=True)
+    no_onet = stand_in_model(ModelConfig.small(use_onet=False), images)
+    with pytest.raises(ValueError, match="needs a model with an O-Net"):
+        compile_for_inference(no_onet, "cpu", "fp32", onet_mirror=True)
 
 
 def test_onnx_export_runs_in_onnxruntime_and_matches_eager(tmp_path):

@@ -279,7 +279,7 @@ def nodes(pip_prefix, model_path, dds_env, tmp_path_factory):
     params = model_path.parent / "params.yaml"  # a parameter file, as launch files pass them
     params.write_text(
         f"/**:\n  ros__parameters:\n    model: {model_path}\n    reference: first\n"
-        "    min_confidence: 0.0\n    image_qos:\n      depth: 2\n"
+        "    min_confidence: 0.0\n    onet_mirror: true\n    image_qos:\n      depth: 2\n"
     )
     remapped = start_node(
         pip_prefix,

@@ -41,6 +41,12 @@ def add_inference_flags(p: argparse.ArgumentParser, precision: str, batch: int, 
                    help="inference path (kpn_core.fast): fp32 is the exact eager reference, auto the fastest for "
                    "the device, within 0.5 px of it (default: %(default)s)")  # fmt: skip
     p.add_argument("--batch", type=int, default=batch, help=f"{what} per network call (default: %(default)s)")
+    p.add_argument(
+        "--onet-mirror",
+        action="store_true",
+        help="orientation flag from the O-Net's points averaged with the mirrored image's: fewer flipped "
+        "(about 180 deg wrong) views, twice the O-Net's cost (not with --precision onnx)",
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:

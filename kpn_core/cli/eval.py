@@ -53,6 +53,7 @@ def run(args) -> int:
         device=device,
         batch_size=args.batch,
         precision=args.precision,
+        onet_mirror=args.onet_mirror,
         info=info,
         max_pairs=args.max_pairs,
         progress=not args.no_progress,

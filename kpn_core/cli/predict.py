@@ -121,7 +121,9 @@ def run(args) -> int:
     images = [read_rgb(p) for p in args.images]  # fails first, naming the unreadable file
     Ks = [intrinsics_for(args, img.shape[:2]) for img in images]
     model_path = resolve_model_path(args.ckpt)
-    det = Detector.from_checkpoint(model_path, device=args.device, precision=args.precision, batch_size=args.batch)
+    det = Detector.from_checkpoint(
+        model_path, device=args.device, precision=args.precision, batch_size=args.batch, onet_mirror=args.onet_mirror
+    )
     preds = det(images, K=Ks, crop=None if args.crop is None else tuple(args.crop))
 
     if args.json:
