@@ -1,6 +1,6 @@
 """Does ``kpn finetune --real`` help? Fine-tune on a shifted domain relabelled as SfM labels; held-out figures.
 
-The base model (default: the shipped kpn_core/models/default.safetensors, trained on
+The base model (default: kpn_core/models/car32-black.safetensors, the 32 px model trained on
 procedural cars on black at a 20-degree field of view) meets a domain it has not
 seen: other procedural cars (other seeds) rendered at a wider field of view,
 optionally over photo backgrounds. Each rendered instance is one "sequence" and is
@@ -12,7 +12,7 @@ survives. Fine-tuning uses the train sequences; the figures are on held-out sequ
 (other instances), before (the base model) and after, for each choice of what is
 trained (all keypoint-net layers, the heads only, BatchNorm only) and for how long.
 
-    python benchmarks/finetune.py --model kpn_core/models/default.safetensors --fov 40 \\
+    python benchmarks/finetune.py --model kpn_core/models/car32-black.safetensors --fov 40 \\
         --modes all,heads,bn --steps 100,200,400 --json runs/finetune.json
 """
 from __future__ import annotations
@@ -51,7 +51,7 @@ def adapt_bn_statistics(model_path: str | Path, data_dir: Path, out: Path, batch
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--model", default="kpn_core/models/default.safetensors", help="base model file")
+    ap.add_argument("--model", default="kpn_core/models/car32-black.safetensors", help="base model file")
     ap.add_argument("--work", type=Path, default=Path("/tmp/kpn-finetune-bench"), help="scratch folder (replaced)")
     ap.add_argument("--fov", type=float, default=40.0, help="field of view of the shifted domain (base: 20)")
     ap.add_argument("--backgrounds", default="none", help="none, builtin (photos) or a folder")

@@ -4,9 +4,9 @@
 
 Steps (one function each, so later steps can be added without touching these):
 
-1. :func:`render_step` renders a small car dataset (procedural shapes on black, the
-   shipped model's training domain; instances it never saw) with a preview
-   contact sheet of views and landmarks.
+1. :func:`render_step` renders a small car dataset (procedural cars the shipped model never
+   saw, with its training's domain randomisation, over the two scikit-image photographs
+   its training never put behind a car) with a preview contact sheet of views and landmarks.
 2. :func:`eval_step` evaluates the model shipped in ``kpn_core/models`` on it, as
    ``kpn eval`` does: metrics.json, the rotation-error histogram, a keypoint grid.
 3. :func:`predict_step` runs the Detector API (``kpn predict``) on a few of the
@@ -24,19 +24,20 @@ from pathlib import Path
 
 from . import logs
 from .files import write_json
-from .render import PLAIN_LOOK, RenderConfig, render_dataset
+from .render import RenderConfig, render_dataset
 from .shapes import LANDMARK_NAMES
 
 SHIPPED_MODEL = Path(__file__).parent / "models" / "default.safetensors"
 
 logger = logging.getLogger(__name__)
 
-# Seed 7 instances are disjoint from the shipped model's training instances (seed 1), and
-# black backgrounds are its training domain (as the authors' released data): on photo
-# backgrounds it has not been trained (docs/results.md) and errs like an untrained net.
+# Seed 7 instances are disjoint from the shipped model's training instances (seed 1); the
+# backgrounds are the builtin photos the background pool holds out (chelsea, rocket), which
+# its training never composited behind a car (docs/models.md). Render defaults otherwise:
+# size +-15%, off-centre +-10%, random lights and materials, as its training views.
 DEMO_RENDER = RenderConfig(
-    category="car", models=10, pairs_per_model=10, size=128, seed=7, backgrounds="none", preview=True, **PLAIN_LOOK
-)  # PLAIN_LOOK: no domain randomisation, as the shipped model's training data
+    category="car", models=10, pairs_per_model=10, size=64, seed=7, backgrounds="builtin-heldout", preview=True
+)
 
 
 def render_step(out: Path, cfg: RenderConfig = DEMO_RENDER) -> dict:

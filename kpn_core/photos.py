@@ -72,24 +72,37 @@ def builtin_training_files() -> list[Path]:
     The pool's held-out rule is a function of names (:func:`kpn_core.backgrounds.is_heldout`),
     so training on these never shows a photo of the pool's ``heldout/`` part.
     """
+    return [f for f in builtin_background_files() if not _pool_holds_out(f)]
+
+
+def builtin_heldout_files() -> list[Path]:
+    """The builtin photos the background pool holds out (chelsea, rocket): never behind a
+    training view of a run on the defaults (``builtin-train``) or on the pool's ``train/``."""
+    return [f for f in builtin_background_files() if _pool_holds_out(f)]
+
+
+def _pool_holds_out(photo: Path) -> bool:
     from .backgrounds import group_key, is_heldout  # backgrounds imports this module
 
-    files = builtin_background_files()
-    return [f for f in files if not is_heldout(group_key("scikit-image", f"skimage/data/{f.name}"))]
+    return is_heldout(group_key("scikit-image", f"skimage/data/{photo.name}"))
 
 
 def background_files(spec: str) -> list[Path]:
     """Background image files of ``builtin``, ``builtin-train`` (:func:`builtin_training_files`),
-    ``none`` (empty list) or a directory."""
+    ``builtin-heldout`` (:func:`builtin_heldout_files`), ``none`` (empty list) or a directory."""
     if spec == "none":
         return []
     if spec == "builtin":
         return builtin_background_files()
     if spec == "builtin-train":
         return builtin_training_files()
+    if spec == "builtin-heldout":
+        return builtin_heldout_files()
     root = Path(spec).expanduser()
     if not root.is_dir():
-        raise FileNotFoundError(f"--backgrounds {spec}: not a directory (or 'builtin' / 'builtin-train' / 'none')")
+        raise FileNotFoundError(
+            f"--backgrounds {spec}: not a directory (or 'builtin' / 'builtin-train' / 'builtin-heldout' / 'none')"
+        )
     if (root / "manifest.json").is_file() and (root / "train").is_dir() and (root / "heldout").is_dir():
         # a pool from `kpn backgrounds fetch`: taking all of it would mix held-out photos into training
         raise ValueError(f"--backgrounds {spec}: a background pool; use {root / 'train'} or {root / 'heldout'}")

@@ -186,3 +186,5 @@ def test_builtin_training_photos_leave_out_the_pools_held_out_ones(pool):
     train = {p.name for p in background_files("builtin-train")}
     assert train and not train & held
     assert {p.name for p in background_files("builtin")} - train == held & {p.name for p in background_files("builtin")}
+    heldout = {p.name for p in background_files("builtin-heldout")}  # the demo's backgrounds
+    assert heldout and heldout == held & {p.name for p in background_files("builtin")} and not heldout & train

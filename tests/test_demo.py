@@ -14,7 +14,9 @@ from kpn_core.render import RenderConfig
 
 @pytest.mark.slow
 def test_demo_writes_its_pictures_and_numbers(tmp_path, monkeypatch, capsys):
-    small = RenderConfig(category="car", models=2, pairs_per_model=2, size=64, seed=7, backgrounds="none", preview=True)
+    small = RenderConfig(
+        category="car", models=2, pairs_per_model=2, size=64, seed=7, backgrounds="builtin-heldout", preview=True
+    )
     monkeypatch.setattr(demo, "DEMO_RENDER", small)
     assert demo.SHIPPED_MODEL.is_file()
     assert demo.main(["--out", str(tmp_path / "demo")]) == 0

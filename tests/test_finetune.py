@@ -19,7 +19,9 @@ from kpn_core.finetune import adapt_batchnorm, finetune, finetune_config
 from kpn_core.model import KeypointNet
 from kpn_core.train import train
 
-DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "kpn_core" / "models" / "default.safetensors"
+# The 32 px model trained on black (shipped before the 64 px photo model): the learning test's
+# base, four times cheaper per step than the shipped default and measured with it (below).
+BASE_MODEL = Path(__file__).resolve().parents[1] / "kpn_core" / "models" / "car32-black.safetensors"
 
 
 def as_sfm_labels(src: Path, out: Path) -> Path:
@@ -132,7 +134,7 @@ def test_adapt_batchnorm_changes_only_batchnorm_statistics(base, tmp_path):
     assert not any(k.startswith("onet.") for k in changed)
 
 
-# The learning test's bar: fine-tuning the shipped model on a wider field of view, relabelled as SfM
+# The learning test's bar: fine-tuning the 32 px base model on a wider field of view, relabelled as SfM
 # labels, cuts the held-out median and mean rotation errors by at least this much. Measured with the
 # O-Net frozen: median 30.4 -> 22.7 deg (25 %) in 200 steps; mean cut 9-14 % (the flips stay), which is
 # why the default votes the flags (docs/training.md: 48 % / 57 % cut in benchmarks/finetune.py).
@@ -151,9 +153,9 @@ def test_finetuning_on_sfm_style_labels_cuts_the_held_out_error(tmp_path):
                              fov_deg=24.0, backgrounds="none", progress=False, **PLAIN_LOOK)
         sets[split] = relabel_as_sfm(raw, tmp_path / f"{split}_sfm", seed=seed)
     assert load_dataset(sets["val"]).meta["source"] == "sfm" and not load_dataset(sets["val"]).canonical_frame
-    cfg = finetune_config(DEFAULT_MODEL, steps=200, batch_size=8, num_workers=0, val_every=200, checkpoint_every=200,
+    cfg = finetune_config(BASE_MODEL, steps=200, batch_size=8, num_workers=0, val_every=200, checkpoint_every=200,
                           val_pairs=96)
-    result = finetune(DEFAULT_MODEL, sets["train"], tmp_path / "ft", val_dir=sets["val"], cfg=cfg, progress=False,
+    result = finetune(BASE_MODEL, sets["train"], tmp_path / "ft", val_dir=sets["val"], cfg=cfg, progress=False,
                       threads=2)
     first, last = result.val_history[0], result.val_history[-1]
     assert first["step"] == 0 and last["step"] == cfg.steps
