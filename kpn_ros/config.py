@@ -60,7 +60,7 @@ PARAMETERS: tuple[Param, ...] = (
     Param("precision", DEFAULT_PRECISION, "inference path of kpn_core.fast: " + ", ".join(PRECISIONS),
           choices=PRECISIONS),
     Param("onet_mirror", False, "orientation flag from the O-Net's points averaged with the mirrored crop's: "
-          "fewer flipped poses, twice the O-Net's cost (not with precision onnx)"),
+          "fewer flips from a noisy O-Net, twice its cost (not with precision onnx; docs/usage.md)"),
     Param("num_threads", 0, "torch CPU threads; 0: torch's default with one worker, the cores shared out "
           "between several"),
     Param("workers", 1, "frames processed at once, each on its own thread, outputs in input order "

@@ -45,7 +45,7 @@ def add_inference_flags(p: argparse.ArgumentParser, precision: str, batch: int, 
         "--onet-mirror",
         action="store_true",
         help="orientation flag from the O-Net's points averaged with the mirrored image's: fewer flipped "
-        "(about 180 deg wrong) views, twice the O-Net's cost (not with --precision onnx)",
+        "(about 180 deg wrong) views where the O-Net is noisy, twice its cost (not with --precision onnx)",
     )
 
 

@@ -9,8 +9,8 @@
     device: "cpu"
     # inference path of kpn_core.fast: auto, fp32, fp32-fast, bf16, onnx
     precision: "auto"
-    # orientation flag from the O-Net's points averaged with the mirrored crop's: fewer flipped poses, twice the
-    # O-Net's cost (not with precision onnx)
+    # orientation flag from the O-Net's points averaged with the mirrored crop's: fewer flips from a noisy
+    # O-Net, twice its cost (not with precision onnx; docs/usage.md)
     onet_mirror: false
     # torch CPU threads; 0: torch's default with one worker, the cores shared out between several
     num_threads: 0
