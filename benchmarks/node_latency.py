@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/node_latency.py                    # shipped model, 30 Hz, 20 s
     .venv/bin/python benchmarks/node_latency.py --model runs/cars/model --precision bf16
     .venv/bin/python benchmarks/node_latency.py --untrained paper  # speed only: random weights
-    .venv/bin/python benchmarks/node_latency.py --workers 1,2      # one worker against two, in one run
+    .venv/bin/python benchmarks/node_latency.py --workers 1,2      # one worker, then two, in one run
 
 Starts the node (``python -m kpn_ros.keypoint_node``) as a subprocess on a private
 ROS domain (localhost, UDPv4), publishes camera frames (``--size``, ``--encoding``)
@@ -79,8 +79,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--num-threads", type=int, default=0, help="torch threads in the node (0: the node's default)")
     p.add_argument(
         "--workers",
-        default="1",
-        help="the node's workers parameter; a comma-separated list (e.g. 1,2) runs the node once per value",
+        default=str(default_values()["workers"]),
+        help="the node's workers parameter (default: the node's); a comma-separated list (e.g. 1,2) runs the "
+        "node once per value",
     )
     p.add_argument("--rate", type=float, default=30.0, help="publishing rate, Hz")
     p.add_argument("--duration", type=float, default=20.0, help="measured seconds")

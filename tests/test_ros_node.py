@@ -279,7 +279,7 @@ def nodes(pip_prefix, model_path, dds_env, tmp_path_factory):
     params = model_path.parent / "params.yaml"  # a parameter file, as launch files pass them
     params.write_text(
         f"/**:\n  ros__parameters:\n    model: {model_path}\n    reference: first\n"
-        "    min_confidence: 0.0\n    onet_mirror: true\n    image_qos:\n      depth: 2\n"
+        "    min_confidence: 0.0\n    onet_mirror: true\n    workers: 1\n    image_qos:\n      depth: 2\n"
     )
     remapped = start_node(
         pip_prefix,
@@ -440,7 +440,7 @@ def test_keypoints_pose_markers_and_debug_image_for_each_frame(client, nodes):
 
 def test_a_burst_leaves_in_stamp_order_from_several_workers(client, nodes):
     assert "2 worker(s) of 1 thread(s)" in node_output(nodes["default"])  # -p workers:=2 on 2 cores
-    assert "1 worker(s)" in node_output(nodes["remapped"])  # the default
+    assert "1 worker(s)" in node_output(nodes["remapped"])  # workers: 1 in its parameter file
     pub = client.node.create_publisher(Image, "/image", 10)
     kps = client.listen(PointCloud2, "/keypoints")
     poses = client.listen(PoseWithCovarianceStamped, "/relative_pose")

@@ -14,9 +14,9 @@
     onet_mirror: false
     # torch CPU threads; 0: torch's default with one worker, the cores shared out between several
     num_threads: 0
-    # frames processed at once, each on its own thread, outputs in input order (more than 1 pays where cores are
-    # spare; docs/ros.md, Benchmark)
-    workers: 1
+    # frames processed at once, each on its own thread, outputs in input order (2: the shipped 64 px model keeps
+    # up with 30 Hz on 2 cores; docs/ros.md, Benchmark)
+    workers: 2
     # object region given to the network: center (largest centred square), full (whole frame, resized without
     # keeping the aspect ratio) or x0,y0,w,h in input pixels
     crop: "center"
