@@ -192,7 +192,7 @@ class KeypointNode(LifecycleNode):
             topic = image_topic
             self._inputs = [self.create_subscription(Image, "image", lambda m: self._enqueue("image", m), **sub)]
         self._inputs.append(self.create_subscription(CameraInfo, "camera_info", self._on_camera_info, **sub))
-        self._slot, self._in_order = LatestSlot(), InOrder()
+        self._slot, self._in_order = LatestSlot(self._num_workers), InOrder()  # a frame may wait per worker
         self._workers = [
             threading.Thread(target=self._work, args=(self._slot, self._in_order), name=f"kpn_inference_{i}",
                              daemon=True)

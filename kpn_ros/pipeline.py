@@ -1,18 +1,19 @@
 """The node's moving parts that need no ROS graph: the newest-frame slot, the stamp
 order gate, the reference keypoints of ``relative_pose`` and the covariances it publishes.
 
-Frames go through a one-element slot: the subscription callback puts the newest
-message there (replacing, and counting as dropped, one the worker has not taken
-yet) and the worker thread takes it. So when frames come faster than the model,
-the worker always runs on the newest one and latency stays bounded by one
-inference instead of growing with a queue. Several workers may take from the slot
-(``workers`` parameter): each take is numbered, and :class:`InOrder` lets their
-outputs leave in that order.
+Frames go through a small slot: the subscription callback puts the newest message
+there (pushing out, and counting as dropped, the oldest one no worker has taken yet
+when it is full) and the workers take from it. So when frames come faster than the
+model, the workers run on the newest ones and latency stays bounded by one inference
+per worker instead of growing with a queue. With several workers (``workers``
+parameter; the slot then holds as many frames) each take is numbered, and
+:class:`InOrder` lets their outputs leave in that order.
 """
 from __future__ import annotations
 
 import contextlib
 import threading
+from collections import deque
 from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Generic, TypeVar
@@ -26,44 +27,48 @@ T = TypeVar("T")
 
 
 class LatestSlot(Generic[T]):
-    """A thread-safe slot holding only the newest item."""
+    """A thread-safe slot holding only the newest ``capacity`` items.
 
-    def __init__(self) -> None:
-        self._item: T | None = None
+    With one worker, capacity 1: the worker always gets the newest frame. With several,
+    capacity = workers lets a frame wait while every worker is busy, instead of being
+    replaced by the next arrival; the frames kept are taken oldest first (in stamp order).
+    """
+
+    def __init__(self, capacity: int = 1) -> None:
+        if capacity < 1:
+            raise ValueError(f"LatestSlot capacity must be at least 1, got {capacity}")
+        self._items: deque[T] = deque(maxlen=capacity)
         self._cond = threading.Condition()
         self._closed = False
         self._taken = 0
 
     def put(self, item: T) -> bool:
-        """Store ``item``; True when it replaced one nobody had taken (a dropped frame)."""
+        """Store ``item``; True when that pushed out one nobody had taken (a dropped frame)."""
         with self._cond:
-            replaced = self._item is not None
-            self._item = item
+            dropped = len(self._items) == self._items.maxlen
+            self._items.append(item)
             self._cond.notify()
-        return replaced
+        return dropped
 
     def take(self, timeout: float | None = None) -> T | None:
-        """The newest item (removing it), waiting up to ``timeout`` s; None on timeout or close."""
-        with self._cond:
-            self._cond.wait_for(lambda: self._item is not None or self._closed, timeout=timeout)
-            item, self._item = self._item, None
-            return item
+        """The oldest item kept (removing it), waiting up to ``timeout`` s; None on timeout or close."""
+        taken = self.take_numbered(timeout)
+        return None if taken is None else taken[1]
 
     def take_numbered(self, timeout: float | None = None) -> tuple[int, T] | None:
         """Like :meth:`take`, with the item's take number (0, 1, 2, ... in the order taken)."""
         with self._cond:
-            self._cond.wait_for(lambda: self._item is not None or self._closed, timeout=timeout)
-            if self._item is None:
+            self._cond.wait_for(lambda: bool(self._items) or self._closed, timeout=timeout)
+            if self._closed or not self._items:
                 return None
-            item, self._item = self._item, None
             number, self._taken = self._taken, self._taken + 1
-            return number, item
+            return number, self._items.popleft()
 
     def close(self) -> None:
         """Wake every waiting :meth:`take` (they return None from then on)."""
         with self._cond:
             self._closed = True
-            self._item = None
+            self._items.clear()
             self._cond.notify_all()
 
     @property

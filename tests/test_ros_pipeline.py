@@ -185,6 +185,19 @@ def test_take_numbered_counts_takes_not_puts():
     assert slot.take_numbered(timeout=0) == (1, "c")
 
 
+def test_a_slot_for_two_workers_keeps_the_two_newest_and_gives_the_oldest_first():
+    slot: LatestSlot[int] = LatestSlot(capacity=2)
+    assert [slot.put(i) for i in (1, 2, 3)] == [False, False, True]  # 3 pushed out 1
+    assert slot.take_numbered(timeout=0) == (0, 2)  # oldest kept first: stamps stay in order
+    assert slot.put(4) is False  # room for one again
+    assert [slot.take(timeout=0), slot.take(timeout=0), slot.take(timeout=0)] == [3, 4, None]
+    slot.put(5)
+    slot.close()
+    assert slot.take(timeout=0) is None  # closed: nothing more, even what was kept
+    with pytest.raises(ValueError, match="capacity must be at least 1"):
+        LatestSlot(capacity=0)
+
+
 def test_in_order_runs_sections_in_number_order_whatever_order_work_ends():
     in_order = InOrder()
     ran: list[int] = []
