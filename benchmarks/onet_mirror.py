@@ -24,12 +24,17 @@ from kpn_core.checkpoint import load_model
 from kpn_core.data import load_view
 from kpn_core.dataset import load_dataset
 from kpn_core.geometry import orientation_flag
+from kpn_core.model import flag_from_onet_uv, mirror_averaged_uv
 
 
-def margins(onet: torch.nn.Module, images: torch.Tensor, batch: int = 64) -> np.ndarray:
-    """(B,) O-Net margins u_front - u_back of (B, 3, S, S) images."""
+def onet_uv(onet: torch.nn.Module, images: torch.Tensor, batch: int = 64) -> torch.Tensor:
+    """(B, 2, 2) O-Net front/back pixels of (B, 3, S, S) images."""
     with torch.inference_mode():
-        uv = torch.cat([onet(images[i : i + batch])["uv"] for i in range(0, len(images), batch)])
+        return torch.cat([onet(images[i : i + batch])["uv"] for i in range(0, len(images), batch)])
+
+
+def margins(uv: torch.Tensor) -> np.ndarray:
+    """(B,) margins u_front - u_back."""
     return (uv[:, 0, 0] - uv[:, 1, 0]).numpy()
 
 
@@ -40,8 +45,10 @@ def mirror_report(model, data: str) -> dict:
     views = [load_view(ds.views[v], model.cfg.image_size) for v in sorted(ds.views)]
     images = torch.stack([v["image"] for v in views])
     true = np.array([int(orientation_flag(v["cam_from_world"].double(), v["K"].double())) for v in views])
-    m_plain, m_mirror = margins(model.onet, images), margins(model.onet, images.flip(-1))
-    plain, mirrored, averaged = m_plain > 0, m_mirror < 0, (m_plain - m_mirror) > 0
+    uv, uv_mirror = onet_uv(model.onet, images), onet_uv(model.onet, images.flip(-1))
+    m_plain, m_mirror = margins(uv), margins(uv_mirror)
+    averaged = flag_from_onet_uv(mirror_averaged_uv(uv, uv_mirror, images.shape[-1])).numpy() > 0  # the library's
+    plain, mirrored = m_plain > 0, m_mirror < 0
     agree = plain == mirrored
     small = np.abs(m_plain) <= np.percentile(np.abs(m_plain), 20)
     return {

@@ -32,7 +32,15 @@ from torch import Tensor, nn
 from torch.nn.utils.fusion import fuse_conv_bn_weights
 
 from .geometry import pixel_grid
-from .model import DilatedBackbone, KeypointNet, OrientationNet, expected_uv, mirror_averaged_onet_uv, spatial_softmax
+from .model import (
+    DilatedBackbone,
+    KeypointNet,
+    OrientationNet,
+    expected_uv,
+    flag_from_onet_uv,
+    mirror_averaged_onet_uv,
+    spatial_softmax,
+)
 from .photos import CALIBRATION_PHOTOS, sample_photos
 
 logger = logging.getLogger(__name__)
@@ -347,7 +355,7 @@ class FastKeypointNet(nn.Module):
             if len(idx):
                 check = self._onet_uv(self.onet_check, images[idx].contiguous(memory_format=torch.channels_last))
                 uv = uv.index_put((idx,), check)
-        return (uv[:, 0, 0] > uv[:, 1, 0]).float(), uv
+        return flag_from_onet_uv(uv), uv
 
     def _onet_uv(self, onet: nn.Module, x: Tensor) -> Tensor:
         """(B, 2, 2) front/back pixels of ``onet``, mirror-averaged with ``onet_mirror``."""

@@ -18,7 +18,7 @@ from torch.utils.data import DataLoader
 
 from .data import PairDataset, to_device
 from .geometry import invert_rigid, procrustes, rotation_distance, transform_points, unproject
-from .model import KeypointNet, forward_pair
+from .model import KeypointNet, flag_from_onet_uv, forward_pair
 
 ACCURACY_THRESHOLDS_DEG = (5.0, 15.0, 30.0)
 AUC_THRESHOLDS_DEG = (5.0, 10.0, 30.0)
@@ -149,7 +149,7 @@ def flag_accuracy(onet_uv: Tensor, flag: Tensor) -> Tensor:
     Returns:
         () float in [0, 1].
     """
-    return ((onet_uv[:, 0, 0] > onet_uv[:, 1, 0]).float() == flag).float().mean()
+    return (flag_from_onet_uv(onet_uv) == flag).float().mean()
 
 
 @torch.no_grad()

@@ -84,8 +84,14 @@ class OrientationNet(nn.Module):
         """
         prob = spatial_softmax(self.head(self.backbone(image)))
         uv = expected_uv(prob)
-        flag = (uv[:, 0, 0] > uv[:, 1, 0]).float().detach()
+        flag = flag_from_onet_uv(uv).detach()
         return {"uv": uv, "prob": prob, "flag": flag}
+
+
+def flag_from_onet_uv(uv: Tensor) -> Tensor:
+    """(B,) float 0/1 orientation flags of (B, 2, 2) O-Net front/back pixels: 1 where the front
+    projects right of the back (the definition of :func:`kpn_core.geometry.orientation_flag`)."""
+    return (uv[:, 0, 0] > uv[:, 1, 0]).float()
 
 
 def mirror_averaged_uv(uv: Tensor, uv_mirrored: Tensor, width: int) -> Tensor:
@@ -95,8 +101,8 @@ def mirror_averaged_uv(uv: Tensor, uv_mirrored: Tensor, width: int) -> Tensor:
     original image (``u -> width - 1 - u``, pixel centres at integers), estimate the
     original's. The flag of the mean, ``u_front > u_back``, is the sign of
     ``m(x) - m(mirror(x))`` with ``m = u_front - u_back``, so the mirror image of an input
-    gets exactly the opposite flag (benchmarks/onet_mirror.py: 3-4 points of flag accuracy
-    on held-out photo renders, for twice the O-Net's cost).
+    gets exactly the opposite flag. What it buys depends on how noisy the O-Net is
+    (benchmarks/onet_mirror.py; docs/results.md); it costs a second O-Net pass.
 
     Args:
         uv: (B, 2, 2) front and back (u, v) of the images.
@@ -157,7 +163,7 @@ class KeypointNet(nn.Module):
         if self.onet is None:
             raise ValueError("mirror averaging needs a model with an O-Net")
         uv = mirror_averaged_onet_uv(lambda x: self.onet(x)["uv"], image)
-        flag = (uv[:, 0, 0] > uv[:, 1, 0]).float()
+        flag = flag_from_onet_uv(uv)
         return {**self.keypoints(image, flag), "flag": flag, "onet_uv": uv}
 
     def forward(self, image: Tensor, flag: Tensor | None = None) -> dict[str, Tensor]:
