@@ -14,6 +14,7 @@ Consumers call :func:`load_dataset`, which validates every record and raises
 :class:`DatasetError` naming the file and line; the image files' own checks are
 kpn_core.image_files.
 """
+
 from __future__ import annotations
 
 import json
@@ -109,16 +110,24 @@ def _matrix(value: Any, shape: tuple[int, int], what: str, where: str) -> np.nda
     return arr
 
 
+_EYE3, _LAST_ROW = np.eye(3), np.array([0.0, 0.0, 0.0, 1.0])
+
+
+def _off(a: np.ndarray, b: Any) -> float:
+    """Largest absolute difference (np.allclose is ten times slower on 3x3 matrices)."""
+    return float(np.abs(a - b).max())
+
+
 def _check_rigid(T: np.ndarray, where: str) -> None:
     R = T[:3, :3]
-    if not np.allclose(R @ R.T, np.eye(3), atol=1e-4) or np.linalg.det(R) < 0:
+    if _off(R @ R.T, _EYE3) > 1e-4 or np.linalg.det(R) < 0:
         raise DatasetError(f"{where}: cam_from_world[:3, :3] is not a rotation matrix")
-    if not np.allclose(T[3], [0, 0, 0, 1]):
+    if _off(T[3], _LAST_ROW) > 1e-5:
         raise DatasetError(f"{where}: cam_from_world's last row must be [0, 0, 0, 1]")
 
 
 def _check_K(K: np.ndarray, where: str) -> None:
-    if K[0, 0] <= 0 or K[1, 1] <= 0 or not np.allclose(K[2], [0, 0, 1]) or K[1, 0] != 0:
+    if K[0, 0] <= 0 or K[1, 1] <= 0 or _off(K[2], _LAST_ROW[1:]) > 1e-5 or K[1, 0] != 0:
         raise DatasetError(f"{where}: K must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0")
 
 
@@ -138,25 +147,32 @@ def _read_jsonl(path: Path) -> Iterable[tuple[int, dict]]:
             yield lineno, record
 
 
-def _confined(root: Path, rel: Any, what: str, where: str) -> Path:
+def _confined(root: Path, rel: Any, what: str, where: str, real_root: str | None = None) -> Path:
     """``root / rel`` if it names a file inside the dataset folder, symlinks resolved.
 
     Absolute paths, ``..`` escapes and symlinks leading out of ``root`` are refused:
     a dataset is a folder, and a consumer must never read (train on, or copy into a
-    report) a file outside it because a record said so.
+    report) a file outside it because a record said so. ``real_root`` is
+    ``os.path.realpath(root)`` when the caller has it (a dataset's records share it).
     """
     if not isinstance(rel, str) or not rel:
         raise DatasetError(f"{where}: {what} must be a non-empty relative path, got {rel!r}")
     if os.path.isabs(rel):
         raise DatasetError(f"{where}: {what} path {rel!r} is absolute; paths must be relative to the dataset folder")
     path = root / rel
-    real_root = os.path.realpath(root)
+    real_root = os.path.realpath(root) if real_root is None else real_root
+    parts = rel.split("/")
+    inside = real_root
+    for part in parts:  # usually no part is a link or "..": then root/rel is inside, and resolving it is not needed
+        inside = os.path.join(inside, part)
+        if part == ".." or os.path.islink(inside):
+            break
+    else:
+        return path
     real = os.path.realpath(path)
     if os.path.commonpath([real_root, real]) != real_root:
         raise DatasetError(f"{where}: {what} path {rel!r} resolves outside the dataset folder {root} (to {real})")
     return path
-
-
 
 
 def _check_image_files(views: dict[str, View], sources: dict[str, str], size: tuple[int, int]) -> None:
@@ -203,8 +219,15 @@ def validate_meta(meta: Any, where: str) -> dict:
     return meta
 
 
-def parse_view(record: dict, root: Path, where: str, n_landmarks: int | None, check_files: bool = True) -> View:
-    """Validate one views.jsonl record and turn it into a :class:`View`."""
+def parse_view(
+    record: dict,
+    root: Path,
+    where: str,
+    n_landmarks: int | None,
+    check_files: bool = True,
+    real_root: str | None = None,
+) -> View:
+    """Validate one views.jsonl record and turn it into a :class:`View` (``real_root``: see :func:`_confined`)."""
     for key in VIEW_KEYS:
         if key not in record:
             raise DatasetError(f"{where}: missing key {key!r}")
@@ -214,8 +237,8 @@ def parse_view(record: dict, root: Path, where: str, n_landmarks: int | None, ch
     _check_K(K, where)
     T = _matrix(record["cam_from_world"], (4, 4), "cam_from_world", where)
     _check_rigid(T, where)
-    image = _confined(root, record["image"], "image", where)
-    mask = None if record["mask"] is None else _confined(root, record["mask"], "mask", where)
+    image = _confined(root, record["image"], "image", where, real_root)
+    mask = None if record["mask"] is None else _confined(root, record["mask"], "mask", where, real_root)
     if check_files:
         for p, what in ((image, "image"), (mask, "mask")):
             if p is not None and not p.is_file():
@@ -260,9 +283,10 @@ def load_dataset(root: str | os.PathLike, check_files: bool = True) -> Dataset:
     views: dict[str, View] = {}
     sources: dict[str, str] = {}
     views_path = root / "views.jsonl"
+    real_root = os.path.realpath(root)
     for lineno, record in _read_jsonl(views_path):
         where = f"{views_path}:{lineno}"
-        view = parse_view(record, root, where, n_lm, check_files)
+        view = parse_view(record, root, where, n_lm, check_files, real_root)
         if view.id in views:
             raise DatasetError(f"{where}: duplicate view id {view.id!r}")
         views[view.id] = view
@@ -288,4 +312,3 @@ def load_dataset(root: str | os.PathLike, check_files: bool = True) -> Dataset:
             raise DatasetError(f"{where}: pair joins views of different objects ({a.object!r}, {b.object!r})")
         pairs.append((a.id, b.id))
     return Dataset(root, meta, views, pairs)
-

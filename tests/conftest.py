@@ -2,15 +2,31 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
+import torch
 from helpers import render_tiny, write_tiny_dataset
 
 # The modules that take longest (a learning test, a fresh-venv install, real SfM), measured on
 # the 2-core machine. `make test` runs two pytest-xdist workers, one module each at a time
 # (--dist loadfile); handing these out first keeps one long module from starting last.
 LONGEST_FIRST = ("test_train.py", "test_packaging.py", "test_sfm_real.py", "test_finetune.py", "test_ros_node.py")
+
+
+def pytest_configure(config):
+    """Under `make test` the two xdist workers share the 2 cores: one compute thread each.
+
+    torch's default (a thread per core in each worker) oversubscribes the cores, and OpenMP
+    threads that wait on each other at every op run several times slower: the fine-tuning
+    learning test took 64 s alone and 279 s next to the training test. Subprocesses (CLIs,
+    nodes) inherit the setting through OMP_NUM_THREADS; a test that asks for a thread count
+    itself still gets it.
+    """
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        os.environ["OMP_NUM_THREADS"] = "1"
+        torch.set_num_threads(1)
 
 
 def pytest_collection_modifyitems(config, items):

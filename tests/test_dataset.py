@@ -125,3 +125,23 @@ def test_overwrite_replaces_only_when_complete(tmp_path):
     with pytest.raises(RuntimeError), DatasetWriter(out, META, overwrite=True):
         raise RuntimeError("interrupted")
     assert len(load_dataset(out).views) == 3  # the old dataset is untouched
+
+
+def test_symlinks_inside_the_folder_are_followed_and_out_of_it_refused(tmp_path):
+    """A dataset reached through a linked folder loads; a linked sub-folder is resolved, and
+    loads only if it stays inside (load_dataset skips resolving paths without links)."""
+    root = write_small(tmp_path / "ds")
+    (tmp_path / "via").symlink_to(root)
+    assert len(load_dataset(tmp_path / "via").views) == 3
+
+    (root / "images").rename(root / "stored")
+    (root / "images").symlink_to(root / "stored")  # inside: fine
+    assert load_dataset(root).views["v0"].image == root / "images" / "0.png"
+
+    outside = tmp_path / "outside"
+    (root / "stored").rename(outside)
+    (root / "images").unlink()
+    (root / "images").symlink_to(outside)
+    with pytest.raises(DatasetError, match=r"views\.jsonl:1: image path 'images/0.png' resolves outside"):
+        load_dataset(root)
+

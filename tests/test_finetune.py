@@ -138,6 +138,10 @@ def test_adapt_batchnorm_changes_only_batchnorm_statistics(base, tmp_path):
 # labels, cuts the held-out median and mean rotation errors by at least this much. Measured with the
 # O-Net frozen: median 30.4 -> 22.7 deg (25 %) in 200 steps; mean cut 9-14 % (the flips stay), which is
 # why the default votes the flags (docs/training.md: 48 % / 57 % cut in benchmarks/finetune.py).
+# With the vote (this test's data, held-out median / mean every 40 steps): 25.6 / 59.6 at step 0,
+# 14.2 / 46.8, 12.1 / 42.6, 10.7 / 38.4 at 120 (cuts 58 % / 36 %), 9.5 / 34.1, 9.8 / 36.2 at 200:
+# FINETUNE_STEPS = 120 keeps both cuts about twice the bar at 60 % of the time.
+FINETUNE_STEPS = 120
 MIN_MEDIAN_CUT = 0.15
 MIN_MEAN_CUT = 0.2
 
@@ -153,10 +157,10 @@ def test_finetuning_on_sfm_style_labels_cuts_the_held_out_error(tmp_path):
                              fov_deg=24.0, backgrounds="none", progress=False, **PLAIN_LOOK)
         sets[split] = relabel_as_sfm(raw, tmp_path / f"{split}_sfm", seed=seed)
     assert load_dataset(sets["val"]).meta["source"] == "sfm" and not load_dataset(sets["val"]).canonical_frame
-    cfg = finetune_config(BASE_MODEL, steps=200, batch_size=8, num_workers=0, val_every=200, checkpoint_every=200,
-                          val_pairs=96)
+    cfg = finetune_config(BASE_MODEL, steps=FINETUNE_STEPS, batch_size=8, num_workers=0, val_every=FINETUNE_STEPS,
+                          checkpoint_every=FINETUNE_STEPS, val_pairs=96)
     result = finetune(BASE_MODEL, sets["train"], tmp_path / "ft", val_dir=sets["val"], cfg=cfg, progress=False,
-                      threads=2)
+                      threads=1)
     first, last = result.val_history[0], result.val_history[-1]
     assert first["step"] == 0 and last["step"] == cfg.steps
     print(f"held-out median {first['median_deg']:.1f} -> {last['median_deg']:.1f} deg, "

@@ -196,7 +196,8 @@ def test_castel_with_masks_matches_the_depth_reference_and_without_is_refused(ca
     seq = castel_seq
     obj_masks = castel.object_masks(seq)
     pairs = list(combinations(range(len(seq.names)), 2))
-    ref, info = castel.reference_motion(seq, pairs)
+    # Every 4th depth pixel (the default is every 3rd): 2.3x faster, within 0.03 deg median (0.13 max) of it
+    ref, info = castel.reference_motion(seq, pairs, step=4)
     assert max(i["rmse_m"] for i in info.values()) < 1.5e-3  # the reference fits the depth to the sensor's noise
     true_deg = [np.degrees(Rotation.from_matrix(T[:3, :3]).magnitude()) for T in ref.values()]
     assert np.median(true_deg) > 3.0  # the object really turned
