@@ -141,6 +141,26 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def cpu_snapshot(pid: int) -> tuple[float, ...] | None:
+    """(machine busy, steal, idle, node process, this process) CPU seconds so far; None off Linux.
+
+    From /proc/stat (all cores together) and /proc/PID/stat: the difference of two snapshots
+    says how much of the machine the node and the camera client used, and how much the
+    hypervisor took (steal), over the measured window.
+    """
+    try:
+        tick = os.sysconf("SC_CLK_TCK")
+        with open("/proc/stat") as f:
+            user, nice, system, idle, iowait, irq, softirq, steal = (int(v) for v in f.readline().split()[1:9])
+        with open(f"/proc/{pid}/stat") as f:
+            utime, stime = (int(v) for v in f.read().rsplit(")", 1)[1].split()[11:13])
+    except (OSError, ValueError):
+        return None
+    me = os.times()
+    busy = user + nice + system + irq + softirq
+    return busy / tick, steal / tick, (idle + iowait) / tick, (utime + stime) / tick, me.user + me.system
+
+
 def measure(args: argparse.Namespace, model: Path, workers: int) -> float | None:
     """Run the node with ``workers``, print its table; the output rate (Hz), None on failure."""
     width, height = (int(v) for v in args.size.lower().split("x"))
@@ -225,14 +245,17 @@ def measure(args: argparse.Namespace, model: Path, workers: int) -> float | None
         period = 1.0 / args.rate
         t_start = time.time()
         t_measure, t_end = t_start + args.warmup, t_start + args.warmup + args.duration
-        k = 0
+        k, cpu_start = 0, None
         while True:  # a fixed schedule: a late publish does not shift later ones
             target = t_start + k * period
             if target >= t_end:
                 break
+            if cpu_start is None and target >= t_measure:
+                cpu_start = cpu_snapshot(node.pid)
             time.sleep(max(0.0, target - time.time()))
             publish()
             k += 1
+        cpu_end = cpu_snapshot(node.pid)
         time.sleep(1.0)  # let the last outputs arrive
     finally:
         executor.shutdown()
@@ -278,6 +301,16 @@ def measure(args: argparse.Namespace, model: Path, workers: int) -> float | None
                 "node: received/dropped",
                 f"{d['frames_received']} / {d['frames_dropped']} (whole run; the rest "
                 f"were replaced in DDS's depth-{depth} reader)",
+            )
+        )
+    if cpu_start is not None and cpu_end is not None:
+        busy, steal, idle, in_node, in_client = (b - a for a, b in zip(cpu_start, cpu_end, strict=True))
+        cores = (busy + steal + idle) / args.duration
+        rows.append(
+            (
+                "CPU (cores)",
+                f"node {in_node / args.duration:.2f}, camera client {in_client / args.duration:.2f}, machine busy "
+                f"{busy / args.duration:.2f} of {cores:.1f}, steal {steal / args.duration:.2f}",
             )
         )
     for name, value in rows:
