@@ -18,11 +18,11 @@ LONGEST_FIRST = ("test_train.py", "test_packaging.py", "test_sfm_real.py", "test
 def pytest_configure(config):
     """Under `make test` the two xdist workers share the 2 cores: one compute thread each.
 
-    torch's default (a thread per core in each worker) oversubscribes the cores, and OpenMP
-    threads that wait on each other at every op run several times slower: the fine-tuning
-    learning test took 64 s alone and 279 s next to the training test. Subprocesses (CLIs,
-    nodes) inherit the setting through OMP_NUM_THREADS; a test that asks for a thread count
-    itself still gets it.
+    torch's default (a thread per core in each worker) would put four compute threads on two
+    cores, and OpenMP threads that wait on each other at every op lose the most from that
+    (without OMP_WAIT_POLICY=PASSIVE, the fine-tuning learning test took 64 s alone and 279 s
+    next to the training test). Subprocesses (CLIs, nodes) inherit the setting through
+    OMP_NUM_THREADS; a test that asks for a thread count itself still gets it.
     """
     if os.environ.get("PYTEST_XDIST_WORKER"):
         os.environ["OMP_NUM_THREADS"] = "1"
