@@ -38,11 +38,8 @@ def run(cmd: list, cwd: Path, timeout: float = 600, **kw) -> subprocess.Complete
 
 
 PACKAGES = ("kpn_core", "kpn_ros", "sfm_labels")
-EXTRAS_OF = {
-    "kpn_ros": ("ros",),
-    "kpn_core": ("onnx",),
-    "sfm_labels": (),
-}  # what each package may import beyond the base
+# What each package may import beyond the base dependencies.
+EXTRAS_OF = {"kpn_ros": ("ros",), "kpn_core": ("onnx",), "sfm_labels": ()}
 
 
 def normalised(name: str) -> str:
@@ -66,9 +63,9 @@ def installed_by(requirements: list[str]) -> set[str]:
     seen, todo = set(), [Requirement(r) for r in requirements]
     while todo:
         req = todo.pop()
-        if (name := normalised(req.name)) in seen:
+        if (key := (normalised(req.name), frozenset(req.extras))) in seen:
             continue
-        seen.add(name)
+        seen.add(key)
         try:
             deps = importlib.metadata.requires(req.name) or []
         except importlib.metadata.PackageNotFoundError:
@@ -76,7 +73,7 @@ def installed_by(requirements: list[str]) -> set[str]:
         for dep in map(Requirement, deps):
             if dep.marker is None or any(dep.marker.evaluate({"extra": e}) for e in (*req.extras, "")):
                 todo.append(dep)
-    return seen
+    return {name for name, _ in seen}
 
 
 def test_every_third_party_import_is_a_declared_dependency():
