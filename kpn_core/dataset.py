@@ -161,9 +161,9 @@ def _confined(root: Path, rel: Any, what: str, where: str, real_root: str | None
         raise DatasetError(f"{where}: {what} path {rel!r} is absolute; paths must be relative to the dataset folder")
     path = root / rel
     real_root = os.path.realpath(root) if real_root is None else real_root
-    parts = rel.split("/")
+    # Usually no part is a link or "..": then root/rel is inside, and resolving it is not needed.
     inside = real_root
-    for part in parts:  # usually no part is a link or "..": then root/rel is inside, and resolving it is not needed
+    for part in rel.split("/"):
         inside = os.path.join(inside, part)
         if part == ".." or os.path.islink(inside):
             break

@@ -64,7 +64,7 @@ PARAMETERS: tuple[Param, ...] = (
     Param("num_threads", 0, "torch CPU threads; 0: torch's default with one worker, the cores shared out "
           "between several"),
     Param("workers", 2, "frames processed at once, each on its own thread, outputs in input order "
-          "(2: the shipped 64 px model keeps up with 30 Hz on 2 cores; docs/ros.md, Benchmark)"),
+          "(2: the shipped 64 px model gives 29-30 Hz of 30 on 2 cores, one worker 20-28; docs/ros.md)"),
     Param("crop", "center", "object region given to the network: center (largest centred square), "
           "full (whole frame, resized without keeping the aspect ratio) or x0,y0,w,h in input pixels"),
     Param("reference", "previous", "relative_pose is from this frame to the current one: previous | first "

@@ -37,7 +37,6 @@ def run(cmd: list, cwd: Path, timeout: float = 600, **kw) -> subprocess.Complete
     return subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout, **kw)
 
 
-PACKAGES = ("kpn_core", "kpn_ros", "sfm_labels")
 # What each package may import beyond the base dependencies.
 EXTRAS_OF = {"kpn_ros": ("ros",), "kpn_core": ("onnx",), "sfm_labels": ()}
 
@@ -84,7 +83,7 @@ def test_every_third_party_import_is_a_declared_dependency():
     """
     project = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]
     owners = importlib.metadata.packages_distributions()  # top-level module -> distributions
-    local = set(sys.stdlib_module_names) | set(PACKAGES)
+    local = set(sys.stdlib_module_names) | set(EXTRAS_OF)
     missing = []
     for package, extras in EXTRAS_OF.items():
         allowed = installed_by(
