@@ -59,10 +59,13 @@ def pose_covariance(points_a: np.ndarray, T_b_a: np.ndarray, residual_rms: float
         raise ValueError(f"pose_covariance needs at least 3 points, got {n}")
     sigma2 = 3 * n * residual_rms**2 / (3 * n - 6)
     p = a @ np.asarray(T_b_a, np.float64)[:3, :3].T  # (N, 3) rotated points, frame b
-    H = np.zeros((6, 6))
-    for q in p:
-        J = np.hstack([np.eye(3), -_skew(q)])  # d r_i / d (dt, dtheta)
-        H += J.T @ J
+    # sum_i J_i^T J_i in closed form, with [p]_x^T = -[p]_x and [p]_x^T [p]_x = |p|^2 I - p p^T:
+    # [[N I, -[s]_x], [[s]_x, sum_i |p_i|^2 I - p_i p_i^T]], s = sum_i p_i.
+    S = _skew(p.sum(axis=0))
+    H = np.empty((6, 6))
+    H[:3, :3] = n * np.eye(3)
+    H[:3, 3:], H[3:, :3] = -S, S
+    H[3:, 3:] = np.sum(p * p) * np.eye(3) - p.T @ p
     return sigma2 * np.linalg.pinv(H)
 
 

@@ -283,6 +283,26 @@ def test_pose_covariance_matches_monte_carlo():
     np.testing.assert_allclose(corr(cov), corr(mc), atol=0.06)
 
 
+def test_pose_covariance_is_the_inverse_of_the_finite_difference_information():
+    """sigma^2 (J^T J)^-1 with J the residual Jacobian by central differences (SciPy rotations)."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(3)
+    n = 12
+    a = rng.normal(size=(n, 3)) * [1.0, 0.5, 0.3]
+    T = random_rigid(rng)
+
+    def residuals(x):  # x = (dt, dtheta): R = exp([dtheta]_x) R_hat, t = t_hat + dt
+        R = Rotation.from_rotvec(x[3:]).as_matrix() @ T[:3, :3]
+        return (a @ R.T + T[:3, 3] + x[:3]).ravel()
+
+    eps = 1e-6
+    J = np.stack([(residuals(e * eps) - residuals(-e * eps)) / (2 * eps) for e in np.eye(6)], axis=1)  # (3N, 6)
+    rms = 0.03
+    sigma2 = 3 * n * rms**2 / (3 * n - 6)
+    np.testing.assert_allclose(pose_covariance(a, T, rms), sigma2 * np.linalg.inv(J.T @ J), rtol=1e-6, atol=1e-12)
+
+
 # ----------------------------------------------------------------------------- CLI
 
 
