@@ -100,7 +100,15 @@ def main(argv: list[str] | None = None) -> int:
         "--depth",
         type=int,
         default=None,
-        help="history depth of the image publisher and of the node's input (image_qos.depth; default: the node's)",
+        help="history depth of the node's input (image_qos.depth; default: the node's)",
+    )
+    p.add_argument(
+        "--publisher-depth",
+        type=int,
+        default=10,
+        help="history depth of the camera's image publisher (default 10, rclpy's default QoS, as a camera driver "
+        "publishing reliably has; at 1 a frame published late goes out back to back with the next and can be "
+        "replaced in the publisher before it is sent, a loss that is the client's, not the node's)",
     )
     p.add_argument(
         "--transport",
@@ -161,6 +169,29 @@ def cpu_snapshot(pid: int) -> tuple[float, ...] | None:
     return busy / tick, steal / tick, (idle + iowait) / tick, (utime + stime) / tick, me.user + me.system
 
 
+def missing_runs(delivered: list[bool]) -> list[int]:
+    """Lengths of the runs of consecutive False in ``delivered`` (frames in publication order)."""
+    runs, n = [], 0
+    for ok in delivered:
+        if ok:
+            if n:
+                runs.append(n)
+            n = 0
+        else:
+            n += 1
+    return runs + ([n] if n else [])
+
+
+def describe_gaps(delivered: list[bool], period: float) -> str:
+    """'25 in 4 gaps, longest 18 frames (600 ms); 20 in gaps of 3 or more': stalls vs single drops."""
+    runs = missing_runs(delivered)
+    if not runs:
+        return "none"
+    long = sum(r for r in runs if r >= 3)
+    return (f"{sum(runs)} in {len(runs)} gap(s), longest {max(runs)} frames ({max(runs) * period * 1e3:.0f} ms); "
+            f"{long} in gaps of 3 or more")
+
+
 def measure(args: argparse.Namespace, model: Path, workers: int) -> float | None:
     """Run the node with ``workers``, print its table; the output rate (Hz), None on failure."""
     width, height = (int(v) for v in args.size.lower().split("x"))
@@ -201,6 +232,7 @@ def measure(args: argparse.Namespace, model: Path, workers: int) -> float | None
     client = rclpy.create_node("kpn_latency_bench", context=ctx)
     sent: dict[tuple, float] = {}
     received: list[tuple[float, float]] = []  # (stamp, latency)
+    received_keys: set[tuple[int, int]] = set()  # (sec, nanosec) of the stamps received
     diagnostics: list[DiagnosticArray] = []
     lock = threading.Lock()
 
@@ -209,11 +241,12 @@ def measure(args: argparse.Namespace, model: Path, workers: int) -> float | None
         stamp = msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
         with lock:
             received.append((stamp, now - stamp))
+            received_keys.add((msg.header.stamp.sec, msg.header.stamp.nanosec))
 
     client.create_subscription(PointCloud2, "keypoints", on_keypoints, 10)
     client.create_subscription(DiagnosticArray, "/diagnostics", diagnostics.append, 10)
     qos = (
-        QoSProfile(depth=depth, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE)
+        QoSProfile(depth=args.publisher_depth, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE)
         if args.reliability == "reliable"
         else qos_profile_sensor_data
     )
@@ -270,6 +303,8 @@ def measure(args: argparse.Namespace, model: Path, workers: int) -> float | None
     with lock:
         n_in = sum(t_measure <= t < t_end for t in sent.values())
         lat = [(s, dt) for s, dt in received if t_measure <= s < t_end]
+        in_order = sorted(sent.items(), key=lambda kv: kv[1])  # frames in publication order
+        delivered = [key in received_keys for key, t in in_order if t_measure <= t < t_end]
     lat_all = [dt for _, dt in lat]
     thirds = [
         [dt for s, dt in lat if t_measure + i * args.duration / 3 <= s < t_measure + (i + 1) * args.duration / 3]
@@ -280,7 +315,8 @@ def measure(args: argparse.Namespace, model: Path, workers: int) -> float | None
         f"keypoint node latency: model {model.name}, precision {args.precision}, device {args.device}, "
         f"{width}x{height} {args.encoding} at {args.rate:g} Hz for {args.duration:g} s "
         f"(after {args.warmup:g} s warm-up), "
-        f"{args.reliability} depth {depth}, transport {args.transport}, workers {workers}"
+        f"{args.reliability} depth {depth} (publisher {args.publisher_depth}), transport {args.transport}, "
+        f"workers {workers}"
     )
     rows = [
         ("frames in", f"{n_in}"),
@@ -292,6 +328,7 @@ def measure(args: argparse.Namespace, model: Path, workers: int) -> float | None
         ("latency max", f"{max(lat_all) * 1e3 if lat_all else float('nan'):.1f} ms"),
         ("p50 by third", " / ".join(f"{percentile_ms(t, 50):.1f}" for t in thirds) + " ms"),
         ("p95 by third", " / ".join(f"{percentile_ms(t, 95):.1f}" for t in thirds) + " ms"),
+        ("frames missing", describe_gaps(delivered, period)),
     ]
     if diagnostics:
         d = dg.diagnostic_values(diagnostics[-1])
