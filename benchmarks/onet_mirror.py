@@ -9,6 +9,11 @@ mirrored image's flag negated (``mirrored``), and of the averaged margin
 ``m(x) - m(mirror(x))`` (``averaged``, twice the O-Net's cost), how often plain and mirrored
 agree and how right they are where they do, and the accuracy in the fifth of views with the
 smallest margins. True flags come from the views' poses (the dataset's canonical frame).
+
+``by_true_margin``: the plain accuracy in each fifth of the views sorted by the TRUE margin
+``|u_front - u_back|`` (pixels of the S x S input, from the pose), and ``wrong_in_smallest_fifth``:
+the share of all wrong flags that fall in the fifth nearest to nose-on or tail-on, where front and
+back project close together and the flag is ambiguous by definition.
 """
 
 from __future__ import annotations
@@ -23,7 +28,7 @@ import torch
 from kpn_core.checkpoint import load_model
 from kpn_core.data import load_view
 from kpn_core.dataset import load_dataset
-from kpn_core.geometry import orientation_flag
+from kpn_core.geometry import orientation_flag, orientation_points, project, transform_points
 from kpn_core.model import flag_from_onet_uv, mirror_averaged_uv
 
 
@@ -36,6 +41,19 @@ def onet_uv(onet: torch.nn.Module, images: torch.Tensor, batch: int = 64) -> tor
 def margins(uv: torch.Tensor) -> np.ndarray:
     """(B,) margins u_front - u_back."""
     return (uv[:, 0, 0] - uv[:, 1, 0]).numpy()
+
+
+def true_margins(views: list[dict]) -> np.ndarray:
+    """(B,) |u_front - u_back| in pixels of the network input, from each view's pose and K."""
+    T = torch.stack([v["cam_from_world"] for v in views]).double()
+    K = torch.stack([v["K"] for v in views]).double()
+    uv = project(transform_points(T, orientation_points(torch.float64).expand(len(views), 2, 3)), K)
+    return (uv[:, 0, 0] - uv[:, 1, 0]).abs().numpy()
+
+
+def by_fifths(correct: np.ndarray, key: np.ndarray) -> list[float]:
+    """Mean of ``correct`` in each fifth of the items sorted by ``key`` (smallest first)."""
+    return [round(float(np.mean(part)), 4) for part in np.array_split(correct[np.argsort(key)], 5)]
 
 
 def mirror_report(model, data: str) -> dict:
@@ -51,6 +69,9 @@ def mirror_report(model, data: str) -> dict:
     plain, mirrored = m_plain > 0, m_mirror < 0
     agree = plain == mirrored
     small = np.abs(m_plain) <= np.percentile(np.abs(m_plain), 20)
+    margin = true_margins(views)
+    wrong = plain != true
+    nose_or_tail = margin <= np.percentile(margin, 20)
     return {
         "data": data,
         "views": len(views),
@@ -60,6 +81,9 @@ def mirror_report(model, data: str) -> dict:
         "agree_share": round(float(agree.mean()), 4),
         "plain_where_agree": round(float(np.mean((plain == true)[agree])), 4),
         "plain_smallest_margin_fifth": round(float(np.mean((plain == true)[small])), 4),
+        "by_true_margin": by_fifths(plain == true, margin),
+        "true_margin_fifths_px": [round(float(q), 2) for q in np.percentile(margin, [20, 40, 60, 80])],
+        "wrong_in_smallest_fifth": round(float(wrong[nose_or_tail].sum() / max(1, wrong.sum())), 4),
     }
 
 
