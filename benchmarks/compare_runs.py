@@ -36,6 +36,12 @@ def validation_rows(run: Path) -> dict[int, dict[str, float]]:
     return out
 
 
+def labels(runs: list[Path]) -> list[str]:
+    """Each run's folder name, or its last two path parts where names repeat (repro/run, ship64/run)."""
+    names = [run.name for run in runs]
+    return [f"{run.resolve().parent.name}/{run.name}" if names.count(run.name) > 1 else run.name for run in runs]
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("runs", nargs="+", type=Path, help="run folders (each with a log.csv)")
@@ -49,7 +55,7 @@ def main(argv: list[str] | None = None) -> int:
     if not shared:
         p.error("the runs share no validation step")
     steps = [s for s in shared if s % args.every == 0] + ([shared[-1]] if shared[-1] % args.every else [])
-    print("| step | " + " | ".join(f"{run.name}: median / mean / O-Net (hours)" for run in args.runs) + " |")
+    print("| step | " + " | ".join(f"{name}: median / mean / O-Net (hours)" for name in labels(args.runs)) + " |")
     print("| --- |" + " --- |" * len(args.runs))
     for step in steps:
         cells = [
