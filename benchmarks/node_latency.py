@@ -183,7 +183,7 @@ def missing_runs(delivered: list[bool]) -> list[int]:
 
 
 def describe_gaps(delivered: list[bool], period: float) -> str:
-    """'25 in 4 gaps, longest 18 frames (600 ms); 20 in gaps of 3 or more': stalls vs single drops."""
+    """'25 in 4 gap(s), longest 18 frames (600 ms); 20 in gaps of 3 or more': stalls vs single drops."""
     runs = missing_runs(delivered)
     if not runs:
         return "none"

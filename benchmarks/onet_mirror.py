@@ -13,7 +13,7 @@ smallest margins. True flags come from the views' poses (the dataset's canonical
 ``by_true_margin``: the plain accuracy in each fifth of the views sorted by the TRUE margin
 ``|u_front - u_back|`` (pixels of the S x S input, from the pose), and ``wrong_in_smallest_fifth``:
 the share of all wrong flags that fall in the fifth nearest to nose-on or tail-on, where front and
-back project close together and the flag is ambiguous by definition.
+back project close together and only the face seen tells which way the car points.
 """
 
 from __future__ import annotations
