@@ -12,8 +12,9 @@ from __future__ import annotations
 import contextlib
 import signal
 import sys
+import threading
 import traceback
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 
 EXIT_ERROR = 2
 
@@ -24,6 +25,64 @@ class Terminated(KeyboardInterrupt):
 
 def _on_sigterm(signum, frame) -> None:
     raise Terminated()
+
+
+class StopRequest:
+    """The first SIGINT or SIGTERM received inside :func:`stop_between_steps`, if any."""
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+
+    @property
+    def requested(self) -> bool:
+        return self.signum is not None
+
+    def raise_now(self) -> None:
+        """End the command as the signal would have: Terminated (status 143) or KeyboardInterrupt (130)."""
+        raise Terminated() if self.signum == signal.SIGTERM else KeyboardInterrupt()
+
+
+@contextlib.contextmanager
+def stop_between_steps(announce: Callable[[str], None]) -> Iterator[StopRequest]:
+    """Let a loop finish its step (and save) when asked to stop.
+
+    Inside, the first SIGINT or SIGTERM only sets ``request.signum`` and calls
+    ``announce`` with a line saying so; the loop checks ``request.requested`` after each
+    step, saves, and calls ``request.raise_now()``. A second signal raises at once. The
+    previous handlers come back on exit. Outside the main thread (where no handler can
+    be set) signals act as they would without it.
+    """
+    request = StopRequest()
+
+    def on_signal(signum, frame) -> None:
+        if request.requested:  # the second one: stop now
+            raise Terminated() if signum == signal.SIGTERM else KeyboardInterrupt()
+        request.signum = signum
+        name = "Ctrl-C" if signum == signal.SIGINT else "SIGTERM"
+        announce(f"{name}: stopping after this step and saving a checkpoint (again to stop at once)")
+
+    if threading.current_thread() is not threading.main_thread():
+        yield request
+        return
+    # A signal the process was started ignoring (SIGINT of a background job) stays ignored.
+    stops = [s for s in (signal.SIGINT, signal.SIGTERM) if signal.getsignal(s) != signal.SIG_IGN]
+    old = {s: signal.signal(s, on_signal) for s in stops}
+    try:
+        yield request
+    finally:
+        for s, handler in old.items():
+            signal.signal(s, handler)
+
+
+def ignore_stop_signals(worker_id: int | None = None) -> None:
+    """In a helper process (a DataLoader worker): leave SIGINT and SIGTERM to the main process.
+
+    Ctrl-C reaches the whole process group, and a batch system's SIGTERM often does; a
+    worker that died of it would fail the main process's step before it could save.
+    The workers still end with the main process (DataLoader shuts them down).
+    """
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, signal.SIG_IGN)
 
 
 def one_line(e: BaseException) -> str:

@@ -38,6 +38,7 @@ from .checkpoint import load_initial_weights, load_pretrained_onet, save_model
 from .config import TrainConfig, model_config_for, preset, to_dict, validate_config
 from .data import PairBatchSampler, PairDataset, to_device
 from .distributed import Dist, any_process, init_distributed
+from .errors import ignore_stop_signals, stop_between_steps
 from .files import OutputLock
 from .hardware import autocast_dtype, resolve_device
 from .metrics import onet_flag_accuracy, rotation_errors_deg, summarize_errors
@@ -208,7 +209,8 @@ def _train(
         len(train_data), cfg.batch_size, cfg.seed, ddp.rank, ddp.world_size, start_step * cfg.accumulate
     )
     loader = DataLoader(train_data, batch_sampler=sampler, num_workers=cfg.num_workers,
-                        pin_memory=dev.type == "cuda", persistent_workers=False)  # fmt: skip
+                        pin_memory=dev.type == "cuda", persistent_workers=False,
+                        worker_init_fn=ignore_stop_signals)  # a stop request is the main process's  # fmt: skip
 
     out = RunLog(cfg, run, ddp, start_step, resumed=state is not None, progress=progress)
     log.info("training %s: %d pairs, %d steps of %d x %d process(es), %s, autocast %s",
@@ -233,58 +235,80 @@ def _train(
         out.row({"step": 0}, v)
     window, t0 = LogWindow(), time.perf_counter() - elapsed0
     step, model_path = start_step, run / MODEL_FILE
-    batches = iter(loader)
-    while step < stop:
-        micro = [to_device(next(batches), dev, cfg.channels_last) for _ in range(cfg.accumulate)]
-        true_flag = uses_true_flag(step, cfg, switched_at)
-        for group in optimizer.param_groups:  # a function of the step: a resumed run follows the same schedule
-            group["lr"] = learning_rate(step, cfg)
-        parts = train_step(net, optimizer, micro, step, cfg, amp, ddp.rank, true_flag)
-        if "onet_accuracy" in parts:  # a tensor: no device sync in the hot path
-            onet_acc_ema = 0.98 * onet_acc_ema + 0.02 * parts["onet_accuracy"]
-        window.add(parts)
-        step += 1
-        out.bar.update(1)
-        validating = val_data is not None and step % cfg.val_every == 0
-        if step % cfg.log_every == 0 or validating or step == stop:
-            # The end of a log window, on every process alike. The loss is checked here, not
-            # per step (no device sync in the hot path), and by all processes together: one
-            # that stopped alone would leave the others waiting in the next all_reduce.
-            if any_process(not math.isfinite(window.means()["loss"]), dev):
-                raise FloatingPointError(
-                    f"non-finite training loss between steps {step - window.steps} and {step}; "
-                    f"the last checkpoint in {run} is from before (resume, or lower --lr)"
-                )
-            val = validate(step) if validating or step == stop else None
-            epoch = (step * cfg.accumulate - 1) // sampler.per_epoch
-            out.window(step, epoch, window, time.perf_counter() - t0, val, true_flag)
-            window = LogWindow()
-            if (
-                cfg.onet_mode == "joint"
-                and switched_at is None
-                and cfg.flag_switch_accuracy is not None
-                and step >= round(cfg.flag_switch_fraction * cfg.steps)
-                # every process evaluates this at the same step; any one's accuracy passing switches all
-                and any_process(float(onet_acc_ema) >= cfg.flag_switch_accuracy, dev)
-            ):
-                switched_at = step
-                log.info(
-                    "step %d: O-Net running accuracy %.1f%%; the keypoint net gets its flag from now on",
-                    step,
-                    100 * float(onet_acc_ema),
-                )
-        if ddp.is_main and (step % cfg.checkpoint_every == 0 or step == stop):
-            extra = {"elapsed_s": time.perf_counter() - t0, "val_history": val_history, "world_size": ddp.world_size,
-                     "data_facts": data_facts, "flag_switched_at": switched_at,
-                     "onet_accuracy_ema": float(onet_acc_ema)}  # fmt: skip
-            save_run_state(run, model, optimizer, step, extra)
-            info = {"train_config": to_dict(cfg), "step": step, "val": val_history[-1] if val_history else None,
-                    "world_size": ddp.world_size, "data": str(data_dir)}  # fmt: skip
-            if step == cfg.steps and train_data.canonical and not cfg.onet_only:
-                # the finished model's keypoint template, for object poses from one view (kpn_core.object_pose)
-                info.update(template_to_info(template_from_views(model, train_data.data, device=dev)))
-                set_train_mode(model, cfg)
-            model_path = save_model(run / MODEL_FILE, model, info)
+
+    def checkpoint(step: int) -> Path:
+        extra = {"elapsed_s": time.perf_counter() - t0, "val_history": val_history, "world_size": ddp.world_size,
+                 "data_facts": data_facts, "flag_switched_at": switched_at,
+                 "onet_accuracy_ema": float(onet_acc_ema)}  # fmt: skip
+        save_run_state(run, model, optimizer, step, extra)
+        info = {"train_config": to_dict(cfg), "step": step, "val": val_history[-1] if val_history else None,
+                "world_size": ddp.world_size, "data": str(data_dir)}  # fmt: skip
+        if step == cfg.steps and train_data.canonical and not cfg.onet_only:
+            # the finished model's keypoint template, for object poses from one view (kpn_core.object_pose)
+            info.update(template_to_info(template_from_views(model, train_data.data, device=dev)))
+            set_train_mode(model, cfg)
+        return save_model(run / MODEL_FILE, model, info)
+
+    # Ctrl-C or SIGTERM: finish the step, save it, then end as the signal would have (130 / 143).
+    # One process checks after every step; several agree at the end of each log window.
+    with stop_between_steps(log.warning) as stop_request:
+        batches = iter(loader)
+        while step < stop:
+            micro = [to_device(next(batches), dev, cfg.channels_last) for _ in range(cfg.accumulate)]
+            true_flag = uses_true_flag(step, cfg, switched_at)
+            for group in optimizer.param_groups:  # a function of the step: a resumed run follows the same schedule
+                group["lr"] = learning_rate(step, cfg)
+            parts = train_step(net, optimizer, micro, step, cfg, amp, ddp.rank, true_flag)
+            if "onet_accuracy" in parts:  # a tensor: no device sync in the hot path
+                onet_acc_ema = 0.98 * onet_acc_ema + 0.02 * parts["onet_accuracy"]
+            window.add(parts)
+            step += 1
+            out.bar.update(1)
+            validating = val_data is not None and step % cfg.val_every == 0
+            window_ended = step % cfg.log_every == 0 or validating or step == stop
+            if window_ended:
+                # The end of a log window, on every process alike. The loss is checked here, not
+                # per step (no device sync in the hot path), and by all processes together: one
+                # that stopped alone would leave the others waiting in the next all_reduce.
+                if any_process(not math.isfinite(window.means()["loss"]), dev):
+                    raise FloatingPointError(
+                        f"non-finite training loss between steps {step - window.steps} and {step}; "
+                        f"the last checkpoint in {run} is from before (resume, or lower --lr)"
+                    )
+                val = validate(step) if validating or step == stop else None
+                epoch = (step * cfg.accumulate - 1) // sampler.per_epoch
+                out.window(step, epoch, window, time.perf_counter() - t0, val, true_flag)
+                window = LogWindow()
+                if (
+                    cfg.onet_mode == "joint"
+                    and switched_at is None
+                    and cfg.flag_switch_accuracy is not None
+                    and step >= round(cfg.flag_switch_fraction * cfg.steps)
+                    # every process evaluates this at the same step; any one's accuracy passing switches all
+                    and any_process(float(onet_acc_ema) >= cfg.flag_switch_accuracy, dev)
+                ):
+                    switched_at = step
+                    log.info(
+                        "step %d: O-Net running accuracy %.1f%%; the keypoint net gets its flag from now on",
+                        step,
+                        100 * float(onet_acc_ema),
+                    )
+            if step == stop:  # finished anyway
+                stopping = False
+            elif ddp.world_size == 1:
+                stopping = stop_request.requested
+            else:
+                stopping = window_ended and any_process(stop_request.requested, dev)
+            if stopping and window.steps:  # the log holds every step the checkpoint holds
+                out.window(step, (step * cfg.accumulate - 1) // sampler.per_epoch, window, time.perf_counter() - t0,
+                           None, true_flag)  # fmt: skip
+                window = LogWindow()
+            if ddp.is_main and (step % cfg.checkpoint_every == 0 or step == stop or stopping):
+                model_path = checkpoint(step)
+            if stopping:
+                out.close()
+                log.warning("stopped at step %d, saved: --resume continues from there", step)
+                stop_request.raise_now()
     out.close()
     v = val_history[-1] if val_history else None
     if ddp.is_main:

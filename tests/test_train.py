@@ -7,6 +7,7 @@ import json
 import math
 import multiprocessing
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -73,6 +74,41 @@ def test_resume_continues_exactly(tiny, tmp_path):
     # and the weights did move
     init = train(dataclasses.replace(cfg, steps=1), tiny, tmp_path / "one", progress=False, threads=1)
     assert any(not torch.equal(a[k], weights(init.model_path.parent)[k]) for k in a if "conv" in k or "weight" in k)
+
+
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
+def test_a_stop_signal_saves_the_step_and_resume_continues_exactly(tiny, tmp_path, monkeypatch, signum):
+    """Ctrl-C / SIGTERM during step 7 of 24: that step finishes and is saved (no checkpoint was due),
+    the run ends as the signal would have, and resuming gives the weights of 24 steps straight."""
+    from kpn_core import train as train_module
+    from kpn_core.errors import Terminated
+
+    cfg = tiny_config(checkpoint_every=100)
+    straight = train(cfg, tiny, tmp_path / "straight", progress=False, threads=1)
+    real_step = train_module.train_step
+
+    def step_then_signal(net, optimizer, micro, step, *args):
+        out = real_step(net, optimizer, micro, step, *args)
+        if step == 6:  # the 7th step
+            os.kill(os.getpid(), signum)
+        return out
+
+    monkeypatch.setattr(train_module, "train_step", step_then_signal)
+    handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    with pytest.raises(Terminated if signum == signal.SIGTERM else KeyboardInterrupt) as raised:
+        train(cfg, tiny, tmp_path / "stopped", progress=False, threads=1)
+    assert (raised.type is Terminated) == (signum == signal.SIGTERM)
+    assert {s: signal.getsignal(s) for s in handlers} == handlers  # the process's own handlers are back
+    state = torch.load(tmp_path / "stopped" / "state.pt", weights_only=True)
+    assert state["step"] == 7
+    rows = (tmp_path / "stopped" / "log.csv").read_text().splitlines()[1:]
+    assert [r.split(",")[0] for r in rows] == ["4", "7"]  # the partial window is logged
+    monkeypatch.undo()
+    resumed = train(cfg, tiny, tmp_path / "stopped", resume=True, progress=False, threads=1)
+    assert straight.step == resumed.step == 24
+    a, b = weights(tmp_path / "straight"), weights(tmp_path / "stopped")
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
 
 
 def test_run_files_and_model_info(tiny, tmp_path):
