@@ -88,7 +88,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         default=None,
         help="starting configuration (default: paper, the dataclass defaults)",
     )
-    p.add_argument("--resume", action="store_true", help="continue the run in --out exactly where it stopped")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out exactly where it stopped "
+                   "(Ctrl-C or SIGTERM saves the step under way first)")
     p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
     p.add_argument("--until-step", type=int, default=None, help="stop after this step with a checkpoint (resume later)")
     p.add_argument(
