@@ -5,7 +5,8 @@ MESSAGE``, naming the culprit (file, flag or field), and a non-zero exit status
 (2 unless the command maps an exception type to another status). The traceback is
 printed only with ``-v``. Ctrl-C ends with ``PROG: interrupted`` and status 130,
 SIGTERM with ``PROG: terminated`` and 143; both unwind normally, so temporary
-folders are removed and child processes killed on the way out.
+folders are removed and child processes killed on the way out. A loop that can
+save its state (``kpn train``) first finishes its step: :func:`stop_between_steps`.
 """
 from __future__ import annotations
 
