@@ -40,7 +40,11 @@ class StopRequest:
 
     def raise_now(self) -> None:
         """End the command as the signal would have: Terminated (status 143) or KeyboardInterrupt (130)."""
-        raise Terminated() if self.signum == signal.SIGTERM else KeyboardInterrupt()
+        raise _stop_exception(self.signum)
+
+
+def _stop_exception(signum: int | None) -> KeyboardInterrupt:
+    return Terminated() if signum == signal.SIGTERM else KeyboardInterrupt()
 
 
 @contextlib.contextmanager
@@ -57,7 +61,7 @@ def stop_between_steps(announce: Callable[[str], None]) -> Iterator[StopRequest]
 
     def on_signal(signum, frame) -> None:
         if request.requested:  # the second one: stop now
-            raise Terminated() if signum == signal.SIGTERM else KeyboardInterrupt()
+            raise _stop_exception(signum)
         request.signum = signum
         name = "Ctrl-C" if signum == signal.SIGINT else "SIGTERM"
         announce(f"{name}: stopping after this step and saving a checkpoint (again to stop at once)")

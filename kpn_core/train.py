@@ -266,6 +266,7 @@ def _train(
             out.bar.update(1)
             validating = val_data is not None and step % cfg.val_every == 0
             window_ended = step % cfg.log_every == 0 or validating or step == stop
+            epoch = (step * cfg.accumulate - 1) // sampler.per_epoch
             if window_ended:
                 # The end of a log window, on every process alike. The loss is checked here, not
                 # per step (no device sync in the hot path), and by all processes together: one
@@ -276,7 +277,6 @@ def _train(
                         f"the last checkpoint in {run} is from before (resume, or lower --lr)"
                     )
                 val = validate(step) if validating or step == stop else None
-                epoch = (step * cfg.accumulate - 1) // sampler.per_epoch
                 out.window(step, epoch, window, time.perf_counter() - t0, val, true_flag)
                 window = LogWindow()
                 if (
@@ -300,8 +300,7 @@ def _train(
             else:
                 stopping = window_ended and any_process(stop_request.requested, dev)
             if stopping and window.steps:  # the log holds every step the checkpoint holds
-                out.window(step, (step * cfg.accumulate - 1) // sampler.per_epoch, window, time.perf_counter() - t0,
-                           None, true_flag)  # fmt: skip
+                out.window(step, epoch, window, time.perf_counter() - t0, None, true_flag)
                 window = LogWindow()
             if ddp.is_main and (step % cfg.checkpoint_every == 0 or step == stop or stopping):
                 model_path = checkpoint(step)
