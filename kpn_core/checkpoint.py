@@ -16,6 +16,7 @@ from typing import Any
 import torch
 from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
+from torch import Tensor
 
 from .config import ModelConfig, check_model_config, from_dict, to_dict
 from .files import atomic_write
@@ -115,14 +116,14 @@ def load_pretrained_onet(model: KeypointNet, path: str | os.PathLike) -> None:
         raise ValueError(f"{path}: model file has no orientation network to load")
     theirs, ours = source.cfg, model.cfg
     dilations = tuple(ours.dilations)
-    if ours.onet_channels != theirs.onet_channels or dilations not in (
+    if ours.onet_channels != theirs.onet_channels or ours.stride != theirs.stride or dilations not in (
         tuple(theirs.dilations),
         _dilated(theirs, _size_factor(theirs, ours)),  # the same filters for an f-times image (dilation_scale)
     ):
         raise ValueError(
-            f"{path}: its O-Net (channels {theirs.onet_channels}, dilations {list(theirs.dilations)} at "
-            f"{theirs.image_size} px) does not match this run's (channels {ours.onet_channels}, dilations "
-            f"{list(ours.dilations)} at {ours.image_size} px)"
+            f"{path}: its O-Net (channels {theirs.onet_channels}, dilations {list(theirs.dilations)}, stride "
+            f"{theirs.stride} at {theirs.image_size} px) does not match this run's (channels {ours.onet_channels}, "
+            f"dilations {list(ours.dilations)}, stride {ours.stride} at {ours.image_size} px)"
         )
     model.onet.load_state_dict(source.onet.state_dict())  # same widths and depth, so the shapes match
     model.onet.requires_grad_(False)
@@ -153,17 +154,51 @@ def dilation_scale(source: ModelConfig, target: ModelConfig) -> int | None:
     return f if f and to_dict(scaled) == to_dict(target) else None
 
 
+def stride_scale(source: ModelConfig, target: ModelConfig) -> int | None:
+    """The factor f >= 2 by which ``target`` is ``source`` on f times the input, f times strided, else None.
+
+    That is: ``target.image_size == f * source.image_size``, ``target.stride == f * source.stride``
+    and every other field equal (dilations included). Such a network is the source's on the
+    f x f block means of its input when its first convolutions weigh every folded pixel of a
+    block by 1/(f*f) (:func:`block_mean_stem`): the source's training carries over exactly
+    up to the bilinear upsampling of the head maps (tests/test_checkpoint.py).
+    """
+    f = _size_factor(source, target)
+    scaled = dataclasses.replace(source, image_size=target.image_size, stride=source.stride * f)
+    return f if f and to_dict(scaled) == to_dict(target) else None
+
+
+def block_mean_stem(weight: Tensor, f: int) -> Tensor:
+    """(C_out, C_in * f*f, k, k) first-layer weights that see the f x f block mean of each input channel.
+
+    Args:
+        weight: (C_out, C_in, k, k) the source's first convolution.
+        f: block size; channel ``c*f*f + i`` of the folded input (:func:`kpn_core.model.to_backbone`)
+            is pixel i of channel c's block.
+    """
+    return weight.repeat_interleave(f * f, dim=1) / (f * f)
+
+
+_STEMS = ("backbone.0.weight", "onet.backbone.0.weight")  # the first convolutions, which see the folded input
+
+
 def load_initial_weights(model: KeypointNet, path: str | os.PathLike) -> None:
     """Start from the weights of a model file (fine-tuning, or a smaller size's model).
 
-    The file's network must have this run's shape, or be this run's at 1/f of the input size
-    with 1/f of its dilations (:func:`dilation_scale`; how a 64 px run starts from a 32 px model).
+    The file's network must have this run's shape, or be this run's at 1/f of the input size:
+    with 1/f of its dilations (:func:`dilation_scale`; how a 64 px run starts from a 32 px model)
+    or with 1/f of its stride (:func:`stride_scale`; a strided 64 px run from a 32 px model).
 
     Raises:
         ValueError: the file's network has another shape than this run's (the message names the
             fields, and the dilations that would take a smaller model's filters to this size).
     """
     source, _ = load_model(path)
+    f = stride_scale(source.cfg, model.cfg)
+    if f:
+        state = source.state_dict()
+        model.load_state_dict({k: block_mean_stem(v, f) if k in _STEMS else v for k, v in state.items()})
+        return
     if source.cfg != model.cfg and dilation_scale(source.cfg, model.cfg) is None:
         theirs, ours = to_dict(source.cfg), to_dict(model.cfg)
         diff = sorted(k for k in ours if theirs.get(k) != ours[k])
@@ -172,7 +207,9 @@ def load_initial_weights(model: KeypointNet, path: str | os.PathLike) -> None:
         if dilation_scale(source.cfg, dataclasses.replace(model.cfg, dilations=dilations)):
             hint = (
                 f" (to start a {model.cfg.image_size} px run from this {source.cfg.image_size} px model, dilate its "
-                f"filters: --dilations {','.join(map(str, dilations))})"
+                f"filters: --dilations {','.join(map(str, dilations))}, or keep them (--dilations "
+                f"{','.join(map(str, source.cfg.dilations))}) and stride the input: --stride "
+                f"{source.cfg.stride * _size_factor(source.cfg, model.cfg)})"
             )
         raise ValueError(f"{path}: its network differs from this run's in {', '.join(diff)}{hint}")
     model.load_state_dict(source.state_dict())

@@ -48,6 +48,12 @@ class ModelConfig:
     num_keypoints: int = opt(10, "number of keypoints N")
     channels: int = opt(64, "backbone width")
     dilations: tuple[int, ...] = opt(PAPER_DILATIONS, "comma-separated dilation per backbone layer")
+    stride: int = opt(
+        1,
+        "input pixels per backbone pixel: 1 is the paper's full-resolution network; s > 1 folds each s x s "
+        "block into channels (pixel unshuffle), runs the backbone at 1/s of the size (about s*s times cheaper) "
+        "and upsamples the head maps bilinearly to the input before the spatial softmax",
+    )
     onet_channels: int = opt(32, "O-Net backbone width (the same backbone at half width)")
     use_onet: bool = opt(True, "whether the network has an O-Net (derived from onet_mode in training runs)")
     depth_offset: float = opt(
@@ -315,6 +321,9 @@ def check_model_config(cfg: ModelConfig, prefix: str = "") -> None:
         or not all(isinstance(d, int) and not isinstance(d, bool) and 1 <= d <= size for d in dil)
     ):
         raise ValueError(f"{p}dilations must be a non-empty list of integers in [1, image_size], got {dil!r}")
+    stride = _number(cfg.stride, f"{p}stride", integer=True)
+    if not 1 <= stride <= 8 or size % stride:
+        raise ValueError(f"{p}stride must be in [1, 8] and divide image_size {size}, got {stride}")
     if not isinstance(cfg.use_onet, bool):
         raise ValueError(f"{p}use_onet must be true or false, got {cfg.use_onet!r}")
     _number(cfg.depth_offset, f"{p}depth_offset")

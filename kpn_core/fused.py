@@ -40,6 +40,8 @@ from .model import (
     flag_from_onet_uv,
     mirror_averaged_onet_uv,
     spatial_softmax,
+    to_backbone,
+    to_input_size,
 )
 from .photos import CALIBRATION_PHOTOS, sample_photos
 
@@ -96,6 +98,11 @@ def batch_to_space(y: Tensor, k: int) -> Tensor:
 
 def _onednn_fusion_available() -> bool:
     return torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_convolution_pointwise")
+
+
+def _backbone_input(x: Tensor, stride: int) -> Tensor:
+    """:func:`~kpn_core.model.to_backbone`, channels_last (a no-op for stride 1)."""
+    return x if stride == 1 else to_backbone(x, stride).contiguous(memory_format=torch.channels_last)
 
 
 class ConvLeaky(nn.Module):
@@ -171,13 +178,15 @@ class FusedOrientationNet(nn.Module):
 
     def __init__(self, onet: OrientationNet, dtype: torch.dtype, tile: int, fuse: bool):
         super().__init__()
+        self.stride = onet.stride
         self.backbone = FusedBackbone(onet.backbone, dtype, tile, fuse)
         self.head = nn.Conv2d(onet.head.in_channels, 2, 3, padding=1).to(dtype)
         self.head.load_state_dict(onet.head.state_dict())
         self.head.to(memory_format=torch.channels_last)
 
     def forward(self, x: Tensor) -> Tensor:
-        return expected_uv(spatial_softmax(self.head(self.backbone(x))))
+        logits = self.head(self.backbone(_backbone_input(x, self.stride))).float()
+        return expected_uv(spatial_softmax(to_input_size(logits, self.stride)))
 
 
 class FusedKeypointMaps(nn.Module):
@@ -190,6 +199,7 @@ class FusedKeypointMaps(nn.Module):
     def __init__(self, model: KeypointNet, dtype: torch.dtype, tile: int, fuse: bool):
         super().__init__()
         cfg = model.cfg
+        self.stride = cfg.stride
         self.backbone = FusedBackbone(model.backbone, dtype, tile, fuse)
         heads = nn.Conv2d(cfg.channels, 2 * cfg.num_keypoints, 3, padding=1)
         with torch.no_grad():  # one convolution for both heads
@@ -198,7 +208,8 @@ class FusedKeypointMaps(nn.Module):
         self.heads = heads.to(dtype).to(memory_format=torch.channels_last)
 
     def forward(self, x: Tensor) -> Tensor:
-        return self.heads(self.backbone(x)).float()
+        maps = self.heads(self.backbone(_backbone_input(x, self.stride))).float()
+        return to_input_size(maps, self.stride)
 
 
 def map_spread_px(prob: Tensor) -> Tensor:

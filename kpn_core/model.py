@@ -9,6 +9,12 @@ equivariance, paper Sec. 5). Keypoints are expectations under a spatial softmax:
     z_i = sum_pixels prob_i * (depth map i + depth_offset)    (B, N), camera z
 
 Pixel coordinates follow kpn_core.geometry: (0, 0) is the centre of the top-left pixel.
+
+With ``cfg.stride`` s > 1 (the CPU-efficient network) the backbone runs on the image's
+s x s pixel blocks folded into channels (:func:`to_backbone`) and its head maps are
+upsampled bilinearly back to the input size (:func:`to_input_size`) before the softmax,
+so everything downstream (keypoints, silhouette loss, confidence) sees input-size maps.
+Equivariance then holds for shifts by multiples of s.
 """
 from __future__ import annotations
 
@@ -34,6 +40,21 @@ class DilatedBackbone(nn.Sequential):
                 nn.LeakyReLU(cfg.leaky_slope),
             ]
         super().__init__(*layers)
+
+
+def to_backbone(x: Tensor, stride: int) -> Tensor:
+    """(B, C, H, W) -> (B, C*s*s, H/s, W/s): each s x s block of pixels folded into channels
+    (``F.pixel_unshuffle``; channel ``c*s*s + i*s + j`` holds pixel (i, j) of the block). Identity for s = 1."""
+    return x if stride == 1 else F.pixel_unshuffle(x, stride)
+
+
+def to_input_size(maps: Tensor, stride: int) -> Tensor:
+    """(B, M, h, w) backbone-size maps -> (B, M, h*s, w*s), bilinear (identity for s = 1).
+
+    With ``align_corners=False`` backbone pixel j sits at input pixel ``s*j + (s - 1)/2``,
+    the centre of the block it was folded from (:func:`to_backbone`).
+    """
+    return maps if stride == 1 else F.interpolate(maps, scale_factor=stride, mode="bilinear", align_corners=False)
 
 
 def spatial_softmax(logits: Tensor) -> Tensor:
@@ -71,7 +92,8 @@ class OrientationNet(nn.Module):
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
-        self.backbone = DilatedBackbone(3, cfg.onet_channels, cfg)
+        self.stride = cfg.stride
+        self.backbone = DilatedBackbone(3 * cfg.stride**2, cfg.onet_channels, cfg)
         self.head = nn.Conv2d(cfg.onet_channels, 2, 3, padding=1)
 
     def forward(self, image: Tensor) -> dict[str, Tensor]:
@@ -82,7 +104,8 @@ class OrientationNet(nn.Module):
             dict with ``uv`` (B, 2, 2) front/back pixel positions, ``prob`` (B, 2, H, W)
             and ``flag`` (B,) float 0/1 (no gradient).
         """
-        prob = spatial_softmax(self.head(self.backbone(image)))
+        logits = self.head(self.backbone(to_backbone(image, self.stride)))
+        prob = spatial_softmax(to_input_size(logits, self.stride))
         uv = expected_uv(prob)
         flag = flag_from_onet_uv(uv).detach()
         return {"uv": uv, "prob": prob, "flag": flag}
@@ -130,7 +153,7 @@ class KeypointNet(nn.Module):
         super().__init__()
         self.cfg = cfg
         # RGB plus one constant channel holding the orientation flag.
-        self.backbone = DilatedBackbone(4, cfg.channels, cfg)
+        self.backbone = DilatedBackbone(4 * cfg.stride**2, cfg.channels, cfg)
         self.logit_head = nn.Conv2d(cfg.channels, cfg.num_keypoints, 3, padding=1)
         self.depth_head = nn.Conv2d(cfg.channels, cfg.num_keypoints, 3, padding=1)
         self.onet = OrientationNet(cfg) if cfg.use_onet else None
@@ -147,9 +170,10 @@ class KeypointNet(nn.Module):
         """
         B, _, H, W = image.shape
         flag_plane = flag.to(image.dtype).view(B, 1, 1, 1).expand(B, 1, H, W)
-        feat = self.backbone(torch.cat([image, flag_plane], dim=1))
-        prob = spatial_softmax(self.logit_head(feat))
-        depth = self.depth_head(feat).float() + self.cfg.depth_offset
+        s = self.cfg.stride
+        feat = self.backbone(to_backbone(torch.cat([image, flag_plane], dim=1), s))
+        prob = spatial_softmax(to_input_size(self.logit_head(feat), s))
+        depth = to_input_size(self.depth_head(feat), s).float() + self.cfg.depth_offset
         with torch.autocast(image.device.type, enabled=False):
             z = (prob * depth).sum(dim=(-2, -1))
         return {

@@ -1,4 +1,5 @@
-"""Starting a run from a smaller size's model: its filters dilated (kpn_core.checkpoint.dilation_scale).
+"""Starting a run from a smaller size's model: its filters dilated (kpn_core.checkpoint.dilation_scale)
+or its input strided (kpn_core.checkpoint.stride_scale).
 
 Oracle: the source network itself. On an image upsampled f times (nearest), a 3x3 convolution
 dilated f*d reads at the pixels (f*i, f*j) exactly the taps the source's dilation-d convolution
@@ -13,9 +14,9 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from kpn_core.checkpoint import dilation_scale, load_initial_weights, load_pretrained_onet, save_model
+from kpn_core.checkpoint import dilation_scale, load_initial_weights, load_pretrained_onet, save_model, stride_scale
 from kpn_core.config import ModelConfig
-from kpn_core.model import KeypointNet
+from kpn_core.model import KeypointNet, to_backbone
 
 
 def _source() -> KeypointNet:
@@ -60,7 +61,8 @@ def test_a_size_change_without_dilated_filters_names_the_dilations_to_give(tmp_p
     source = _source()
     path = save_model(tmp_path / "small", source)
     target = KeypointNet(dataclasses.replace(source.cfg, image_size=32))
-    with pytest.raises(ValueError, match=r"differs from this run's in image_size .*--dilations 2,4,8\)"):
+    hint = r"--dilations 2,4,8, or keep them \(--dilations 1,2,4\) and stride the input: --stride 2\)"
+    with pytest.raises(ValueError, match=r"differs from this run's in image_size .*" + hint):
         load_initial_weights(target, path)
 
 
@@ -73,5 +75,35 @@ def test_a_pretrained_onet_must_have_this_runs_dilations_or_their_dilated_form(t
     assert all(torch.equal(t, theirs[k]) for k, t in dilated.onet.state_dict().items())
     assert not any(p.requires_grad for p in dilated.onet.parameters())
     other = KeypointNet(dataclasses.replace(source.cfg, dilations=(2, 4, 8)))  # same weight shapes, other dilations
-    with pytest.raises(ValueError, match=r"its O-Net \(channels 4, dilations \[1, 2, 4\] at 16 px\) does not match"):
+    mismatch = r"its O-Net \(channels 4, dilations \[1, 2, 4\], stride 1 at 16 px\) does not match"
+    with pytest.raises(ValueError, match=mismatch):
         load_pretrained_onet(other, path)
+
+
+@pytest.mark.parametrize("f", [2, 4])
+def test_strided_backbone_equals_the_source_on_the_block_means(tmp_path, f):
+    """Oracle: the source's backbone on the f x f average-pooled image (pooling is linear, so the
+    folded first layer with every block pixel weighed 1/(f*f) computes exactly the source's)."""
+    source = _source()
+    path = save_model(tmp_path / "small", source)
+    target = KeypointNet(dataclasses.replace(source.cfg, image_size=16 * f, stride=f))
+    load_initial_weights(target, path)
+    target.eval()
+    image = torch.rand(2, 3, 16 * f, 16 * f)
+    with_flag = torch.cat([image, torch.ones(2, 1, 16 * f, 16 * f)], dim=1)
+    pooled = lambda x: F.avg_pool2d(x, f)  # noqa: E731
+    with torch.no_grad():
+        got = target.backbone(to_backbone(with_flag, f))
+        assert torch.allclose(got, source.backbone(pooled(with_flag)), atol=1e-5)
+        got = target.onet.backbone(to_backbone(image, f))
+        assert torch.allclose(got, source.onet.backbone(pooled(image)), atol=1e-5)
+        assert torch.equal(target.logit_head.weight, source.logit_head.weight)
+
+
+def test_stride_scale_accepts_only_the_exact_scaling():
+    cfg = _source().cfg
+    assert stride_scale(cfg, dataclasses.replace(cfg, image_size=32, stride=2)) == 2
+    assert stride_scale(cfg, cfg) is None
+    assert stride_scale(cfg, dataclasses.replace(cfg, image_size=32)) is None  # larger input, not strided
+    assert stride_scale(cfg, dataclasses.replace(cfg, image_size=32, stride=4)) is None  # strided 4x for 2x
+    assert stride_scale(cfg, dataclasses.replace(_scaled(cfg, 2), stride=2)) is None  # dilated as well

@@ -1,0 +1,114 @@
+"""The full-resolution network against the strided one (ModelConfig.stride), side by side.
+
+Both are the shipped model's shape (``--preset small``, 12 keypoints, 64 px, the shipped
+training's loss weights and 128 pose-noise draws); the full-resolution network has the
+shipped dilations (2,4,8,16,2,4,8,16), the strided one folds 2 x 2 pixel blocks into
+channels and runs the 32 px model's dilations (1,2,4,8,1,2,4,8) at half the size, which
+covers the same part of the image. Two figures per network, measured interleaved (so
+that load from other processes hits both alike), medians after warm-up:
+
+* a training step (:func:`kpn_core.train_step.train_step`: both views, losses, backward,
+  Adam) of ``--batch`` pairs, float32 as ``kpn train`` runs on a CPU without AMX;
+* an inference call on one crop (:func:`kpn_core.fast.compile_for_inference`,
+  ``--precision``), what the Detector and the ROS node pay per detected object.
+
+Prints one JSON object with both networks' times and the ratios.
+
+    .venv/bin/python benchmarks/strided.py --threads 1
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from inference import cpu_info, photos, run_facts  # noqa: E402  (sibling benchmark scripts)
+from train_throughput import synthetic_batch  # noqa: E402
+
+from kpn_core.config import LossConfig, ModelConfig, TrainConfig  # noqa: E402
+from kpn_core.fast import compile_for_inference  # noqa: E402
+from kpn_core.testing import stand_in_model  # noqa: E402
+from kpn_core.train_step import train_step  # noqa: E402
+
+NETWORKS = {
+    "full": dict(dilations=(2, 4, 8, 16, 2, 4, 8, 16), stride=1),
+    "strided": dict(dilations=(1, 2, 4, 8, 1, 2, 4, 8), stride=2),
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--batch", type=int, default=8, help="pairs per training step (default: 8, the shipped run's)")
+    p.add_argument("--steps", type=int, default=6, help="timed training steps per network (default: 6)")
+    p.add_argument("--calls", type=int, default=40, help="timed inference calls per network (default: 40)")
+    p.add_argument("--precision", default="auto", help="inference path (default: auto, the Detector's)")
+    p.add_argument("--threads", type=int, help="torch.set_num_threads")
+    args = p.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    size = 64
+    batch = synthetic_batch(args.batch, size)
+    crops = photos(size)
+    cfg = {}
+    for name, shape in NETWORKS.items():
+        mcfg = ModelConfig.small(num_keypoints=12, **shape)
+        cfg[name] = TrainConfig(model=mcfg, loss=LossConfig(pose=1.0, pose_draws=128), batch_size=args.batch)
+
+    step_s: dict[str, list[float]] = {k: [] for k in NETWORKS}
+    trainers = {}
+    for name in NETWORKS:
+        torch.manual_seed(0)
+        model = stand_in_model(cfg[name].model, crops).train()
+        trainers[name] = (model, torch.optim.Adam(model.parameters(), lr=1e-3))
+    for step in range(1 + args.steps):
+        for name, (model, opt) in trainers.items():
+            t0 = time.perf_counter()
+            out = train_step(model, opt, batch, step, cfg[name])
+            float(out["loss"])
+            if step:  # the first is warm-up
+                step_s[name].append(time.perf_counter() - t0)
+
+    call_ms: dict[str, list[float]] = {k: [] for k in NETWORKS}
+    infer = {
+        name: compile_for_inference(stand_in_model(cfg[name].model, crops), "cpu", args.precision)
+        for name in NETWORKS
+    }
+    one = crops[:1].contiguous()
+    with torch.inference_mode():
+        for i in range(5 + args.calls):
+            for name, fn in infer.items():
+                t0 = time.perf_counter()
+                fn(one)
+                if i >= 5:
+                    call_ms[name].append(1e3 * (time.perf_counter() - t0))
+
+    step = {k: statistics.median(v) for k, v in step_s.items()}
+    call = {k: statistics.median(v) for k, v in call_ms.items()}
+    result = {
+        "image_size": size,
+        "batch_pairs": args.batch,
+        "train_step_s": {k: round(v, 3) for k, v in step.items()},
+        "train_speedup": round(step["full"] / step["strided"], 2),
+        "inference_precision": args.precision,
+        "inference_ms_per_crop": {k: round(v, 2) for k, v in call.items()},
+        "inference_speedup": round(call["full"] / call["strided"], 2),
+        "parameters": {
+            k: sum(p.numel() for p in trainers[k][0].parameters()) for k in NETWORKS
+        },
+        "timed_steps": args.steps,
+        "timed_calls": args.calls,
+    }
+    result.update(cpu_info())
+    result.update(run_facts())
+    print(json.dumps(result), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
