@@ -213,8 +213,11 @@ def _is(value: Any, tp: type) -> bool:
 # ----------------------------------------------------------------------------- training runs
 
 
+PRESETS = ("paper", "small", "strided")  # names of preset()
+
+
 def preset(name: str) -> TrainConfig:
-    """Named starting points: ``paper`` (the authors' setup) and ``small`` (a CPU run).
+    """Named starting points: ``paper`` (the authors' setup), ``small`` (a CPU run) and ``strided``.
 
     ``small`` is the small network at 64 px with batch 8 and 3000 steps. Its batch
     norm averages over about 100 steps (momentum 0.01) instead of the paper's 1000:
@@ -223,12 +226,17 @@ def preset(name: str) -> TrainConfig:
     the pose loss over 128 noise draws, which is what makes them learn at batch 8
     (docs/results.md); in joint O-Net mode the keypoint net is fed the true flag for
     30% of the steps and then until the O-Net is right 95% of the time.
+
+    ``strided`` is ``small`` with the backbone at half the input size (``stride=2``: 2 x 2
+    pixel blocks folded into channels, head maps upsampled back): about 4x cheaper per
+    training step on a CPU (benchmarks/strided.py), and a 32 px ``small`` model starts it
+    exactly (kpn_core.checkpoint.stride_scale).
     """
     if name == "paper":
         return TrainConfig()
-    if name == "small":
+    if name in ("small", "strided"):
         return TrainConfig(
-            model=ModelConfig.small(bn_momentum=0.01),
+            model=ModelConfig.small(bn_momentum=0.01, stride=2 if name == "strided" else 1),
             loss=LossConfig(pose_draws=128),
             steps=3000,
             batch_size=8,
@@ -239,7 +247,7 @@ def preset(name: str) -> TrainConfig:
             flag_switch_fraction=0.3,
             flag_switch_accuracy=0.95,
         )
-    raise ValueError(f"unknown preset {name!r}; choose 'paper' or 'small'")
+    raise ValueError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
 
 
 def validate_config(cfg: TrainConfig) -> None:

@@ -301,6 +301,9 @@ def parse(*argv: str):
 def test_cli_defaults_equal_library_defaults():
     assert resolve_config(parse()) == TrainConfig()
     assert resolve_config(parse("--preset", "small")) == preset("small")
+    strided = resolve_config(parse("--preset", "strided"))
+    assert strided == preset("strided") and strided.model.stride == 2
+    assert dataclasses.replace(strided.model, stride=1) == preset("small").model  # only the stride differs
     # every config field has a flag (or is derived from another one)
     parser_flags = {
         s for a in build_parser()._subparsers._group_actions[0].choices["train"]._actions for s in a.option_strings

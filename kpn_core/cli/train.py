@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from ..augment import AugmentConfig
-from ..config import LossConfig, ModelConfig, TrainConfig, from_dict, to_dict
+from ..config import PRESETS, LossConfig, ModelConfig, TrainConfig, from_dict, to_dict
 
 log = logging.getLogger(__name__)
 
@@ -76,7 +76,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         "train",
         help="train KeypointNet on a dataset",
         description="Train KeypointNet on the pairs of a kpn dataset. Defaults are the paper's setup; "
-        "--preset small trains on a CPU. See docs/training.md.",
+        "--preset small trains on a CPU, --preset strided about 4x faster. See docs/training.md.",
     )
     p.add_argument("--data", required=True, type=Path, help="training dataset directory")
     p.add_argument("--out", required=True, type=Path, help="run directory (model, state, logs)")
@@ -84,7 +84,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--config", type=Path, default=None, help="JSON file with TrainConfig fields (as RUN/config.json)")
     p.add_argument(
         "--preset",
-        choices=("paper", "small"),
+        choices=PRESETS,
         default=None,
         help="starting configuration (default: paper, the dataclass defaults)",
     )
