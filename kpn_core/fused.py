@@ -3,7 +3,9 @@
 It computes what the model computes, faster:
 
 * BatchNorm is folded into the preceding convolution (eval statistics), the logit and
-  depth heads are merged into one convolution, activations are channels_last.
+  depth heads are merged into one convolution, activations are channels_last. A strided
+  network (``cfg.stride`` > 1) folds its input and upsamples its head maps as the eager
+  model does (:func:`kpn_core.model.to_backbone`, :func:`kpn_core.model.to_input_size`).
 * On CPU each convolution and its LeakyReLU run as one oneDNN primitive (post-op), so
   the activation is applied while the output is still in cache.
 * Runs of layers whose dilations are multiples of ``tile`` execute on the tile x tile
