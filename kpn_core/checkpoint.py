@@ -130,9 +130,10 @@ def load_pretrained_onet(model: KeypointNet, path: str | os.PathLike) -> None:
 
 
 def _size_factor(source: ModelConfig, target: ModelConfig) -> int:
-    """f when ``target``'s input is f >= 2 times ``source``'s, else 0."""
+    """f when ``target``'s input is f >= 2 times ``source``'s and ``source`` is a full-resolution
+    network, else 0 (a strided source's folded blocks would not carry over exactly)."""
     f, rest = divmod(target.image_size, source.image_size)
-    return f if f >= 2 and rest == 0 else 0
+    return f if f >= 2 and rest == 0 and source.stride == 1 else 0
 
 
 def _dilated(cfg: ModelConfig, f: int) -> tuple[int, ...]:
@@ -157,14 +158,14 @@ def dilation_scale(source: ModelConfig, target: ModelConfig) -> int | None:
 def stride_scale(source: ModelConfig, target: ModelConfig) -> int | None:
     """The factor f >= 2 by which ``target`` is ``source`` on f times the input, f times strided, else None.
 
-    That is: ``target.image_size == f * source.image_size``, ``target.stride == f * source.stride``
-    and every other field equal (dilations included). Such a network is the source's on the
+    That is: ``source.stride == 1``, ``target.image_size == f * source.image_size``,
+    ``target.stride == f`` and every other field equal (dilations included). Such a network is the source's on the
     f x f block means of its input when its first convolutions weigh every folded pixel of a
     block by 1/(f*f) (:func:`block_mean_stem`): the source's training carries over exactly
     up to the bilinear upsampling of the head maps (tests/test_checkpoint.py).
     """
     f = _size_factor(source, target)
-    scaled = dataclasses.replace(source, image_size=target.image_size, stride=source.stride * f)
+    scaled = dataclasses.replace(source, image_size=target.image_size, stride=f)
     return f if f and to_dict(scaled) == to_dict(target) else None
 
 
@@ -209,7 +210,7 @@ def load_initial_weights(model: KeypointNet, path: str | os.PathLike) -> None:
                 f" (to start a {model.cfg.image_size} px run from this {source.cfg.image_size} px model, dilate its "
                 f"filters: --dilations {','.join(map(str, dilations))}, or keep them (--dilations "
                 f"{','.join(map(str, source.cfg.dilations))}) and stride the input: --stride "
-                f"{source.cfg.stride * _size_factor(source.cfg, model.cfg)})"
+                f"{_size_factor(source.cfg, model.cfg)})"
             )
         raise ValueError(f"{path}: its network differs from this run's in {', '.join(diff)}{hint}")
     model.load_state_dict(source.state_dict())

@@ -54,7 +54,8 @@ def export_onnx_bytes(model: KeypointNet, image_size: int | None = None, opset: 
     Args:
         model: the trained network.
         image_size: side of the example image used for tracing (default: the model's
-            training size); H and W stay dynamic in the exported graph.
+            training size); H and W stay dynamic in the exported graph (multiples of
+            ``model.cfg.stride``).
         opset: ONNX opset version.
     """
     size = image_size or model.cfg.image_size

@@ -107,3 +107,6 @@ def test_stride_scale_accepts_only_the_exact_scaling():
     assert stride_scale(cfg, dataclasses.replace(cfg, image_size=32)) is None  # larger input, not strided
     assert stride_scale(cfg, dataclasses.replace(cfg, image_size=32, stride=4)) is None  # strided 4x for 2x
     assert stride_scale(cfg, dataclasses.replace(_scaled(cfg, 2), stride=2)) is None  # dilated as well
+    strided = dataclasses.replace(cfg, image_size=32, stride=2)  # a strided source's blocks do not carry over
+    assert stride_scale(strided, dataclasses.replace(cfg, image_size=64, stride=4)) is None
+    assert dilation_scale(strided, dataclasses.replace(_scaled(strided, 2), stride=2)) is None

@@ -247,3 +247,18 @@ def test_onnx_export_runs_in_onnxruntime_and_matches_eager(tmp_path):
     odd = photos(48, PHOTOS[:1])
     reference = compile_for_inference(model, "cpu", "fp32")(odd)["uv"]
     torch.testing.assert_close(session(odd)["uv"], reference, rtol=0, atol=1e-2)
+
+
+def test_onnx_export_of_a_strided_model_runs_at_other_multiples_of_its_stride(tmp_path):
+    cfg = ModelConfig.small(stride=2, image_size=32, channels=8, onet_channels=4, num_keypoints=4)
+    images = photos(32, PHOTOS[:2])
+    model = stand_in_model(cfg, images)
+    path = save_model(tmp_path / "model", model)
+    out = tmp_path / "kpn.onnx"
+    assert kpn_main(["export", str(path), "--onnx", str(out), "--image-size", "33"]) == 2  # not a multiple of 2
+    assert kpn_main(["export", str(path), "--onnx", str(out)]) == 0
+    session = OnnxKeypointNet(out)
+    for size in (32, 48):
+        im = photos(size, PHOTOS[:2])
+        ref = compile_for_inference(model, "cpu", "fp32")(im)
+        assert max_uv_diff(session(im), ref).max() < 1e-2

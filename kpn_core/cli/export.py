@@ -39,6 +39,10 @@ def run(args: argparse.Namespace) -> int:
     if args.image_size is not None and args.image_size < 8:
         raise ValueError(f"--image-size must be at least 8, got {args.image_size}")
     model, _ = load_model(resolve_model_path(args.model))
+    if args.image_size is not None and args.image_size % model.cfg.stride:
+        raise ValueError(
+            f"--image-size {args.image_size}: must be a multiple of the model's stride {model.cfg.stride}"
+        )
     result = export_onnx(model, out, image_size=args.image_size, opset=args.opset)
     print(json.dumps(result))
     return 0
