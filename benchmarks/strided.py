@@ -10,11 +10,16 @@ that load from other processes hits both alike), medians after warm-up:
 * a training step (:func:`kpn_core.train_step.train_step`: both views, losses, backward,
   Adam) of ``--batch`` pairs, float32 as ``kpn train`` runs on a CPU without AMX;
 * an inference call on one crop (:func:`kpn_core.fast.compile_for_inference`,
-  ``--precision``), what the Detector and the ROS node pay per detected object.
+  ``--precision``), what the Detector and the ROS node pay per detected object;
+* with ``--models FULL STRIDED`` (two trained model files), also one 640x480 frame through
+  the :class:`kpn_core.predict.Detector` (scikit-image's astronaut resized: crop, network,
+  confidence, object pose, covariance), what ``kpn predict`` and the node pay per frame.
 
-Prints one JSON object with both networks' times and the ratios.
+The training and crop figures use stand-in weights (kpn_core.testing.stand_in_model): the
+compute does not depend on them. Prints one JSON object with both networks' times and the ratios.
 
     .venv/bin/python benchmarks/strided.py --threads 1
+    .venv/bin/python benchmarks/strided.py --threads 1 --models kpn_core/models/default.safetensors RUN/model
 """
 from __future__ import annotations
 
@@ -25,6 +30,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -42,6 +48,30 @@ NETWORKS = {
 }
 
 
+def detector_frame_ms(paths: list[str], calls: int, precision: str) -> dict[str, float]:
+    """Median ms of one 640x480 frame through the Detector of each model file, interleaved."""
+    import cv2
+    from skimage import data
+
+    from kpn_core.predict import Detector
+
+    frame = np.ascontiguousarray(cv2.resize(data.astronaut(), (640, 480), interpolation=cv2.INTER_AREA))
+    detectors = {}
+    for name, path in zip(NETWORKS, paths, strict=True):
+        det = Detector.from_checkpoint(path, precision=precision)
+        if (det.model.cfg.stride > 1) != (name == "strided"):
+            raise SystemExit(f"--models: {path} is not a {name} network (stride {det.model.cfg.stride})")
+        detectors[name] = det
+    times: dict[str, list[float]] = {k: [] for k in detectors}
+    for i in range(5 + calls):
+        for name, det in detectors.items():
+            t0 = time.perf_counter()
+            det(frame)
+            if i >= 5:
+                times[name].append(1e3 * (time.perf_counter() - t0))
+    return {k: statistics.median(v) for k, v in times.items()}
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--batch", type=int, default=8, help="pairs per training step (default: 8, the shipped run's)")
@@ -49,6 +79,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--calls", type=int, default=40, help="timed inference calls per network (default: 40)")
     p.add_argument("--precision", default="auto", help="inference path (default: auto, the Detector's)")
     p.add_argument("--threads", type=int, help="torch.set_num_threads")
+    p.add_argument("--models", nargs=2, metavar=("FULL", "STRIDED"), help="model files for the Detector figure")
     args = p.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -88,6 +119,8 @@ def main(argv: list[str] | None = None) -> int:
                 if i >= 5:
                     call_ms[name].append(1e3 * (time.perf_counter() - t0))
 
+    frame_ms = detector_frame_ms(args.models, args.calls, args.precision) if args.models else None
+
     step = {k: statistics.median(v) for k, v in step_s.items()}
     call = {k: statistics.median(v) for k, v in call_ms.items()}
     result = {
@@ -101,6 +134,15 @@ def main(argv: list[str] | None = None) -> int:
         "parameters": {
             k: sum(p.numel() for p in trainers[k][0].parameters()) for k in NETWORKS
         },
+        **(
+            {
+                "detector_ms_per_640x480_frame": {k: round(v, 2) for k, v in frame_ms.items()},
+                "detector_speedup": round(frame_ms["full"] / frame_ms["strided"], 2),
+                "models": dict(zip(NETWORKS, args.models, strict=True)),
+            }
+            if frame_ms
+            else {}
+        ),
         "timed_steps": args.steps,
         "timed_calls": args.calls,
     }
