@@ -85,6 +85,12 @@ class LossConfig:
     separation: float = opt(1.0, "weight of the separation loss")
     silhouette: float = opt(1.0, "weight of the silhouette loss")
     orientation: float = opt(1.0, "weight of the O-Net loss")
+    flag: float = opt(
+        0.0,
+        "weight, inside the O-Net loss, of a logistic loss on the sign of its margin u_front - u_back "
+        "(0 = the paper's L2 on the points alone; trains the flag where front and back project close)",
+    )
+    flag_softness_px: float = opt(2.0, "margin scale of the flag loss, pixels")
     variance: float = opt(0.5, "weight of the variance loss")
     separation_delta: float = opt(0.05, "separation threshold on the squared 3D distance (object units)")
     pose_noise: float = opt(0.1, "std of the Gaussian noise on both keypoint sets before Procrustes (object units)")
@@ -348,7 +354,7 @@ def check_loss_config(cfg: LossConfig, prefix: str = "loss.") -> None:
     (weights >= 0; ``--noise nan`` would silently turn the noise off)."""
     for f in dataclasses.fields(cfg):
         v = _number(getattr(cfg, f.name), prefix + f.name)
-        if f.name == "separation_delta" and not v > 0:
+        if f.name in ("separation_delta", "flag_softness_px") and not v > 0:
             raise ValueError(f"{prefix}{f.name} must be positive, got {v}")
         if v < 0:
             raise ValueError(f"{prefix}{f.name} must be non-negative, got {v}")

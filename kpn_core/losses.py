@@ -286,11 +286,41 @@ def landmark_loss(uv: Tensor, z: Tensor, landmarks_cam: Tensor, K: Tensor, image
 # ----------------------------------------------------------------------------- combiners
 
 
-def orientation_term(out_a: dict, out_b: dict, batch: dict, hw: tuple[int, int]) -> Tensor:
-    """O-Net loss of both views of a pair batch (``onet_uv`` outputs against ``onet_uv_a/b``); images (H, W)."""
-    return orientation_loss(out_a["onet_uv"], batch["onet_uv_a"], hw) + orientation_loss(
+def flag_loss(onet_uv: Tensor, onet_uv_true: Tensor, softness_px: float) -> Tensor:
+    """Logistic loss of the orientation flag's margin: ``softplus(-sign(m_true) * m / softness)``.
+
+    ``m = u_front - u_back`` is the O-Net's margin (the flag is ``m > 0``), ``m_true`` the true
+    one. A view whose margin has the right sign by several ``softness_px`` costs almost nothing;
+    near nose-on or tail-on, where the true margin is small and the L2 loss of the points hardly
+    cares about its sign, the loss is about log 2 until the sign is right.
+
+    Args:
+        onet_uv, onet_uv_true: (B, 2, 2) pixels of the points (+1,0,0) and (-1,0,0).
+        softness_px: margin scale, pixels.
+    Returns:
+        () mean over the views (a view with a true margin of exactly 0 adds log 2, no gradient).
+    """
+    margin = onet_uv[:, 0, 0] - onet_uv[:, 1, 0]
+    sign = torch.sign(onet_uv_true[:, 0, 0] - onet_uv_true[:, 1, 0])
+    return torch.nn.functional.softplus(-sign * margin / softness_px).mean()
+
+
+def orientation_term(
+    out_a: dict, out_b: dict, batch: dict, hw: tuple[int, int], flag: float = 0.0, softness_px: float = 2.0
+) -> Tensor:
+    """O-Net loss of both views of a pair batch (``onet_uv`` outputs against ``onet_uv_a/b``); images (H, W).
+
+    With ``flag`` > 0, plus ``flag`` times the :func:`flag_loss` of both views (``LossConfig.flag``).
+    """
+    term = orientation_loss(out_a["onet_uv"], batch["onet_uv_a"], hw) + orientation_loss(
         out_b["onet_uv"], batch["onet_uv_b"], hw
     )
+    if flag > 0:
+        term = term + flag * (
+            flag_loss(out_a["onet_uv"], batch["onet_uv_a"], softness_px)
+            + flag_loss(out_b["onet_uv"], batch["onet_uv_b"], softness_px)
+        )
+    return term
 
 
 def total_loss(
@@ -329,7 +359,7 @@ def total_loss(
         "variance": variance_loss(out_a["prob"], out_a["uv"]) + variance_loss(out_b["prob"], out_b["uv"]),
     }
     if orientation and "onet_uv" in out_a:
-        parts["orientation"] = orientation_term(out_a, out_b, batch, hw)
+        parts["orientation"] = orientation_term(out_a, out_b, batch, hw, cfg.flag, cfg.flag_softness_px)
     total = sum(getattr(cfg, name) * value for name, value in parts.items())
     return total, parts
 
@@ -354,7 +384,7 @@ def supervised_loss(
         + landmark_loss(out_b["uv"], out_b["z"], batch["landmarks_b"], batch["K_b"], hw)
     }
     if orientation and "onet_uv" in out_a:
-        parts["orientation"] = orientation_term(out_a, out_b, batch, hw)
+        parts["orientation"] = orientation_term(out_a, out_b, batch, hw, cfg.flag, cfg.flag_softness_px)
     total = sum(getattr(cfg, name) * value for name, value in parts.items())
     return total, parts
 
@@ -368,6 +398,7 @@ __all__ = [
     "silhouette_loss",
     "variance_loss",
     "orientation_loss",
+    "flag_loss",
     "landmark_loss",
     "total_loss",
     "orientation_term",

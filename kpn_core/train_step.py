@@ -84,7 +84,8 @@ def pair_loss(
     """The run's objective: unsupervised (paper), supervised baseline, or the O-Net's alone."""
     train_onet = cfg.onet_mode == "joint"
     if cfg.onet_only:
-        parts = {"orientation": orientation_term(out_a, out_b, batch, tuple(batch["image_a"].shape[-2:]))}
+        hw = tuple(batch["image_a"].shape[-2:])
+        parts = {"orientation": orientation_term(out_a, out_b, batch, hw, cfg.loss.flag, cfg.loss.flag_softness_px)}
         return cfg.loss.orientation * parts["orientation"], parts
     if cfg.supervised:
         return supervised_loss(out_a, out_b, batch, cfg.loss, orientation=train_onet)

@@ -476,3 +476,17 @@ def test_pose_loss_with_draws_is_the_mean_over_independent_draws():
     assert spread[16] < 0.5 * spread[1]
     with pytest.raises(ValueError, match="draws"):
         pose_loss(p["pa"], p["pb"], R, 0.1, draws=0)
+
+
+def test_flag_loss_is_the_logistic_loss_of_the_margins_sign():
+    """Closed form: softplus(-sign(m_true) m / s); its gradient pushes a wrong margin towards the right sign."""
+    from kpn_core.losses import flag_loss
+
+    true = torch.tensor([[[40.0, 30.0], [20.0, 30.0]], [[30.0, 30.0], [31.0, 30.0]]])  # margins +20, -1
+    pred = torch.tensor([[[33.0, 30.0], [30.0, 30.0]], [[32.0, 30.0], [30.0, 30.0]]], requires_grad=True)  # +3, +2
+    loss = flag_loss(pred, true, softness_px=2.0)
+    expected = (math.log1p(math.exp(-3.0 / 2.0)) + math.log1p(math.exp(2.0 / 2.0))) / 2
+    assert abs(loss.item() - expected) < 1e-6
+    loss.backward()
+    assert pred.grad[1, 0, 0] > 0 and pred.grad[1, 1, 0] < 0  # view 2 is wrong: descent moves front left, back right
+    assert abs(pred.grad[0, 0, 0]) < abs(pred.grad[1, 0, 0])  # the right one costs less
