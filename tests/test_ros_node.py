@@ -439,8 +439,10 @@ def test_keypoints_pose_markers_and_debug_image_for_each_frame(client, nodes):
 
 
 def test_a_burst_leaves_in_stamp_order_from_several_workers(client, nodes):
-    assert "2 worker(s) of 1 thread(s)" in node_output(nodes["default"])  # -p workers:=2 on 2 cores
-    assert "1 worker(s)" in node_output(nodes["remapped"])  # workers: 1 in its parameter file
+    # The start-up line of each node (it may not be written yet when this test runs first).
+    for name, text in (("default", "2 worker(s) of 1 thread(s)"), ("remapped", "1 worker(s)")):
+        # -p workers:=2 on 2 cores; workers: 1 in the remapped node's parameter file
+        client.wait_for(lambda n=name, t=text: t in node_output(nodes[n]), 60, f"the {name} node's start-up line")
     pub = client.node.create_publisher(Image, "/image", 10)
     kps = client.listen(PointCloud2, "/keypoints")
     poses = client.listen(PoseWithCovarianceStamped, "/relative_pose")
