@@ -51,8 +51,9 @@ class ModelConfig:
     stride: int = opt(
         1,
         "input pixels per backbone pixel: 1 is the paper's full-resolution network; s > 1 folds each s x s "
-        "block into channels (pixel unshuffle), runs the backbone at 1/s of the size (about s*s times cheaper) "
-        "and upsamples the head maps bilinearly to the input before the spatial softmax",
+        "block into channels (pixel unshuffle), runs the backbone at 1/s of the size (s*s times fewer operations; "
+        "a training step 3.1x faster at s = 2 on a CPU) and upsamples the head maps bilinearly to the input "
+        "before the spatial softmax",
     )
     onet_channels: int = opt(32, "O-Net backbone width (the same backbone at half width)")
     use_onet: bool = opt(True, "whether the network has an O-Net (derived from onet_mode in training runs)")
@@ -234,7 +235,7 @@ def preset(name: str) -> TrainConfig:
     30% of the steps and then until the O-Net is right 95% of the time.
 
     ``strided`` is ``small`` with the backbone at half the input size (``stride=2``: 2 x 2
-    pixel blocks folded into channels, head maps upsampled back): about 4x cheaper per
+    pixel blocks folded into channels, head maps upsampled back): about 3x cheaper per
     training step on a CPU (benchmarks/strided.py), and a 32 px ``small`` model starts it
     exactly (kpn_core.checkpoint.stride_scale).
     """

@@ -76,7 +76,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         "train",
         help="train KeypointNet on a dataset",
         description="Train KeypointNet on the pairs of a kpn dataset. Defaults are the paper's setup; "
-        "--preset small trains on a CPU, --preset strided about 4x faster. See docs/training.md.",
+        "--preset small trains on a CPU, --preset strided about 3x faster a step. See docs/training.md.",
     )
     p.add_argument("--data", required=True, type=Path, help="training dataset directory")
     p.add_argument("--out", required=True, type=Path, help="run directory (model, state, logs)")
