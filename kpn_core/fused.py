@@ -102,11 +102,6 @@ def _onednn_fusion_available() -> bool:
     return torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_convolution_pointwise")
 
 
-def _backbone_input(x: Tensor, stride: int) -> Tensor:
-    """:func:`~kpn_core.model.to_backbone`, channels_last (a no-op for stride 1)."""
-    return x if stride == 1 else to_backbone(x, stride).contiguous(memory_format=torch.channels_last)
-
-
 class ConvLeaky(nn.Module):
     """3x3 'same' convolution with bias (BatchNorm folded in), then LeakyReLU.
 
@@ -160,9 +155,12 @@ class FusedBackbone(nn.Module):
             layers.append(ConvLeaky(w.to(dtype), b.to(dtype), conv.dilation[0], act.negative_slope, fuse))
         self.layers = nn.ModuleList(layers)
         self.tile = tile
+        self.stride = backbone.stride
 
     def forward(self, x: Tensor) -> Tensor:
-        """(B, C_in, H, W) -> (B, C, H, W), channels_last."""
+        """(B, C_in, H, W) -> (B, C, H/s, W/s), channels_last (s: the stride, :func:`~kpn_core.model.to_backbone`)."""
+        if self.stride > 1:
+            x = to_backbone(x, self.stride).contiguous(memory_format=torch.channels_last)
         k = self.tile
         can_tile = k > 1 and x.shape[-2] % k == 0 and x.shape[-1] % k == 0
         tiled = False
@@ -187,7 +185,7 @@ class FusedOrientationNet(nn.Module):
         self.head.to(memory_format=torch.channels_last)
 
     def forward(self, x: Tensor) -> Tensor:
-        logits = self.head(self.backbone(_backbone_input(x, self.stride))).float()
+        logits = self.head(self.backbone(x)).float()
         return expected_uv(spatial_softmax(to_input_size(logits, self.stride)))
 
 
@@ -210,7 +208,7 @@ class FusedKeypointMaps(nn.Module):
         self.heads = heads.to(dtype).to(memory_format=torch.channels_last)
 
     def forward(self, x: Tensor) -> Tensor:
-        maps = self.heads(self.backbone(_backbone_input(x, self.stride))).float()
+        maps = self.heads(self.backbone(x)).float()
         return to_input_size(maps, self.stride)
 
 

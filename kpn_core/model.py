@@ -29,17 +29,23 @@ from .geometry import pixel_grid
 
 
 class DilatedBackbone(nn.Sequential):
-    """conv3x3(dilation d, no bias) -> BatchNorm -> LeakyReLU, once per dilation."""
+    """conv3x3(dilation d, no bias) -> BatchNorm -> LeakyReLU, once per dilation, on the input
+    folded by ``cfg.stride`` (:func:`to_backbone`): (B, C_in, H, W) -> (B, channels, H/s, W/s)."""
 
     def __init__(self, in_channels: int, channels: int, cfg: ModelConfig):
         layers: list[nn.Module] = []
+        folded = in_channels * cfg.stride**2
         for i, d in enumerate(cfg.dilations):
             layers += [
-                nn.Conv2d(in_channels if i == 0 else channels, channels, 3, padding=d, dilation=d, bias=False),
+                nn.Conv2d(folded if i == 0 else channels, channels, 3, padding=d, dilation=d, bias=False),
                 nn.BatchNorm2d(channels, eps=cfg.bn_eps, momentum=cfg.bn_momentum),
                 nn.LeakyReLU(cfg.leaky_slope),
             ]
         super().__init__(*layers)
+        self.stride = cfg.stride
+
+    def forward(self, x: Tensor) -> Tensor:
+        return super().forward(to_backbone(x, self.stride))
 
 
 def to_backbone(x: Tensor, stride: int) -> Tensor:
@@ -93,7 +99,7 @@ class OrientationNet(nn.Module):
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         self.stride = cfg.stride
-        self.backbone = DilatedBackbone(3 * cfg.stride**2, cfg.onet_channels, cfg)
+        self.backbone = DilatedBackbone(3, cfg.onet_channels, cfg)
         self.head = nn.Conv2d(cfg.onet_channels, 2, 3, padding=1)
 
     def forward(self, image: Tensor) -> dict[str, Tensor]:
@@ -104,7 +110,7 @@ class OrientationNet(nn.Module):
             dict with ``uv`` (B, 2, 2) front/back pixel positions, ``prob`` (B, 2, H, W)
             and ``flag`` (B,) float 0/1 (no gradient).
         """
-        logits = self.head(self.backbone(to_backbone(image, self.stride)))
+        logits = self.head(self.backbone(image))
         prob = spatial_softmax(to_input_size(logits, self.stride))
         uv = expected_uv(prob)
         flag = flag_from_onet_uv(uv).detach()
@@ -153,7 +159,7 @@ class KeypointNet(nn.Module):
         super().__init__()
         self.cfg = cfg
         # RGB plus one constant channel holding the orientation flag.
-        self.backbone = DilatedBackbone(4 * cfg.stride**2, cfg.channels, cfg)
+        self.backbone = DilatedBackbone(4, cfg.channels, cfg)
         self.logit_head = nn.Conv2d(cfg.channels, cfg.num_keypoints, 3, padding=1)
         self.depth_head = nn.Conv2d(cfg.channels, cfg.num_keypoints, 3, padding=1)
         self.onet = OrientationNet(cfg) if cfg.use_onet else None
@@ -171,7 +177,7 @@ class KeypointNet(nn.Module):
         B, _, H, W = image.shape
         flag_plane = flag.to(image.dtype).view(B, 1, 1, 1).expand(B, 1, H, W)
         s = self.cfg.stride
-        feat = self.backbone(to_backbone(torch.cat([image, flag_plane], dim=1), s))
+        feat = self.backbone(torch.cat([image, flag_plane], dim=1))
         prob = spatial_softmax(to_input_size(self.logit_head(feat), s))
         depth = to_input_size(self.depth_head(feat), s).float() + self.cfg.depth_offset
         with torch.autocast(image.device.type, enabled=False):

@@ -10,7 +10,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .config import ModelConfig
-from .model import KeypointNet, to_backbone
+from .model import KeypointNet
 
 
 def stand_in_model(cfg: ModelConfig, images: Tensor, seed: int = 0, sharpness: float = 40.0) -> KeypointNet:
@@ -57,12 +57,11 @@ def stand_in_model(cfg: ModelConfig, images: Tensor, seed: int = 0, sharpness: f
         model.eval()
         first = images[:1]
         if model.onet is not None:
-            _matched_filter(model.onet.head, model.onet.backbone(to_backbone(first, cfg.stride)), picks[-2:], sharpness)
+            _matched_filter(model.onet.head, model.onet.backbone(first), picks[-2:], sharpness)
             flag = model.onet(first)["flag"]
         else:
             flag = torch.zeros(1)
-        with_flag = torch.cat([first, flag.view(1, 1, 1, 1).expand(1, 1, H, W)], dim=1)
-        feat = model.backbone(to_backbone(with_flag, cfg.stride))
+        feat = model.backbone(torch.cat([first, flag.view(1, 1, 1, 1).expand(1, 1, H, W)], dim=1))
         _matched_filter(model.logit_head, feat, picks[: cfg.num_keypoints], sharpness)
     return model
 

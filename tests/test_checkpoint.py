@@ -16,7 +16,7 @@ import torch.nn.functional as F
 
 from kpn_core.checkpoint import dilation_scale, load_initial_weights, load_pretrained_onet, save_model, stride_scale
 from kpn_core.config import ModelConfig
-from kpn_core.model import KeypointNet, to_backbone
+from kpn_core.model import KeypointNet
 
 
 def _source() -> KeypointNet:
@@ -93,9 +93,9 @@ def test_strided_backbone_equals_the_source_on_the_block_means(tmp_path, f):
     with_flag = torch.cat([image, torch.ones(2, 1, 16 * f, 16 * f)], dim=1)
     pooled = lambda x: F.avg_pool2d(x, f)  # noqa: E731
     with torch.no_grad():
-        got = target.backbone(to_backbone(with_flag, f))
+        got = target.backbone(with_flag)  # the backbone folds its input itself
         assert torch.allclose(got, source.backbone(pooled(with_flag)), atol=1e-5)
-        got = target.onet.backbone(to_backbone(image, f))
+        got = target.onet.backbone(image)
         assert torch.allclose(got, source.onet.backbone(pooled(image)), atol=1e-5)
         assert torch.equal(target.logit_head.weight, source.logit_head.weight)
 
