@@ -28,6 +28,7 @@ import json
 import statistics
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -48,6 +49,19 @@ NETWORKS = {
 }
 
 
+def interleaved_medians(calls: dict[str, Callable[[int], object]], repeats: int, warmup: int) -> dict[str, float]:
+    """Median ms of each ``calls[name](i)``, the names taking turns (load from other processes hits
+    all alike), the first ``warmup`` rounds not timed."""
+    times: dict[str, list[float]] = {k: [] for k in calls}
+    for i in range(warmup + repeats):
+        for name, call in calls.items():
+            t0 = time.perf_counter()
+            call(i)
+            if i >= warmup:
+                times[name].append(1e3 * (time.perf_counter() - t0))
+    return {k: statistics.median(v) for k, v in times.items()}
+
+
 def detector_frame_ms(paths: list[str], calls: int, precision: str) -> dict[str, float]:
     """Median ms of one 640x480 frame through the Detector of each model file, interleaved."""
     import cv2
@@ -62,14 +76,7 @@ def detector_frame_ms(paths: list[str], calls: int, precision: str) -> dict[str,
         if (det.model.cfg.stride > 1) != (name == "strided"):
             raise SystemExit(f"--models: {path} is not a {name} network (stride {det.model.cfg.stride})")
         detectors[name] = det
-    times: dict[str, list[float]] = {k: [] for k in detectors}
-    for i in range(5 + calls):
-        for name, det in detectors.items():
-            t0 = time.perf_counter()
-            det(frame)
-            if i >= 5:
-                times[name].append(1e3 * (time.perf_counter() - t0))
-    return {k: statistics.median(v) for k, v in times.items()}
+    return interleaved_medians({k: lambda i, d=d: d(frame) for k, d in detectors.items()}, calls, warmup=5)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -91,38 +98,27 @@ def main(argv: list[str] | None = None) -> int:
         mcfg = ModelConfig.small(num_keypoints=12, **shape)
         cfg[name] = TrainConfig(model=mcfg, loss=LossConfig(pose=1.0, pose_draws=128), batch_size=args.batch)
 
-    step_s: dict[str, list[float]] = {k: [] for k in NETWORKS}
     trainers = {}
     for name in NETWORKS:
         torch.manual_seed(0)
         model = stand_in_model(cfg[name].model, crops).train()
         trainers[name] = (model, torch.optim.Adam(model.parameters(), lr=1e-3))
-    for step in range(1 + args.steps):
-        for name, (model, opt) in trainers.items():
-            t0 = time.perf_counter()
-            out = train_step(model, opt, batch, step, cfg[name])
-            float(out["loss"])
-            if step:  # the first is warm-up
-                step_s[name].append(time.perf_counter() - t0)
 
-    call_ms: dict[str, list[float]] = {k: [] for k in NETWORKS}
+    def train_call(name: str) -> Callable[[int], object]:
+        model, opt = trainers[name]
+        return lambda step: float(train_step(model, opt, batch, step, cfg[name])["loss"])  # float: the step ends
+
+    step = {k: v / 1e3 for k, v in interleaved_medians({k: train_call(k) for k in NETWORKS}, args.steps, 1).items()}
+
     infer = {
         name: compile_for_inference(stand_in_model(cfg[name].model, crops), "cpu", args.precision)
         for name in NETWORKS
     }
     one = crops[:1].contiguous()
     with torch.inference_mode():
-        for i in range(5 + args.calls):
-            for name, fn in infer.items():
-                t0 = time.perf_counter()
-                fn(one)
-                if i >= 5:
-                    call_ms[name].append(1e3 * (time.perf_counter() - t0))
+        call = interleaved_medians({k: lambda i, f=f: f(one) for k, f in infer.items()}, args.calls, warmup=5)
 
     frame_ms = detector_frame_ms(args.models, args.calls, args.precision) if args.models else None
-
-    step = {k: statistics.median(v) for k, v in step_s.items()}
-    call = {k: statistics.median(v) for k, v in call_ms.items()}
     result = {
         "image_size": size,
         "batch_pairs": args.batch,
