@@ -123,6 +123,7 @@ def calibrate_model(
     precision: str = "auto",
     retemplate: bool = False,
     seed: int = 0,
+    max_false_positive_rate: float | None = None,
 ) -> CalibrationResult:
     """Template (if missing or ``retemplate``) and confidence model of a trained network.
 
@@ -130,6 +131,8 @@ def calibrate_model(
         model: the network; info: its model file's info.
         data: rendered views of the category in the canonical frame (held out from training).
         negatives: photographs without the object.
+        max_false_positive_rate: None for the balanced threshold, else the share of photo crops
+            allowed at or over it (kpn_core.confidence.budget_threshold).
     Returns:
         the updated info and a report (AUROC, threshold, flag accuracy, sizes).
     """
@@ -144,7 +147,7 @@ def calibrate_model(
         info.update(template_to_info(template))
     pos, right, neg, n_crops = _both_sets(model, info, dataset, template, negatives, crops_per_photo, max_views,
                                           precision, seed)
-    conf = calibrate(pos, right, neg, has_onet=model.onet is not None)
+    conf = calibrate(pos, right, neg, has_onet=model.onet is not None, max_false_positive_rate=max_false_positive_rate)
     conf.calibration.update(data=str(getattr(dataset, "root", data)), negatives=len(negatives))
     info.update(conf.to_info())
     s = _scores(conf, pos)
@@ -153,11 +156,13 @@ def calibrate_model(
         "photo_crops": n_crops,
         "auroc": conf.calibration["auroc"],
         "threshold": conf.threshold,
+        "threshold_rule": conf.calibration["threshold_rule"],
         "flag_accuracy": float(right.mean()),
         "flag_auroc": auroc(s["flag_score"][right], s["flag_score"][~right])
         if 0 < right.sum() < len(right)
         else None,
         "views_over_threshold": float((s["confidence"] >= conf.threshold).mean()),
+        "crops_over_threshold": float((_scores(conf, neg)["confidence"] >= conf.threshold).mean()),
     }
     return CalibrationResult(info, report)
 

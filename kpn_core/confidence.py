@@ -17,7 +17,9 @@ Every prediction carries a score in [0, 1]::
 Both are fitted by :func:`calibrate` on held-out renders (positives, with true
 flags) and on photographs without the object (negatives), and stored in the model
 file's info under ``confidence``. The threshold stored with them maximises the
-balanced accuracy of ``confidence`` on that calibration set. Without a stored
+balanced accuracy of ``confidence`` on that calibration set, or, given a
+false-positive budget, the recall among thresholds that let at most that share of
+the photo crops through (:func:`budget_threshold`). Without a stored
 calibration, :data:`UNCALIBRATED` applies (object score 1, flag score from the
 margin with a fixed slope): a number that orders predictions, not a probability.
 """
@@ -219,11 +221,30 @@ def balanced_threshold(scores_pos: np.ndarray, scores_neg: np.ndarray) -> float:
     return float(cands[np.argmax(tpr + tnr)])
 
 
+def budget_threshold(scores_pos: np.ndarray, scores_neg: np.ndarray, max_false_positive_rate: float) -> float:
+    """The threshold with the most recall that lets at most ``max_false_positive_rate`` of the negatives through.
+
+    Neyman-Pearson over the candidates of :func:`balanced_threshold` (midpoints of neighbouring
+    scores): among those where the share of negatives at or over the threshold is within the
+    budget, the ones with the highest share of positives at or over it; of those, the highest
+    (no false positive is let in that buys no recall).
+    """
+    if not 0.0 <= max_false_positive_rate < 1.0:
+        raise ValueError(f"a false-positive rate budget must be in [0, 1), got {max_false_positive_rate}")
+    s = np.unique(np.concatenate([scores_pos, scores_neg]))
+    cands = np.concatenate([[s[0] / 2], (s[1:] + s[:-1]) / 2, [(s[-1] + 1) / 2]])
+    fpr = (scores_neg[None, :] >= cands[:, None]).mean(1)
+    tpr = (scores_pos[None, :] >= cands[:, None]).mean(1)
+    tpr = np.where(fpr <= max_false_positive_rate, tpr, -1.0)  # the last candidate, over every score, passes
+    return float(cands[np.flatnonzero(tpr == tpr.max())[-1]])
+
+
 def calibrate(
     pos: dict[str, np.ndarray],
     flag_right: np.ndarray,
     neg: dict[str, np.ndarray],
     has_onet: bool = True,
+    max_false_positive_rate: float | None = None,
 ) -> ConfidenceModel:
     """Fit the confidence model.
 
@@ -232,6 +253,8 @@ def calibrate(
         flag_right: (P,) bool, whether the O-Net flag of each positive view was right.
         neg: features of crops without the object (M,).
         has_onet: False for a model without an O-Net (flag score 1).
+        max_false_positive_rate: None for the balanced threshold; else the budget of
+            :func:`budget_threshold` (share of ``neg`` allowed at or over the threshold).
     Returns:
         the fitted :class:`ConfidenceModel`, with its AUROC on this data (car views vs
         crops without the object) and sizes in ``calibration``.
@@ -252,8 +275,13 @@ def calibrate(
     model = ConfidenceModel(w.tolist(), b, mean.tolist(), std.tolist(), fw, fb, 0.5)
     sp = model.scores({k: torch.from_numpy(np.asarray(v, np.float64)) for k, v in pos.items()})["confidence"].numpy()
     sn = model.scores({k: torch.from_numpy(np.asarray(v, np.float64)) for k, v in neg.items()})["confidence"].numpy()
-    model.threshold = balanced_threshold(sp, sn)
+    if max_false_positive_rate is None:
+        model.threshold = balanced_threshold(sp, sn)
+    else:
+        model.threshold = budget_threshold(sp, sn, max_false_positive_rate)
     model.calibration = {
+        "threshold_rule": "balanced" if max_false_positive_rate is None
+        else f"false-positive rate <= {max_false_positive_rate:g}",
         "fitted": True,
         "positives": int(len(xp)),
         "negatives": int(len(xn)),
@@ -269,6 +297,7 @@ __all__ = [
     "UNCALIBRATED",
     "auroc",
     "balanced_threshold",
+    "budget_threshold",
     "calibrate",
     "confidence_features",
     "output_features",

@@ -15,6 +15,7 @@ from kpn_core.confidence import (
     ConfidenceModel,
     auroc,
     balanced_threshold,
+    budget_threshold,
     calibrate,
     confidence_features,
     fit_logistic,
@@ -46,6 +47,35 @@ def test_balanced_threshold_separates_separable_scores():
     pos, neg = np.array([0.7, 0.8, 0.9]), np.array([0.1, 0.2, 0.65])
     t = balanced_threshold(pos, neg)
     assert 0.65 < t <= 0.7
+
+
+def test_budget_threshold_lets_the_budgeted_share_of_negatives_through_and_no_more():
+    rng = np.random.default_rng(3)
+    pos, neg = rng.normal(1.0, size=200), rng.normal(size=100)  # distinct scores
+    top = np.sort(neg)[::-1]
+    for rate in (0.0, 0.02, 0.05, 0.2):
+        t = budget_threshold(pos, neg, rate)
+        k = int(np.floor(rate * len(neg) + 1e-9))  # closed form: at most the k highest negatives may pass
+        assert (neg >= t).mean() <= rate
+        assert (pos >= t).mean() == (pos > top[k]).mean()  # all the recall the budget allows
+    # a budget above the balanced threshold's own rate does not lower recall below it
+    tb = balanced_threshold(pos, neg)
+    assert (pos >= budget_threshold(pos, neg, (neg >= tb).mean())).mean() >= (pos >= tb).mean()
+    with pytest.raises(ValueError, match="budget"):
+        budget_threshold(pos, neg, 1.0)
+
+
+def test_calibrate_with_a_false_positive_budget_keeps_to_it():
+    rng = np.random.default_rng(4)
+    pos, neg = _features(rng, 300, True), _features(rng, 300, False)
+    flag_right = np.ones(300, bool)
+    balanced = calibrate(pos, flag_right, neg)
+    strict = calibrate(pos, flag_right, neg, max_false_positive_rate=0.01)
+    scores = strict.scores({k: torch.from_numpy(v) for k, v in neg.items()})["confidence"].numpy()
+    assert (scores >= strict.threshold).mean() <= 0.01
+    assert strict.threshold >= balanced.threshold
+    assert strict.calibration["threshold_rule"] == "false-positive rate <= 0.01"
+    assert balanced.calibration["threshold_rule"] == "balanced"
 
 
 def _features(rng, n, obj: bool) -> dict[str, np.ndarray]:
@@ -149,3 +179,11 @@ def test_cli_calibrates_and_checks_on_other_views(tmp_path, capsys):
     again = held_out_check(model, info, other, builtin_background_files(), crops_per_photo=2)
     assert again["views"] == 12  # the other dataset: 3 objects x 4 views
     assert kpn_main(args) == 2 and "exists" in capsys.readouterr().err  # a model file is never overwritten
+    strict = tmp_path / "strict.safetensors"
+    budget = ["calibrate", str(base), "--data", str(data), "--out", str(strict), "--crops-per-photo", "2"]
+    assert kpn_main([*budget, "--max-false-positive-rate", "0"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["crops_over_threshold"] == 0.0 and report["threshold_rule"] == "false-positive rate <= 0"
+    bad = ["calibrate", str(base), "--data", str(data), "--out", str(tmp_path / "bad")]
+    assert kpn_main([*bad, "--max-false-positive-rate", "1.5"]) == 2
+    assert "--max-false-positive-rate" in capsys.readouterr().err

@@ -32,6 +32,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--max-views", type=int, default=512, help="rendered views used (default: 512)")
     p.add_argument("--retemplate", action="store_true", help="recompute the keypoint template even if the file has one")
     p.add_argument("--seed", type=int, default=0, help="seed of the photo crops")
+    p.add_argument("--max-false-positive-rate", type=float, default=None, metavar="RATE",
+                   help="choose the threshold that lets at most this share of the photo crops through, with the "
+                   "most object views over it (a robot's false-alarm budget, e.g. 0.02); default: the threshold "
+                   "with the best balanced accuracy")
     p.add_argument("--check-data", type=Path, default=None,
                    help="other rendered views of the category: report the held-out AUROC on them (under held_out)")
     p.add_argument("--check-negatives", default=None,
@@ -49,6 +53,9 @@ def run(args: argparse.Namespace) -> int:
     for name in ("crops_per_photo", "max_views"):
         if getattr(args, name) < 1:
             raise ValueError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}")
+    rate = args.max_false_positive_rate
+    if rate is not None and not 0.0 <= rate < 1.0:
+        raise ValueError(f"--max-false-positive-rate must be in [0, 1), got {rate}")
     model, info = load_model(resolve_model_path(args.model))
     result = calibrate_model(
         model,
@@ -59,6 +66,7 @@ def run(args: argparse.Namespace) -> int:
         max_views=args.max_views,
         retemplate=args.retemplate,
         seed=args.seed,
+        max_false_positive_rate=rate,
     )
     path = save_model(out, model, result.info)
     report = {"model": str(path), **result.report}
