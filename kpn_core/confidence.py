@@ -212,10 +212,16 @@ def auroc(scores_pos: np.ndarray, scores_neg: np.ndarray) -> float:
     return float(mannwhitneyu(pos, neg).statistic / (len(pos) * len(neg)))
 
 
-def balanced_threshold(scores_pos: np.ndarray, scores_neg: np.ndarray) -> float:
-    """The threshold maximising (TPR + TNR) / 2 (midpoint between neighbouring scores)."""
+def threshold_candidates(scores_pos: np.ndarray, scores_neg: np.ndarray) -> np.ndarray:
+    """(C,) ascending thresholds, one per distinct way to split the scores in [0, 1]: the midpoints
+    between neighbouring distinct scores, half the lowest, and halfway from the highest to 1."""
     s = np.unique(np.concatenate([scores_pos, scores_neg]))
-    cands = np.concatenate([[s[0] / 2], (s[1:] + s[:-1]) / 2, [(s[-1] + 1) / 2]])
+    return np.concatenate([[s[0] / 2], (s[1:] + s[:-1]) / 2, [(s[-1] + 1) / 2]])
+
+
+def balanced_threshold(scores_pos: np.ndarray, scores_neg: np.ndarray) -> float:
+    """The threshold maximising (TPR + TNR) / 2 (of :func:`threshold_candidates`)."""
+    cands = threshold_candidates(scores_pos, scores_neg)
     tpr = (scores_pos[None, :] >= cands[:, None]).mean(1)
     tnr = (scores_neg[None, :] < cands[:, None]).mean(1)
     return float(cands[np.argmax(tpr + tnr)])
@@ -224,15 +230,13 @@ def balanced_threshold(scores_pos: np.ndarray, scores_neg: np.ndarray) -> float:
 def budget_threshold(scores_pos: np.ndarray, scores_neg: np.ndarray, max_false_positive_rate: float) -> float:
     """The threshold with the most recall that lets at most ``max_false_positive_rate`` of the negatives through.
 
-    Neyman-Pearson over the candidates of :func:`balanced_threshold` (midpoints of neighbouring
-    scores): among those where the share of negatives at or over the threshold is within the
+    Neyman-Pearson over :func:`threshold_candidates`: among those where the share of negatives at or over the threshold is within the
     budget, the ones with the highest share of positives at or over it; of those, the highest
     (no false positive is let in that buys no recall).
     """
     if not 0.0 <= max_false_positive_rate < 1.0:
         raise ValueError(f"a false-positive rate budget must be in [0, 1), got {max_false_positive_rate}")
-    s = np.unique(np.concatenate([scores_pos, scores_neg]))
-    cands = np.concatenate([[s[0] / 2], (s[1:] + s[:-1]) / 2, [(s[-1] + 1) / 2]])
+    cands = threshold_candidates(scores_pos, scores_neg)
     fpr = (scores_neg[None, :] >= cands[:, None]).mean(1)
     tpr = (scores_pos[None, :] >= cands[:, None]).mean(1)
     tpr = np.where(fpr <= max_false_positive_rate, tpr, -1.0)  # the last candidate, over every score, passes
