@@ -14,6 +14,8 @@ smallest margins. True flags come from the views' poses (the dataset's canonical
 ``|u_front - u_back|`` (pixels of the S x S input, from the pose), and ``wrong_in_smallest_fifth``:
 the share of all wrong flags that fall in the fifth nearest to nose-on or tail-on, where front and
 back project close together and only the face seen tells which way the car points.
+``by_elevation``: the plain accuracy and the number of views in 15-degree bins of the camera's
+elevation above the ground plane (0: level with the car, as a robot on the road sees it).
 """
 
 from __future__ import annotations
@@ -28,7 +30,7 @@ import torch
 from kpn_core.checkpoint import load_model
 from kpn_core.data import load_view
 from kpn_core.dataset import load_dataset
-from kpn_core.geometry import orientation_flag, orientation_points, project, transform_points
+from kpn_core.geometry import camera_centers, orientation_flag, orientation_points, project, transform_points
 from kpn_core.model import flag_from_onet_uv, mirror_averaged_uv
 
 
@@ -49,6 +51,22 @@ def true_margins(views: list[dict]) -> np.ndarray:
     K = torch.stack([v["K"] for v in views]).double()
     uv = project(transform_points(T, orientation_points(torch.float64).expand(len(views), 2, 3)), K)
     return (uv[:, 0, 0] - uv[:, 1, 0]).abs().numpy()
+
+
+def elevations_deg(views: list[dict]) -> np.ndarray:
+    """(B,) camera elevation above the object's ground plane (z = 0 up), degrees."""
+    C = camera_centers(torch.stack([v["cam_from_world"] for v in views]).double())
+    return np.degrees(np.arcsin((C[:, 2] / C.norm(dim=1)).clamp(-1, 1).numpy()))
+
+
+def by_elevation(correct: np.ndarray, elevation: np.ndarray, step: float = 15.0) -> dict[str, list]:
+    """Mean of ``correct`` and counts in ``step``-degree bins of ``elevation`` (empty bins left out)."""
+    bins = np.floor(elevation / step).astype(int)
+    out: dict[str, list] = {}
+    for b in np.unique(bins):
+        sel = bins == b
+        out[f"{b * step:g}-{(b + 1) * step:g}"] = [round(float(correct[sel].mean()), 4), int(sel.sum())]
+    return out
 
 
 def by_fifths(correct: np.ndarray, key: np.ndarray) -> list[float]:
@@ -84,6 +102,7 @@ def mirror_report(model, data: str) -> dict:
         "by_true_margin": by_fifths(plain == true, margin),
         "true_margin_fifths_px": [round(float(q), 2) for q in np.percentile(margin, [20, 40, 60, 80])],
         "wrong_in_smallest_fifth": round(float(wrong[nose_or_tail].sum() / max(1, wrong.sum())), 4),
+        "by_elevation": by_elevation(plain == true, elevations_deg(views)),
     }
 
 
