@@ -230,9 +230,9 @@ def balanced_threshold(scores_pos: np.ndarray, scores_neg: np.ndarray) -> float:
 def budget_threshold(scores_pos: np.ndarray, scores_neg: np.ndarray, max_false_positive_rate: float) -> float:
     """The threshold with the most recall that lets at most ``max_false_positive_rate`` of the negatives through.
 
-    Neyman-Pearson over :func:`threshold_candidates`: among those where the share of negatives at or over the threshold is within the
-    budget, the ones with the highest share of positives at or over it; of those, the highest
-    (no false positive is let in that buys no recall).
+    Neyman-Pearson over :func:`threshold_candidates`: among those where the share of negatives
+    at or over the threshold is within the budget, the ones with the highest share of positives
+    at or over it; of those, the highest (no false positive is let in that buys no recall).
     """
     if not 0.0 <= max_false_positive_rate < 1.0:
         raise ValueError(f"a false-positive rate budget must be in [0, 1), got {max_false_positive_rate}")
