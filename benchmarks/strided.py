@@ -19,7 +19,9 @@ The training and crop figures use stand-in weights (kpn_core.testing.stand_in_mo
 compute does not depend on them. Prints one JSON object with both networks' times and the ratios.
 
     .venv/bin/python benchmarks/strided.py --threads 1
-    .venv/bin/python benchmarks/strided.py --threads 1 --models kpn_core/models/default.safetensors RUN/model
+    # the previous default (full resolution) against the shipped strided model:
+    M=kpn_core/models
+    .venv/bin/python benchmarks/strided.py --threads 1 --models $M/car64-full.safetensors $M/default.safetensors
 """
 from __future__ import annotations
 
