@@ -27,9 +27,10 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(PY) -m kpn_core.demo --out demo_out
 
-# Two workers, a module each at a time (tests/conftest.py hands out the longest first).
+# Two workers, a module each at a time, in tests/conftest.py's order (the longest first;
+# xdist would otherwise reorder the modules by their number of tests).
 test: $(STAMP)
-	$(PY) -m pytest -q -n 2 --dist loadfile
+	$(PY) -m pytest -q -n 2 --dist loadfile --no-loadscope-reorder
 
 bench: $(STAMP)
 	$(PY) benchmarks/render.py

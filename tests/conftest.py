@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import signal
 from pathlib import Path
 
 import pytest
@@ -11,8 +12,10 @@ from helpers import render_tiny, write_tiny_dataset
 
 # The modules that take longest (a learning test, a fresh-venv install, real SfM), measured on
 # the 2-core machine. `make test` runs two pytest-xdist workers, one module each at a time
-# (--dist loadfile); handing these out first keeps one long module from starting last.
-LONGEST_FIRST = ("test_train.py", "test_packaging.py", "test_sfm_real.py", "test_finetune.py", "test_ros_node.py")
+# (--dist loadfile --no-loadscope-reorder), each worker holding two modules ahead: in this order
+# the first takes test_train.py (about 400 s) and test_finetune.py, the second the next two, and
+# no long module starts last.
+LONGEST_FIRST = ("test_train.py", "test_packaging.py", "test_finetune.py", "test_sfm_real.py", "test_ros_node.py")
 
 
 def pytest_configure(config):
@@ -27,6 +30,11 @@ def pytest_configure(config):
     if os.environ.get("PYTEST_XDIST_WORKER"):
         os.environ["OMP_NUM_THREADS"] = "1"
         torch.set_num_threads(1)
+    # A suite started in the background by a shell without job control (`nohup make test &`)
+    # inherits SIGINT ignored, and so would every CLI it starts: the Ctrl-C tests (a training
+    # run, sfm-labels during COLMAP) would then see their signal dropped. Deliver it as usual.
+    if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 def pytest_collection_modifyitems(config, items):
