@@ -17,8 +17,9 @@ Sets (every one on the *held-out* part of the background pool, never seen in tra
   types in two colours (:mod:`kpn_core.profile_cars`), with the twelve car landmarks.
 * ``c-trigger-cars`` (``--trigger``): the nine rally car meshes of Debian's ``trigger-rally-data``
   (GPL-2+; body and wheels assembled as the game places them), without landmarks (poses only).
-* ``d-real-car-photos``: real photographs of cars shipped by ``opencv-doc`` (Apache-2.0 AND
-  BSD-3-Clause), whole and cropped around the car as a detector would, for ``kpn predict``.
+* ``d-real-car-photos``: the real photographs of cars that Debian packages ship
+  (:mod:`kpn_core.car_photos`: ``opencv-doc``, ``darknet``, ``gimp-help-en``), whole and cut to
+  the crop policy's square around the car (``-crop.png``), for ``kpn predict``.
 
 The pool is fetched into ``--pool`` first if it is missing (``kpn backgrounds fetch``). Nothing
 here is committed: the sets go to ``--out``. Prints one JSON line per set.
@@ -28,7 +29,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import shutil
 import sys
 import tempfile
 import xml.etree.ElementTree as ET
@@ -40,18 +40,13 @@ import numpy as np
 
 from kpn_core.backgrounds import DEFAULT_CACHE, fetch, pool_files
 from kpn_core.cameras import framing_distance
+from kpn_core.car_photos import fetch_car_photos
 from kpn_core.config import DEFAULT_CAMERA_DISTANCE
+from kpn_core.crops import crop_and_resize
 from kpn_core.photo_sources import download_package
 from kpn_core.profile_cars import write_profile_cars
 from kpn_core.render import render_dataset
 
-# Real car photographs in opencv-doc: (path in the package, square box (x0, y0, side) around the car).
-REAL_CAR_PHOTOS = (
-    ("usr/share/doc/opencv-doc/examples/data/licenseplate_motion.jpg", (59, 0, 482), "a car's rear, motion-blurred"),
-    ("usr/share/doc/opencv-doc/examples/text/scenetext01.jpg", (398, 300, 300), "a silver hatchback behind a sign"),
-    ("usr/share/doc/opencv-doc/examples/text/scenetext06.jpg", (77, 330, 150), "a small red car in a street"),
-)
-OPENCV_LICENCE = "Apache-2.0 AND BSD-3-Clause (opencv-doc copyright)"
 # Trigger Rally's axes: +y front, +x the car's right, +z up -> canonical +x front, +y left, +z up.
 TRIGGER_TO_CANONICAL = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
 
@@ -92,32 +87,13 @@ def trigger_rally_cars(out: Path, debs: Path | None) -> list[Path]:
 
 
 def real_car_photos(out: Path, debs: Path | None) -> list[dict]:
-    """Copy opencv-doc's car photographs to ``out`` whole and as a square crop around the car."""
-    out.mkdir(parents=True, exist_ok=True)
-    entries = []
-    with tempfile.TemporaryDirectory() as tmp:
-        pkg = download_package("opencv-doc", Path(tmp), debs)
-        for rel, (x0, y0, side), what in REAL_CAR_PHOTOS:
-            src = pkg / rel
-            img = cv2.imread(str(src))
-            if img is None:
-                raise FileNotFoundError(f"opencv-doc: {rel} missing or unreadable")
-            name = Path(rel).stem
-            shutil.copy(src, out / f"{name}.jpg")
-            crop = img[y0 : y0 + side, x0 : x0 + side]
-            cv2.imwrite(str(out / f"{name}-crop.png"), crop)
-            entries.append(
-                {
-                    "photo": f"{name}.jpg",
-                    "crop": f"{name}-crop.png",
-                    "box_xy_side": [x0, y0, side],
-                    "what": what,
-                    "package": "opencv-doc",
-                    "path": rel,
-                    "licence": OPENCV_LICENCE,
-                }
-            )
-    (out / "manifest.json").write_text(json.dumps(entries, indent=2) + "\n")
+    """The real car photographs (kpn_core.car_photos) in ``out``, each also cut to its framed crop
+    (``<file stem>-crop.png``, black past the photo's edge) for ``kpn predict``."""
+    entries = fetch_car_photos(out, debs)
+    for e in entries:
+        img = cv2.imread(str(out / e["file"]))
+        crop = tuple(e["crop"])
+        cv2.imwrite(str(out / f"{Path(e['file']).stem}-crop.png"), crop_and_resize(img, crop, crop[2]))
     return entries
 
 

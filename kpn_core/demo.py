@@ -11,6 +11,11 @@ Steps (one function each, so later steps can be added without touching these):
    ``kpn eval`` does: metrics.json, the rotation-error histogram, a keypoint grid.
 3. :func:`predict_step` runs the Detector API (``kpn predict``) on a few of the
    images with their intrinsics and writes overlays and JSON.
+4. :func:`real_photos_step` runs it on the real photographs of cars that Debian packages ship
+   (kpn_core.car_photos: fetched once into ``~/.cache/kpn/car-photos``, about 150 MB of
+   packages to download, 700 kB kept), each cut to the crop policy's square around the car,
+   and writes a picture of their keypoints, one colour per keypoint, with each confidence.
+   Without apt-get or a network it says so and the demo goes on.
 
 Prints where its pictures and numbers went.
 """
@@ -23,6 +28,7 @@ import time
 from pathlib import Path
 
 from . import logs
+from .car_photos import DEFAULT_CACHE as PHOTO_CACHE
 from .files import write_json
 from .render import RenderConfig, render_dataset
 from .shapes import LANDMARK_NAMES
@@ -108,6 +114,47 @@ def predict_step(out: Path, data: Path, model_path: Path = SHIPPED_MODEL, count:
     return {"images": len(views), "json": str(json_path), "overlays": overlays}
 
 
+def real_photos_step(out: Path, photos: Path, model_path: Path = SHIPPED_MODEL, tile: int = 192) -> dict:
+    """Detector on the real car photos (fetched into ``photos`` if not there yet), each cut to
+    its framed crop, with the model's default camera.
+
+    Returns:
+        the number of photos, the JSON and picture paths, and each photo's confidence.
+    """
+    import cv2
+
+    from .car_photos import fetch_car_photos
+    from .crops import crop_and_resize
+    from .data import read_rgb
+    from .predict import Detector
+    from .viz import contact_sheet, draw_points, save_png
+
+    entries = fetch_car_photos(photos)
+    folder = Path(photos).expanduser()
+    images = [read_rgb(folder / e["file"]) for e in entries]
+    detector = Detector.from_checkpoint(model_path)
+    preds = detector(images, crop=[tuple(e["crop"]) for e in entries])
+    tiles = []
+    for img, e, p in zip(images, entries, preds, strict=True):
+        x0, y0, side, _ = e["crop"]
+        view = draw_points(crop_and_resize(img, tuple(e["crop"]), tile), (p.uv - [x0, y0]) * tile / side)
+        cv2.putText(view, f"{p.confidence:.2f}", (4, tile - 6), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 2,
+                    cv2.LINE_AA)  # fmt: skip
+        tiles.append(view)
+    result_dir = out / "real-photos"
+    picture = save_png(result_dir / "keypoints.png", contact_sheet(tiles, columns=4))
+    json_path = result_dir / "predictions.json"
+    write_json(json_path, {e["file"]: {**p.to_dict(), "what": e["what"], "licence": e["licence"]}
+                           for e, p in zip(entries, preds, strict=True)})  # fmt: skip
+    return {
+        "photos": len(entries),
+        "json": str(json_path),
+        "picture": str(picture),
+        "confidence": [round(p.confidence, 3) for p in preds],
+        "threshold": round(detector.confidence_threshold, 3),
+    }
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m kpn_core.demo", description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="demo_out", help="folder for everything the demo makes (default: %(default)s)")
@@ -120,6 +167,10 @@ def main(argv: list[str] | None = None) -> int:
     if SHIPPED_MODEL.is_file():
         summary["eval"] = eval_step(out, data)
         summary["predict"] = predict_step(out, data)
+        try:
+            summary["real_photos"] = real_photos_step(out, PHOTO_CACHE)
+        except FileNotFoundError as err:  # no apt-get, no network: the rest of the demo stands
+            logger.warning("real car photos skipped: %s", err)
     else:
         logger.warning("no shipped model at %s: skipping evaluation and prediction", SHIPPED_MODEL)
     write_json(out / "summary.json", summary)
@@ -142,6 +193,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  pictures: {e['histogram']}  (rotation errors, as the paper's Figure 2)")
         print(f"            {e['grid']}  (keypoints on held-out views, one colour per keypoint)")
         print(f"  predict:  {p['json']} and {len(p['overlays'])} overlays in {Path(p['json']).parent}")
+    if "real_photos" in summary:
+        r = summary["real_photos"]
+        shown = ", ".join(f"{c:.2f}" for c in r["confidence"])
+        print(f"\nshipped model on {r['photos']} real photographs of cars (Debian packages; docs/models.md):")
+        print(f"  pictures: {r['picture']}  (keypoints, one colour per keypoint; confidence bottom left)")
+        print(f"  numbers:  {r['json']}  (confidence {shown}; threshold {r['threshold']})")
     print(f"  summary:  {out / 'summary.json'}")
     return 0
 

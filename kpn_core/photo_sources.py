@@ -250,6 +250,24 @@ def package_candidates(root: Path, source: Source) -> list[Candidate]:
     return out
 
 
+def fetch_deb(package: str, into: Path, debs: Path | None = None) -> Path:
+    """The .deb file of ``package``: the newest in ``debs`` (a folder of .deb files), else ``apt-get
+    download`` into ``into``. Raises FileNotFoundError naming the package when it cannot be had."""
+    if debs is not None:
+        found = sorted(Path(debs).glob(f"{package}_*.deb"))
+        if found:
+            return found[-1]
+    if shutil.which("apt-get") is None:
+        raise FileNotFoundError(f"{package}: no .deb in --debs and no apt-get on this machine")
+    into.mkdir(parents=True, exist_ok=True)
+    res = subprocess.run(["apt-get", "download", package], cwd=into, capture_output=True, text=True)
+    found = sorted(into.glob(f"{package}_*.deb"))
+    if res.returncode != 0 or not found:
+        msg = (res.stderr.strip().splitlines() or ["not found"])[-1]
+        raise FileNotFoundError(f"{package}: apt-get download failed ({msg}); run 'apt-get update' first?")
+    return found[-1]
+
+
 def download_package(package: str, into: Path, debs: Path | None = None) -> Path:
     """Unpack a Debian package into ``into/<package>``: from ``debs`` (a folder of .deb files) or ``apt-get download``.
 
@@ -258,19 +276,7 @@ def download_package(package: str, into: Path, debs: Path | None = None) -> Path
     """
     target = into / package
     target.mkdir(parents=True, exist_ok=True)
-    deb = None
-    if debs is not None:
-        found = sorted(Path(debs).glob(f"{package}_*.deb"))
-        deb = found[-1] if found else None
-    if deb is None:
-        if shutil.which("apt-get") is None:
-            raise FileNotFoundError(f"{package}: no .deb in --debs and no apt-get on this machine")
-        res = subprocess.run(["apt-get", "download", package], cwd=into, capture_output=True, text=True)
-        found = sorted(into.glob(f"{package}_*.deb"))
-        if res.returncode != 0 or not found:
-            msg = (res.stderr.strip().splitlines() or ["not found"])[-1]
-            raise FileNotFoundError(f"{package}: apt-get download failed ({msg}); run 'apt-get update' first?")
-        deb = found[-1]
+    deb = fetch_deb(package, into, debs)
     subprocess.run(["dpkg-deb", "-x", str(deb), str(target)], check=True, capture_output=True)
     return target
 
@@ -280,6 +286,7 @@ __all__ = [
     "Candidate",
     "Source",
     "download_package",
+    "fetch_deb",
     "package_candidates",
     "skimage_candidates",
 ]

@@ -162,3 +162,24 @@ def ddp_train_process(
         results.put((rank, "finished"))
     except Exception as e:  # reported to the test, which judges it
         results.put((rank, f"{type(e).__name__}: {e}"))
+
+
+def build_deb(debs: Path, package: str, files: dict[str, bytes]) -> Path:
+    """A real (small) Debian package ``debs/<package>_1.0_all.deb`` holding ``files`` (path in the
+    package -> content), built with dpkg-deb: what ``apt-get download`` would have fetched."""
+    import subprocess
+    import tempfile
+
+    debs.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp) / package
+        for rel, data in files.items():
+            (root / rel).parent.mkdir(parents=True, exist_ok=True)
+            (root / rel).write_bytes(data)
+        (root / "DEBIAN").mkdir(parents=True)
+        (root / "DEBIAN/control").write_text(
+            f"Package: {package}\nVersion: 1.0\nArchitecture: all\nMaintainer: t <t@t>\nDescription: test\n"
+        )
+        deb = debs / f"{package}_1.0_all.deb"
+        subprocess.run(["dpkg-deb", "--build", str(root), str(deb)], check=True, capture_output=True)
+    return deb

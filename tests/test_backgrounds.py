@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import json
 import shutil
-import subprocess
 
 import cv2
 import numpy as np
 import pytest
+from helpers import build_deb
 
 from kpn_core.backgrounds import (
     HELDOUT_FRACTION,
@@ -147,15 +147,8 @@ def test_fetch_from_a_deb_file(tmp_path, pool):
     )
     (pkg / "usr/share/doc/palapeli-data").mkdir(parents=True)
     (pkg / "usr/share/doc/palapeli-data/copyright").write_text("Files: *\nCopyright: x\nLicense: GPL-2+\n")
-    (pkg / "DEBIAN").mkdir()
-    (pkg / "DEBIAN/control").write_text(
-        "Package: palapeli-data\nVersion: 1.0\nArchitecture: all\nMaintainer: t <t@t>\nDescription: test\n"
-    )
     debs = tmp_path / "debs"
-    debs.mkdir()
-    subprocess.run(
-        ["dpkg-deb", "--build", str(pkg), str(debs / "palapeli-data_1.0_all.deb")], check=True, capture_output=True
-    )
+    build_deb(debs, "palapeli-data", {str(f.relative_to(pkg)): f.read_bytes() for f in pkg.rglob("*") if f.is_file()})
     source = next(s for s in DEBIAN_SOURCES if s.package == "palapeli-data")
     m = fetch(tmp_path / "bg", sources=[source], debs=debs, builtin=False)
     lic = {f["path"].split("/")[-1]: (f["licence"], f["author"]) for f in m["files"]}

@@ -39,6 +39,7 @@ from std_msgs.msg import Header
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import Marker, MarkerArray
 
+from kpn_core.car_photos import NO_CAR_PHOTOS, no_car_photo
 from kpn_core.checkpoint import save_model
 from kpn_core.config import ModelConfig
 from kpn_core.model import KeypointNet
@@ -1045,36 +1046,6 @@ def test_relative_pose_of_a_known_motion_with_the_shipped_model(client, pip_pref
 
 # ----------------------------------------------------------------------------- trust: confidence gates the poses
 
-# scikit-image photographs without a car, none of them among the calibration negatives
-# (kpn_core.photos' builtin set: astronaut, chelsea, coffee, hubble, ihc, motorcycles, retina, rocket).
-HELD_OUT_PHOTOS = (
-    "brick",
-    "camera",
-    "clock",
-    "coins",
-    "grass",
-    "gravel",
-    "horse",
-    "moon",
-    "page",
-    "text",
-    "cell",
-    "colorwheel",
-    "logo",
-)
-
-
-def photo(name: str) -> np.ndarray:
-    """A scikit-image photograph as (H, W, 3) uint8 RGB (grey and binary ones replicated)."""
-    from skimage import data
-
-    img = getattr(data, name)()
-    if img.dtype == bool:
-        img = img.astype(np.uint8) * 255
-    if img.ndim == 2:
-        img = np.repeat(img[..., None], 3, axis=2)
-    return np.ascontiguousarray(img[..., :3]).astype(np.uint8)
-
 
 @pytest.fixture(scope="module")
 def calibrated_model(tmp_path_factory) -> Path:
@@ -1172,7 +1143,7 @@ def test_confidence_gates_the_poses_of_photos_and_held_out_cars_at_the_models_th
         markers = client.listen(MarkerArray, f"{ns}/markers")
         connect(client, proc, pub, [f"{ns}/kp"])
         # Photos first, without CameraInfo (their sizes differ); then the cars with their K.
-        photos = [make_test_image(photo(n), "rgb8", header(i)) for i, n in enumerate(HELD_OUT_PHOTOS)]
+        photos = [make_test_image(no_car_photo(n), "rgb8", header(i)) for i, n in enumerate(NO_CAR_PHOTOS)]
         for msg in photos:  # one at a time: each frame is processed
             pub.publish(msg)
             client.wait_for(lambda msg=msg: cv.header_key(msg.header) in by_stamp(kps), 30, "keypoints of a photo")
@@ -1202,7 +1173,7 @@ def test_confidence_gates_the_poses_of_photos_and_held_out_cars_at_the_models_th
         )
         report = (
             f"threshold {threshold:.3f}; photos "
-            f"{dict(zip(HELD_OUT_PHOTOS, [round(conf[k], 3) for k in photo_keys], strict=True))}; cars "
+            f"{dict(zip(NO_CAR_PHOTOS, [round(conf[k], 3) for k in photo_keys], strict=True))}; cars "
             f"{[round(conf[k], 3) for k in car_keys]}"
         )
         print(report)
@@ -1216,7 +1187,7 @@ def test_confidence_gates_the_poses_of_photos_and_held_out_cars_at_the_models_th
                 assert {m.ns for m in marker_of()[k].markers} <= {"kpn", "kpn/confidence"}, k
         # The model's part (issue 9's calibration), with the thresholds stated: at most 1 of the
         # 13 held-out photographs (8%) and at least 75% of the held-out cars over the threshold.
-        false_poses = [n for n, k in zip(HELD_OUT_PHOTOS, photo_keys, strict=True) if conf[k] >= threshold]
+        false_poses = [n for n, k in zip(NO_CAR_PHOTOS, photo_keys, strict=True) if conf[k] >= threshold]
         assert len(false_poses) <= 1, f"photographs without a car that got a pose: {false_poses}; " + report
         confident = [k for k in car_keys if conf[k] >= threshold]
         assert len(confident) >= 0.75 * len(car_keys), report

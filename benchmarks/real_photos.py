@@ -1,0 +1,65 @@
+"""The shipped model on real photographs: confidence of the car photos against photos without a car.
+
+    .venv/bin/python benchmarks/real_photos.py --models kpn_core/models/default.safetensors [...] --out reports/real
+
+For each model (one JSON line each): the confidence of every real car photo of
+:mod:`kpn_core.car_photos` cut to the crop policy's square (``framed``: the car's long side at the
+renders' 77% of the crop) and to the tight square around the car (``tight``: as a detector's box,
+larger than training ever showed a car), the confidence of scikit-image's photographs without a
+car (:data:`kpn_core.car_photos.NO_CAR_PHOTOS`, centred square crops as the node takes a frame),
+and for both framings the AUROC of car photos against those (the chance that a car photo scores
+above a photo without one; ties count half) and the share over the model's threshold. Writes
+the keypoint picture of the framed crops (as ``make demo``) to ``OUT/<model>/real-photos/``.
+The photos are fetched once into ``--photos`` (``apt-get download``, or ``--debs``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from kpn_core.car_photos import DEFAULT_CACHE, NO_CAR_PHOTOS, fetch_car_photos, framed_crop, no_car_photo
+from kpn_core.confidence import auroc
+from kpn_core.data import read_rgb
+from kpn_core.demo import real_photos_step
+from kpn_core.predict import Detector
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--models", nargs="+", type=Path, required=True, help="model files to compare")
+    ap.add_argument("--out", type=Path, required=True, help="folder for the pictures")
+    ap.add_argument("--photos", type=Path, default=DEFAULT_CACHE, help="the car photos' folder (default: %(default)s)")
+    ap.add_argument("--debs", type=Path, help="take .deb files from here instead of apt-get download")
+    args = ap.parse_args()
+    entries = fetch_car_photos(args.photos, args.debs)
+    cars = [read_rgb(args.photos.expanduser() / e["file"]) for e in entries]
+    no_cars = [no_car_photo(n) for n in NO_CAR_PHOTOS]
+    for model in args.models:
+        det = Detector.from_checkpoint(model)
+        framed = real_photos_step(args.out / model.stem, args.photos, model)
+        tight = [p.confidence for p in det(cars, crop=[framed_crop(e["box"], 0.0) for e in entries])]
+        negative = np.array([p.confidence for p in det(no_cars)])
+        row = {"model": str(model), "threshold": round(det.confidence_threshold, 3), "picture": framed["picture"]}
+        for name, conf in (("framed", np.array(framed["confidence"])), ("tight", np.array(tight))):
+            row[name] = {
+                "confidence": dict(zip([e["file"] for e in entries], np.round(conf, 3).tolist(), strict=True)),
+                "median": round(float(np.median(conf)), 3),
+                "auroc_vs_no_car": round(auroc(conf, negative), 3),
+                "over_threshold": round(float(np.mean(conf >= det.confidence_threshold)), 3),
+            }
+        row["no_car"] = {
+            "confidence": dict(zip(NO_CAR_PHOTOS, np.round(negative, 3).tolist(), strict=True)),
+            "median": round(float(np.median(negative)), 3),
+            "over_threshold": round(float(np.mean(negative >= det.confidence_threshold)), 3),
+        }
+        print(json.dumps(row))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
