@@ -102,7 +102,7 @@ def framed_crop(box, margin: float = FRAMING_MARGIN) -> Crop:
 
 def _extract(deb: Path, members: set[str]) -> dict[str, bytes]:
     """The bytes of ``members`` (paths inside the package) of a .deb, streamed: nothing else is unpacked."""
-    proc = subprocess.Popen(["dpkg-deb", "--fsys-tarfile", str(deb)], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc = subprocess.Popen(["dpkg-deb", "--fsys-tarfile", str(deb)], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
     found: dict[str, bytes] = {}
     try:
         with tarfile.open(fileobj=proc.stdout, mode="r|*") as tar:
@@ -112,6 +112,8 @@ def _extract(deb: Path, members: set[str]) -> dict[str, bytes]:
                     found[name] = tar.extractfile(info).read()
                     if len(found) == len(members):
                         break
+    except tarfile.TarError as err:
+        raise FileNotFoundError(f"{deb.name}: not a readable Debian package ({err})") from None
     finally:
         proc.stdout.close()
         proc.kill()

@@ -77,6 +77,9 @@ def test_fetch_names_what_it_cannot_have(tmp_path, monkeypatch):
     build_deb(debs, "darknet", {"usr/share/darknet/data/kite.jpg": photo_bytes()})
     with pytest.raises(FileNotFoundError, match="dog.jpg"):
         fetch_car_photos(tmp_path / "a", debs=debs, photos=(photo,))
+    (debs / "darknet_2.0_all.deb").write_bytes(b"!<arch>\ntruncated")  # the newest: a damaged download
+    with pytest.raises(FileNotFoundError, match="darknet_2.0_all.deb: not a readable Debian package"):
+        fetch_car_photos(tmp_path / "a", debs=debs, photos=(photo,))
     monkeypatch.setattr(shutil, "which", lambda _: None)  # no apt-get on this machine
     with pytest.raises(FileNotFoundError, match="darknet: no .deb"):
         fetch_car_photos(tmp_path / "b", debs=tmp_path / "none", photos=(photo,))
