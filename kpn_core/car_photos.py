@@ -17,6 +17,7 @@ of boxes and licences; a folder that already holds them all is reused as it is.
 from __future__ import annotations
 
 import json
+import logging
 import os
 import subprocess
 import tarfile
@@ -33,6 +34,8 @@ from .photo_sources import fetch_deb
 DEFAULT_CACHE = Path("~/.cache/kpn/car-photos")
 FRAMING_MARGIN = 0.3  # 1 / 0.77: the renders' median framing of a car (docs/usage.md, crop policy)
 MANIFEST = "manifest.json"
+
+log = logging.getLogger(__name__)
 
 LICENCES = {
     "opencv-doc": "Apache-2.0 AND BSD-3-Clause (opencv-doc's copyright file)",
@@ -153,6 +156,7 @@ def fetch_car_photos(
     with tempfile.TemporaryDirectory(prefix="kpn-car-photos-") as tmp:
         for package in dict.fromkeys(p.package for p in photos):
             wanted = {p.path for p in photos if p.package == package}
+            log.info("real car photos: %d from Debian's %s into %s (once)", len(wanted), package, out)
             deb = fetch_deb(package, Path(tmp), None if debs is None else Path(debs))
             found = _extract(deb, wanted)
             missing = sorted(wanted - set(found))

@@ -1,4 +1,4 @@
-"""``make demo``: the project's main job on its embedded defaults, in well under a minute.
+"""``make demo``: the project's main job on its embedded defaults, in about a minute on 2 cores.
 
     python -m kpn_core.demo --out demo_out
 
