@@ -35,7 +35,6 @@ import xml.etree.ElementTree as ET
 import zipfile
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from kpn_core.backgrounds import DEFAULT_CACHE, fetch, pool_files
@@ -43,9 +42,11 @@ from kpn_core.cameras import framing_distance
 from kpn_core.car_photos import fetch_car_photos
 from kpn_core.config import DEFAULT_CAMERA_DISTANCE
 from kpn_core.crops import crop_and_resize
+from kpn_core.data import read_rgb
 from kpn_core.photo_sources import download_package
 from kpn_core.profile_cars import write_profile_cars
 from kpn_core.render import render_dataset
+from kpn_core.viz import save_png
 
 # Trigger Rally's axes: +y front, +x the car's right, +z up -> canonical +x front, +y left, +z up.
 TRIGGER_TO_CANONICAL = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
@@ -91,9 +92,8 @@ def real_car_photos(out: Path, debs: Path | None) -> list[dict]:
     (``<file stem>-crop.png``, black past the photo's edge) for ``kpn predict``."""
     entries = fetch_car_photos(out, debs)
     for e in entries:
-        img = cv2.imread(str(out / e["file"]))
         crop = tuple(e["crop"])
-        cv2.imwrite(str(out / f"{Path(e['file']).stem}-crop.png"), crop_and_resize(img, crop, crop[2]))
+        save_png(out / f"{Path(e['file']).stem}-crop.png", crop_and_resize(read_rgb(out / e["file"]), crop, crop[2]))
     return entries
 
 

@@ -36,6 +36,9 @@ def main() -> int:
     ap.add_argument("--photos", type=Path, default=DEFAULT_CACHE, help="the car photos' folder (default: %(default)s)")
     ap.add_argument("--debs", type=Path, help="take .deb files from here instead of apt-get download")
     args = ap.parse_args()
+    stems = [m.stem for m in args.models]
+    if len(set(stems)) < len(stems):
+        ap.error(f"--models: two files named {max(stems, key=stems.count)!r} would share a picture folder in --out")
     entries = fetch_car_photos(args.photos, args.debs)
     cars = [read_rgb(args.photos.expanduser() / e["file"]) for e in entries]
     no_cars = [no_car_photo(n) for n in NO_CAR_PHOTOS]

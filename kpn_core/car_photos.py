@@ -124,10 +124,16 @@ def _extract(deb: Path, members: set[str]) -> dict[str, bytes]:
     return found
 
 
-def _manifest_entry(photo: CarPhoto) -> dict:
+def manifest_entry(photo: CarPhoto) -> dict:
     """What manifest.json says of a photo (lists, not tuples: as JSON reads back)."""
     crop, licence = list(framed_crop(photo.box)), LICENCES[photo.package]
     return {**asdict(photo), "box": list(photo.box), "file": photo.name, "crop": crop, "licence": licence}
+
+
+def _is_car_photo_manifest(data) -> bool:
+    """Whether parsed JSON is a manifest :func:`fetch_car_photos` wrote (a list of its entries)."""
+    keys = {"package", "path", "box", "file"}
+    return isinstance(data, list) and all(isinstance(e, dict) and keys <= set(e) for e in data)
 
 
 def fetch_car_photos(
@@ -143,16 +149,20 @@ def fetch_car_photos(
         (:func:`framed_crop`) and licence.
     Raises:
         FileNotFoundError: a package cannot be had (no apt-get, no network) or lacks a photo.
+        FileExistsError: ``out`` holds a ``manifest.json`` of something else (left untouched).
     """
     out = Path(out).expanduser()
-    entries = [_manifest_entry(p) for p in photos]
+    entries = [manifest_entry(p) for p in photos]
     manifest = out / MANIFEST
-    if manifest.is_file() and all((out / e["file"]).is_file() for e in entries):
+    if manifest.is_file():
         try:
-            if json.loads(manifest.read_text()) == entries:
-                return entries
+            held = json.loads(manifest.read_text())
         except ValueError:
-            pass  # a damaged manifest: fetch again
+            held = None  # not JSON: not ours either (ours is written atomically)
+        if held == entries and all((out / e["file"]).is_file() for e in entries):
+            return entries
+        if not _is_car_photo_manifest(held):  # an older list of photos is ours, and refreshed
+            raise FileExistsError(f"{manifest}: not a car-photo manifest; give another folder (nothing was written)")
     with tempfile.TemporaryDirectory(prefix="kpn-car-photos-") as tmp:
         for package in dict.fromkeys(p.package for p in photos):
             wanted = {p.path for p in photos if p.package == package}
@@ -171,4 +181,6 @@ def fetch_car_photos(
     return entries
 
 
-__all__ = ["CAR_PHOTOS", "NO_CAR_PHOTOS", "CarPhoto", "fetch_car_photos", "framed_crop", "no_car_photo"]
+__all__ = [
+    "CAR_PHOTOS", "NO_CAR_PHOTOS", "CarPhoto", "fetch_car_photos", "framed_crop", "manifest_entry", "no_car_photo",
+]  # fmt: skip

@@ -124,7 +124,7 @@ def real_photos_step(out: Path, photos: Path, model_path: Path = SHIPPED_MODEL, 
     import cv2
 
     from .car_photos import fetch_car_photos
-    from .crops import crop_and_resize
+    from .crops import crop_and_resize, input_to_model_uv
     from .data import read_rgb
     from .predict import Detector
     from .viz import contact_sheet, draw_points, save_png
@@ -136,8 +136,8 @@ def real_photos_step(out: Path, photos: Path, model_path: Path = SHIPPED_MODEL, 
     preds = detector(images, crop=[tuple(e["crop"]) for e in entries])
     tiles = []
     for img, e, p in zip(images, entries, preds, strict=True):
-        x0, y0, side, _ = e["crop"]
-        view = draw_points(crop_and_resize(img, tuple(e["crop"]), tile), (p.uv - [x0, y0]) * tile / side)
+        crop = tuple(e["crop"])
+        view = draw_points(crop_and_resize(img, crop, tile), input_to_model_uv(p.uv, crop, tile))
         cv2.putText(view, f"{p.confidence:.2f}", (4, tile - 6), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 2,
                     cv2.LINE_AA)  # fmt: skip
         tiles.append(view)
@@ -169,7 +169,7 @@ def main(argv: list[str] | None = None) -> int:
         summary["predict"] = predict_step(out, data)
         try:
             summary["real_photos"] = real_photos_step(out, PHOTO_CACHE)
-        except FileNotFoundError as err:  # no apt-get, no network: the rest of the demo stands
+        except (OSError, ValueError) as err:  # no apt-get or network, a cache it cannot write or read: the rest stands
             logger.warning("real car photos skipped: %s", err)
     else:
         logger.warning("no shipped model at %s: skipping evaluation and prediction", SHIPPED_MODEL)

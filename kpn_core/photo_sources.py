@@ -250,17 +250,27 @@ def package_candidates(root: Path, source: Source) -> list[Candidate]:
     return out
 
 
+APT_TIMEOUT_S = 600  # one package; a network that drops packets would otherwise stall a command for long
+
+
 def fetch_deb(package: str, into: Path, debs: Path | None = None) -> Path:
-    """The .deb file of ``package``: the newest in ``debs`` (a folder of .deb files), else ``apt-get
-    download`` into ``into``. Raises FileNotFoundError naming the package when it cannot be had."""
+    """The .deb file of ``package``: the last by name in ``debs`` (a folder of .deb files), else
+    ``apt-get download`` into ``into`` (at most ``APT_TIMEOUT_S``). Raises FileNotFoundError naming
+    the package when it cannot be had."""
     if debs is not None:
         found = sorted(Path(debs).glob(f"{package}_*.deb"))
         if found:
             return found[-1]
     if shutil.which("apt-get") is None:
-        raise FileNotFoundError(f"{package}: no .deb in --debs and no apt-get on this machine")
+        where = f"no .deb in {debs} and " if debs is not None else ""
+        raise FileNotFoundError(f"{package}: {where}no apt-get on this machine")
     into.mkdir(parents=True, exist_ok=True)
-    res = subprocess.run(["apt-get", "download", package], cwd=into, capture_output=True, text=True)
+    try:
+        res = subprocess.run(
+            ["apt-get", "download", package], cwd=into, capture_output=True, text=True, timeout=APT_TIMEOUT_S
+        )
+    except subprocess.TimeoutExpired:
+        raise FileNotFoundError(f"{package}: apt-get download took over {APT_TIMEOUT_S} s (no network?)") from None
     found = sorted(into.glob(f"{package}_*.deb"))
     if res.returncode != 0 or not found:
         msg = (res.stderr.strip().splitlines() or ["not found"])[-1]

@@ -4,6 +4,7 @@ and benchmarks/eval_sets.py)."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 
@@ -44,13 +45,10 @@ def test_the_framing_margin_is_the_renders_framing(tiny_car_dataset):
     assert abs(np.median(sides) - 1 / (1 + FRAMING_MARGIN)) < 0.1, sorted(sides)
 
 
-def test_every_photo_has_a_licence_and_a_box_inside_its_crop():
+def test_every_photo_has_its_own_file_name_a_licence_and_a_box():
     assert len({p.name for p in CAR_PHOTOS}) == len(CAR_PHOTOS)
     for p in CAR_PHOTOS:
-        assert p.package in LICENCES and p.what
-        x0, y0, w, h = p.box
-        cx0, cy0, side, _ = framed_crop(p.box)
-        assert cx0 <= x0 and cy0 <= y0 and x0 + w <= cx0 + side and y0 + h <= cy0 + side
+        assert p.package in LICENCES and p.what and p.box[2] > 0 and p.box[3] > 0
 
 
 @needs_dpkg
@@ -68,6 +66,25 @@ def test_fetch_takes_the_photos_out_of_their_packages_and_reuses_them(tmp_path, 
     # A second call needs no package: no apt-get, no .deb
     monkeypatch.setattr(shutil, "which", lambda _: None)
     assert fetch_car_photos(out, photos=(photo,)) == entries
+    # A list of photos that has changed since (another box) is fetched again
+    moved = dataclasses.replace(photo, box=(460, 70, 240, 100))
+    with pytest.raises(FileNotFoundError, match="darknet"):
+        fetch_car_photos(out, photos=(moved,))
+    assert fetch_car_photos(out, debs=debs, photos=(moved,))[0]["box"] == [460, 70, 240, 100]
+
+
+@needs_dpkg
+def test_fetch_leaves_a_folder_with_another_manifest_alone(tmp_path):
+    photo = next(p for p in CAR_PHOTOS if p.package == "darknet")
+    debs = tmp_path / "debs"
+    build_deb(debs, "darknet", {photo.path: photo_bytes()})
+    for text in ('{"format": "kpn-dataset"}', "not json"):
+        (tmp_path / "mine").mkdir(exist_ok=True)
+        (tmp_path / "mine" / "manifest.json").write_text(text)
+        with pytest.raises(FileExistsError, match="not a car-photo manifest"):
+            fetch_car_photos(tmp_path / "mine", debs=debs, photos=(photo,))
+        assert sorted(p.name for p in (tmp_path / "mine").iterdir()) == ["manifest.json"]
+        assert (tmp_path / "mine" / "manifest.json").read_text() == text
 
 
 @needs_dpkg

@@ -5,35 +5,34 @@ from __future__ import annotations
 
 import json
 import math
-import shutil
 from pathlib import Path
 
 import cv2
 import pytest
-from helpers import build_deb
 
 from kpn_core import demo
 from kpn_core.render import RenderConfig
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(shutil.which("dpkg-deb") is None, reason="needs dpkg-deb")
 def test_demo_writes_its_pictures_and_numbers(tmp_path, monkeypatch, capsys):
-    """The real car photos come from locally built packages holding scikit-image photos at their
-    paths (the real packages are 150 MB): the step's path, not the photos, is under test here."""
+    """The real car photos' folder holds a scikit-image photo under each name, with the manifest
+    fetch_car_photos writes (the real packages are 150 MB; tests/test_car_photos.py fetches from
+    built ones): the step's path, not the photos, is under test here."""
     from skimage import data
 
-    from kpn_core.car_photos import CAR_PHOTOS, fetch_car_photos
+    from kpn_core.car_photos import CAR_PHOTOS, manifest_entry
 
     small = RenderConfig(
         category="car", models=2, pairs_per_model=2, size=64, seed=7, backgrounds="builtin-heldout", preview=True
     )
     monkeypatch.setattr(demo, "DEMO_RENDER", small)
-    content = cv2.imencode(".jpg", data.coffee()[..., ::-1])[1].tobytes()
-    for package in {p.package for p in CAR_PHOTOS}:
-        build_deb(tmp_path / "debs", package, {p.path: content for p in CAR_PHOTOS if p.package == package})
-    fetch_car_photos(tmp_path / "photos", debs=tmp_path / "debs")
-    monkeypatch.setattr(demo, "PHOTO_CACHE", tmp_path / "photos")
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    for p in CAR_PHOTOS:
+        cv2.imwrite(str(photos / p.name), data.coffee()[..., ::-1])
+    (photos / "manifest.json").write_text(json.dumps([manifest_entry(p) for p in CAR_PHOTOS]))
+    monkeypatch.setattr(demo, "PHOTO_CACHE", photos)
     assert demo.SHIPPED_MODEL.is_file()
     assert demo.main(["--out", str(tmp_path / "demo")]) == 0
     out = tmp_path / "demo"
