@@ -44,7 +44,7 @@ def main() -> int:
     no_cars = [no_car_photo(n) for n in NO_CAR_PHOTOS]
     for model in args.models:
         det = Detector.from_checkpoint(model)
-        framed = real_photos_step(args.out / model.stem, args.photos, model)
+        framed = real_photos_step(args.out / model.stem, args.photos, model, detector=det)
         tight = [p.confidence for p in det(cars, crop=[framed_crop(e["box"], 0.0) for e in entries])]
         negative = np.array([p.confidence for p in det(no_cars)])
         row = {"model": str(model), "threshold": round(det.confidence_threshold, 3), "picture": framed["picture"]}

@@ -114,9 +114,12 @@ def predict_step(out: Path, data: Path, model_path: Path = SHIPPED_MODEL, count:
     return {"images": len(views), "json": str(json_path), "overlays": overlays}
 
 
-def real_photos_step(out: Path, photos: Path, model_path: Path = SHIPPED_MODEL, tile: int = 192) -> dict:
+def real_photos_step(
+    out: Path, photos: Path, model_path: Path = SHIPPED_MODEL, tile: int = 192, detector=None
+) -> dict:
     """Detector on the real car photos (fetched into ``photos`` if not there yet), each cut to
-    its framed crop, with the model's default camera.
+    its framed crop, with the model's default camera (``detector``: one already loaded from
+    ``model_path``).
 
     Returns:
         the number of photos, the JSON and picture paths, and each photo's confidence.
@@ -132,7 +135,7 @@ def real_photos_step(out: Path, photos: Path, model_path: Path = SHIPPED_MODEL, 
     entries = fetch_car_photos(photos)
     folder = Path(photos).expanduser()
     images = [read_rgb(folder / e["file"]) for e in entries]
-    detector = Detector.from_checkpoint(model_path)
+    detector = Detector.from_checkpoint(model_path) if detector is None else detector
     preds = detector(images, crop=[tuple(e["crop"]) for e in entries])
     tiles = []
     for img, e, p in zip(images, entries, preds, strict=True):
