@@ -255,6 +255,10 @@ def evaluate_predictions(
     if canonical:
         true_flags = np.array([int(orientation_flag(cfw[i], preds.K[i])) for i in range(len(cfw))])
     orient = float((preds.flag == true_flags).mean()) if canonical and has_onet else None
+    flags_right = None
+    if orient is not None:  # the pairs whose two flags are right: what the keypoints do when the O-Net does not flip
+        right = (preds.flag[ia] == true_flags[ia]) & (preds.flag[ib] == true_flags[ib])
+        flags_right = {"share": float(right.mean()), **(rotation_error_summary(errors[right]) if right.any() else {})}
 
     metrics: dict[str, Any] = {
         "pairs": len(pairs),
@@ -263,6 +267,7 @@ def evaluate_predictions(
         "keypoints": int(preds.uv.shape[1]),
         "rotation_error_deg": rotation_error_summary(errors),
         "orientation_accuracy": orient,
+        "rotation_error_deg_flags_right": flags_right,
         "3d_se": spread["3d_se"],
         "3d_se_detail": {
             "per_keypoint": spread["per_keypoint"],

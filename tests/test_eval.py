@@ -178,6 +178,11 @@ def test_noisy_keypoints_and_the_90_degree_cut(dataset):
     assert result.metrics["3d_se_detail"]["views"] == len(views) - 2  # both views of the failed pair
     assert result.metrics["3d_se"] < 1e-9
     assert result.metrics["orientation_accuracy"] == pytest.approx(1 - 1 / len(views))
+    # The split by flags: every pair with o1v3 has a wrong flag; the others are exact.
+    right = result.metrics["rotation_error_deg_flags_right"]
+    with_wrong_flag = sum("o1v3" in p for p in result.pairs)
+    assert right["share"] == pytest.approx(1 - with_wrong_flag / len(result.pairs))
+    assert right["max"] < 1e-3 and right["over_90"] == 0
 
 
 # ----------------------------------------------------------------------------- evaluation of a model

@@ -70,6 +70,10 @@ def run(args) -> int:
         f"median {r['median']:.2f} deg, acc@15 {100 * r['acc_15']:.1f}%; orientation {orient}; 3D-SE {se} "
         f"({m['inference']['views_per_s'] or 0:.1f} views/s on {args.device})"
     )
+    fr = m.get("rotation_error_deg_flags_right")
+    if fr and fr["share"] > 0:
+        print(f"pairs with both orientation flags right: {100 * fr['share']:.0f}%, rotation error mean "
+              f"{fr['mean']:.2f} deg, median {fr['median']:.2f} deg, {100 * fr['over_90']:.1f}% over 90")  # fmt: skip
     if "object_pose_error_deg" in m:
         o = m["object_pose_error_deg"]
         print(f"object pose from one view (keypoint template): rotation error mean {o['mean']:.2f} deg, "
