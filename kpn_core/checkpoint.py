@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import os
 from pathlib import Path
 from typing import Any
@@ -21,6 +22,10 @@ from torch import Tensor
 from .config import ModelConfig, check_model_config, from_dict, to_dict
 from .files import atomic_write
 from .model import KeypointNet
+
+log = logging.getLogger(__name__)
+# ModelConfig fields that shape only the O-Net.
+ONET_FIELDS = frozenset({"onet_kind", "onet_widths", "onet_channels"})
 
 MODEL_SUFFIX = ".safetensors"
 
@@ -115,6 +120,17 @@ def load_pretrained_onet(model: KeypointNet, path: str | os.PathLike) -> None:
     if source.onet is None or model.onet is None:
         raise ValueError(f"{path}: model file has no orientation network to load")
     theirs, ours = source.cfg, model.cfg
+    if theirs.onet_kind != ours.onet_kind or (
+        ours.onet_kind == "classifier" and tuple(theirs.onet_widths) != tuple(ours.onet_widths)
+    ):
+        raise ValueError(
+            f"{path}: its O-Net ({theirs.onet_kind}, widths {list(theirs.onet_widths)}) is not this run's "
+            f"({ours.onet_kind}, widths {list(ours.onet_widths)}): set --onet-kind and --onet-widths as the file's"
+        )
+    if ours.onet_kind == "classifier":  # independent of the keypoint network's shape
+        model.onet.load_state_dict(source.onet.state_dict())
+        model.onet.requires_grad_(False)
+        return
     dilations = tuple(ours.dilations)
     if ours.onet_channels != theirs.onet_channels or ours.stride != theirs.stride or dilations not in (
         tuple(theirs.dilations),
@@ -195,13 +211,24 @@ def load_initial_weights(model: KeypointNet, path: str | os.PathLike) -> None:
             fields, and the dilations that would take a smaller model's filters to this size).
     """
     source, _ = load_model(path)
+    theirs, ours = to_dict(source.cfg), to_dict(model.cfg)
+    if source.cfg.onet_kind != model.cfg.onet_kind and {k for k in ours if theirs.get(k) != ours[k]} <= ONET_FIELDS:
+        # Another kind of O-Net on the same keypoint network: the keypoints start from the file, the O-Net afresh
+        # (a classifier O-Net's --onet-only stage for a shipped model).
+        missing, unexpected = model.load_state_dict(
+            {k: v for k, v in source.state_dict().items() if not k.startswith("onet.")}, strict=False
+        )
+        if unexpected or not all(k.startswith("onet.") for k in missing):
+            raise ValueError(f"{path}: its keypoint network does not fit this run's ({(unexpected or missing)[0]!r})")
+        log.info("%s: keypoint network loaded; its O-Net (%s) is not this run's (%s), which starts from random "
+                 "weights", path, source.cfg.onet_kind, model.cfg.onet_kind)  # fmt: skip
+        return
     f = stride_scale(source.cfg, model.cfg)
     if f:
         state = source.state_dict()
         model.load_state_dict({k: block_mean_stem(v, f) if k in _STEMS else v for k, v in state.items()})
         return
     if source.cfg != model.cfg and dilation_scale(source.cfg, model.cfg) is None:
-        theirs, ours = to_dict(source.cfg), to_dict(model.cfg)
         diff = sorted(k for k in ours if theirs.get(k) != ours[k])
         hint = ""
         dilations = _dilated(source.cfg, _size_factor(source.cfg, model.cfg))

@@ -30,6 +30,7 @@ SMALL_DILATIONS = (1, 2, 4, 8, 1, 2, 4, 8)
 
 
 ONET_MODES = ("joint", "pretrained", "none")
+ONET_KINDS = ("points", "classifier")
 TRAIN_PRECISIONS = ("auto", "fp32", "bf16")  # autocast of a run (inference has kpn_core.fast.PRECISIONS)
 TRAINABLE = ("all", "heads", "bn")  # what fine-tuning trains (kpn_core.train_step.apply_trainable)
 LR_SCHEDULES = ("constant", "cosine")  # TrainConfig.lr_schedule (kpn_core.train_step.learning_rate)
@@ -56,6 +57,14 @@ class ModelConfig:
         "before the spatial softmax",
     )
     onet_channels: int = opt(32, "O-Net backbone width (the same backbone at half width)")
+    onet_kind: str = opt(
+        "points",
+        "O-Net: points (the paper's: where the front and back points project, on the keypoint network's "
+        "backbone at --onet-channels; the flag is their u order) or classifier (a stride-2 convolution pyramid "
+        "of --onet-widths that scores the flag itself, antisymmetric under left-right mirroring; docs/results.md)",
+        choices=ONET_KINDS,
+    )
+    onet_widths: tuple[int, ...] = opt((24, 48, 64, 96), "classifier O-Net: comma-separated width per stride-2 stage")
     use_onet: bool = opt(True, "whether the network has an O-Net (derived from onet_mode in training runs)")
     depth_offset: float = opt(
         DEFAULT_CAMERA_DISTANCE, "constant added to the depth maps (camera distance, object units; paper: 30)"
@@ -329,6 +338,16 @@ def check_model_config(cfg: ModelConfig, prefix: str = "") -> None:
         v = _number(getattr(cfg, name), p + name, integer=True)
         if not 1 <= v <= MAX_CHANNELS:
             raise ValueError(f"{p}{name} must be in [1, {MAX_CHANNELS}], got {v}")
+    if cfg.onet_kind not in ONET_KINDS:
+        raise ValueError(f"{p}onet_kind must be one of {', '.join(ONET_KINDS)}, got {cfg.onet_kind!r}")
+    w = cfg.onet_widths
+    if (
+        not isinstance(w, (tuple, list))
+        or not w
+        or len(w) > 8
+        or not all(isinstance(c, int) and not isinstance(c, bool) and 1 <= c <= MAX_CHANNELS for c in w)
+    ):
+        raise ValueError(f"{p}onet_widths must be 1 to 8 integers in [1, {MAX_CHANNELS}], got {w!r}")
     dil = cfg.dilations
     if (
         not isinstance(dil, (tuple, list))

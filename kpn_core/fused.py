@@ -26,6 +26,7 @@ It computes what the model computes, faster:
 
 from __future__ import annotations
 
+import copy
 import logging
 
 import torch
@@ -36,6 +37,7 @@ from torch.nn.utils.fusion import fuse_conv_bn_weights
 from .geometry import pixel_grid
 from .model import (
     DilatedBackbone,
+    FlagClassifier,
     KeypointNet,
     OrientationNet,
     expected_uv,
@@ -98,8 +100,17 @@ def batch_to_space(y: Tensor, k: int) -> Tensor:
     return x.permute(0, 3, 1, 2)
 
 
-def _onednn_fusion_available() -> bool:
-    return torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_convolution_pointwise")
+def _onednn_fusion_available(dtype: torch.dtype = torch.float32) -> bool:
+    """Whether oneDNN's fused convolution + LeakyReLU runs in ``dtype`` here: in bfloat16 it needs
+    AVX-512 (or AVX-NE-CONVERT) and refuses AVX2-only CPUs, where plain convolutions still take bf16."""
+    if not (torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_convolution_pointwise")):
+        return False
+    if dtype == torch.bfloat16:
+        try:
+            return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+        except (AttributeError, RuntimeError):
+            return False
+    return True
 
 
 class ConvLeaky(nn.Module):
@@ -187,6 +198,25 @@ class FusedOrientationNet(nn.Module):
     def forward(self, x: Tensor) -> Tensor:
         logits = self.head(self.backbone(x)).float()
         return expected_uv(spatial_softmax(to_input_size(logits, self.stride)))
+
+
+class FusedFlagClassifier(nn.Module):
+    """A classifier O-Net's inference graph (:class:`kpn_core.model.FlagClassifier`, BatchNorm in eval
+    mode): (B, 3, H, W) in ``dtype`` -> its front/back points (B, 2, 2) float32."""
+
+    def __init__(self, onet: FlagClassifier, dtype: torch.dtype):
+        super().__init__()
+        self.net = copy.deepcopy(onet).eval().to(dtype).to(memory_format=torch.channels_last)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.net(x)["uv"].float()
+
+
+def fused_onet(onet: nn.Module, dtype: torch.dtype, tile: int, fuse: bool) -> nn.Module:
+    """The inference graph of either kind of O-Net: (B, 3, H, W) -> front/back points (B, 2, 2) float32."""
+    if isinstance(onet, FlagClassifier):
+        return FusedFlagClassifier(onet, dtype)
+    return FusedOrientationNet(onet, dtype, tile, fuse)
 
 
 class FusedKeypointMaps(nn.Module):
@@ -306,16 +336,17 @@ class FastKeypointNet(nn.Module):
         if onet_mirror and model.onet is None:
             raise ValueError("onet_mirror needs a model with an O-Net")
         self.onet_mirror = onet_mirror
-        fuse = fuse and _onednn_fusion_available()
+        fuse32 = fuse and _onednn_fusion_available(torch.float32)
+        fuse = fuse and _onednn_fusion_available(dtype)
         low = dtype != torch.float32
         self.dtype = dtype
         self.num_keypoints = model.cfg.num_keypoints
         self.depth_offset = model.cfg.depth_offset
         self.maps = FusedKeypointMaps(model, dtype, tile, fuse)
-        self.maps_check = FusedKeypointMaps(model, torch.float32, tile, fuse) if low and guard_px > 0 else None
-        self.onet = FusedOrientationNet(model.onet, dtype, tile, fuse) if model.onet is not None else None
+        self.maps_check = FusedKeypointMaps(model, torch.float32, tile, fuse32) if low and guard_px > 0 else None
+        self.onet = fused_onet(model.onet, dtype, tile, fuse) if model.onet is not None else None
         check = model.onet is not None and low and flag_margin_px > 0
-        self.onet_check = FusedOrientationNet(model.onet, torch.float32, tile, fuse) if check else None
+        self.onet_check = fused_onet(model.onet, torch.float32, tile, fuse32) if check else None
         self.flag_margin_px = flag_margin_px
         self.guard_px = guard_px
         self.last_rechecks = {"flag": 0, "keypoints": 0}  # per call, for benchmarks and logs

@@ -305,13 +305,30 @@ def flag_loss(onet_uv: Tensor, onet_uv_true: Tensor, softness_px: float) -> Tens
     return torch.nn.functional.softplus(-sign * margin / softness_px).mean()
 
 
+def flag_classifier_loss(logit: Tensor, flag: Tensor) -> Tensor:
+    """Binary cross-entropy of a classifier O-Net's flag logits.
+
+    Args:
+        logit: (B,) scores (flag 1 where > 0); flag: (B,) true 0/1 flags.
+    Returns:
+        () mean over the views.
+    """
+    return torch.nn.functional.binary_cross_entropy_with_logits(logit.float(), flag.float())
+
+
 def orientation_term(
     out_a: dict, out_b: dict, batch: dict, hw: tuple[int, int], flag: float = 0.0, softness_px: float = 2.0
 ) -> Tensor:
     """O-Net loss of both views of a pair batch (``onet_uv`` outputs against ``onet_uv_a/b``); images (H, W).
 
     With ``flag`` > 0, plus ``flag`` times the :func:`flag_loss` of both views (``LossConfig.flag``).
+    A classifier O-Net (outputs with ``onet_logit``) is trained on the flag alone: the
+    :func:`flag_classifier_loss` of both views against ``flag_a/b``.
     """
+    if "onet_logit" in out_a:
+        return flag_classifier_loss(out_a["onet_logit"], batch["flag_a"]) + flag_classifier_loss(
+            out_b["onet_logit"], batch["flag_b"]
+        )
     term = orientation_loss(out_a["onet_uv"], batch["onet_uv_a"], hw) + orientation_loss(
         out_b["onet_uv"], batch["onet_uv_b"], hw
     )
@@ -399,6 +416,7 @@ __all__ = [
     "variance_loss",
     "orientation_loss",
     "flag_loss",
+    "flag_classifier_loss",
     "landmark_loss",
     "total_loss",
     "orientation_term",

@@ -117,6 +117,76 @@ class OrientationNet(nn.Module):
         return {"uv": uv, "prob": prob, "flag": flag}
 
 
+class FlagClassifier(nn.Module):
+    """An O-Net that scores the orientation flag itself (``ModelConfig.onet_kind = "classifier"``).
+
+    A plain pyramid: per width of ``cfg.onet_widths`` a stride-2 3x3 convolution and a 3x3 one
+    (each BatchNorm at PyTorch's defaults -> LeakyReLU 0.2), then the mean and the maximum of the last features over the
+    image -> one linear score ``g``. The logit is ``g(x) - g(mirror(x))``: the mirror image of
+    an input gets exactly the opposite flag, by construction rather than by a second pass at
+    inference. Unlike the paper's points O-Net it sees the whole object at a coarse scale and
+    is trained on the flag (binary cross-entropy), so it need not put front and back apart by
+    pixels where they project close (nose-on, tail-on, from above; docs/results.md).
+
+    Everything downstream reads an O-Net's front/back points, so the logit is also reported as
+    two points on the image's middle row, ``FLAG_PX_PER_LOGIT`` pixels apart per unit of
+    logit (:func:`logit_as_points`): their u order is the flag, their distance its margin.
+    """
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        layers: list[nn.Module] = []
+        c = 3
+        for w in cfg.onet_widths:
+            down, same = nn.Conv2d(c, w, 3, stride=2, padding=1, bias=False), nn.Conv2d(w, w, 3, padding=1, bias=False)
+            for conv in (down, same):
+                layers += [conv, nn.BatchNorm2d(w), nn.LeakyReLU(0.2)]
+            c = w
+        self.body = nn.Sequential(*layers)
+        self.fc = nn.Linear(2 * c, 1)
+
+    def score(self, image: Tensor) -> Tensor:
+        """(B, 3, H, W) -> (B,) the score ``g`` (not antisymmetric; :meth:`forward` is)."""
+        f = self.body(image)
+        return self.fc(torch.cat([f.mean((2, 3)), f.amax((2, 3))], dim=1))[:, 0]
+
+    def forward(self, image: Tensor) -> dict[str, Tensor]:
+        """
+        Args:
+            image: (B, 3, H, W) RGB in [0, 1].
+        Returns:
+            dict with ``logit`` (B,) (> 0: flag 1), ``uv`` (B, 2, 2) its :func:`logit_as_points`
+            and ``flag`` (B,) float 0/1 (no gradient).
+        """
+        B, _, H, W = image.shape
+        g = self.score(torch.cat([image, image.flip(-1)])).float()
+        logit = g[:B] - g[B:]
+        return {"logit": logit, "uv": logit_as_points(logit, H, W), "flag": (logit > 0).float().detach()}
+
+
+FLAG_PX_PER_LOGIT = 4.0  # a classifier O-Net's points: pixels between front and back per unit of logit
+
+
+def logit_as_points(logit: Tensor, height: int, width: int) -> Tensor:
+    """(B,) flag logits -> (B, 2, 2) front/back pixels on the image's middle row, symmetric about
+    its centre, ``FLAG_PX_PER_LOGIT * logit`` apart (front right of back where the logit is > 0).
+
+    So :func:`flag_from_onet_uv`, :func:`mirror_averaged_uv` and every reader of an O-Net's
+    margin ``u_front - u_back`` work on a classifier O-Net unchanged.
+    """
+    cu, cv = (width - 1) / 2, (height - 1) / 2
+    half = 0.5 * FLAG_PX_PER_LOGIT * logit
+    v = torch.full_like(logit, cv)
+    return torch.stack([torch.stack([cu + half, v], -1), torch.stack([cu - half, v], -1)], dim=1)
+
+
+def make_onet(cfg: ModelConfig) -> nn.Module | None:
+    """The O-Net of ``cfg`` (None without one): :class:`OrientationNet` or :class:`FlagClassifier`."""
+    if not cfg.use_onet:
+        return None
+    return FlagClassifier(cfg) if cfg.onet_kind == "classifier" else OrientationNet(cfg)
+
+
 def flag_from_onet_uv(uv: Tensor) -> Tensor:
     """(B,) float 0/1 orientation flags of (B, 2, 2) O-Net front/back pixels: 1 where the front
     projects right of the back (the definition of :func:`kpn_core.geometry.orientation_flag`)."""
@@ -162,7 +232,7 @@ class KeypointNet(nn.Module):
         self.backbone = DilatedBackbone(4, cfg.channels, cfg)
         self.logit_head = nn.Conv2d(cfg.channels, cfg.num_keypoints, 3, padding=1)
         self.depth_head = nn.Conv2d(cfg.channels, cfg.num_keypoints, 3, padding=1)
-        self.onet = OrientationNet(cfg) if cfg.use_onet else None
+        self.onet = make_onet(cfg)
 
     def keypoints(self, image: Tensor, flag: Tensor) -> dict[str, Tensor]:
         """Keypoints for a given orientation flag.
@@ -204,12 +274,14 @@ class KeypointNet(nn.Module):
             flag: optional (B,) true orientation flags (training with ground truth).
         Returns:
             the :meth:`keypoints` dict, plus ``flag`` (B,) used, and when the O-Net
-            ran, ``onet_uv`` (B, 2, 2).
+            ran, ``onet_uv`` (B, 2, 2) (and a classifier O-Net's ``onet_logit`` (B,)).
         """
         out: dict[str, Tensor] = {}
         if self.onet is not None:
             o = self.onet(image)
             out["onet_uv"] = o["uv"]
+            if "logit" in o:
+                out["onet_logit"] = o["logit"]
             if flag is None:
                 flag = o["flag"]
         if flag is None:  # no O-Net and no flag given: the flag channel is constant

@@ -10,7 +10,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .config import ModelConfig
-from .model import KeypointNet
+from .model import KeypointNet, OrientationNet
 
 
 def stand_in_model(cfg: ModelConfig, images: Tensor, seed: int = 0, sharpness: float = 40.0) -> KeypointNet:
@@ -57,7 +57,8 @@ def stand_in_model(cfg: ModelConfig, images: Tensor, seed: int = 0, sharpness: f
         model.eval()
         first = images[:1]
         if model.onet is not None:
-            _matched_filter(model.onet.head, model.onet.backbone(first), picks[-2:], sharpness)
+            if isinstance(model.onet, OrientationNet):  # a classifier O-Net's flag varies with the image already
+                _matched_filter(model.onet.head, model.onet.backbone(first), picks[-2:], sharpness)
             flag = model.onet(first)["flag"]
         else:
             flag = torch.zeros(1)

@@ -70,12 +70,14 @@ def uses_true_flag(step: int, cfg: TrainConfig, switched_at: int | None = None) 
 
 
 def forward_onet_pair(model: nn.Module, batch: dict[str, Tensor]) -> tuple[dict, dict]:
-    """The O-Net alone on both views (``onet_only`` stage): dicts with ``onet_uv`` (B, 2, 2) float32."""
+    """The O-Net alone on both views (``onet_only`` stage): dicts with ``onet_uv`` (B, 2, 2) float32
+    (and a classifier O-Net's ``onet_logit`` (B,))."""
     net = model.module if hasattr(model, "module") else model
     images = torch.cat([batch["image_a"], batch["image_b"]])
-    uv = net.onet(images)["uv"].float()
+    o = net.onet(images)
+    out = {"onet_uv": o["uv"].float(), **({"onet_logit": o["logit"].float()} if "logit" in o else {})}
     B = batch["image_a"].shape[0]
-    return {"onet_uv": uv[:B]}, {"onet_uv": uv[B:]}
+    return {k: v[:B] for k, v in out.items()}, {k: v[B:] for k, v in out.items()}
 
 
 def pair_loss(

@@ -14,7 +14,14 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from kpn_core.checkpoint import dilation_scale, load_initial_weights, load_pretrained_onet, save_model, stride_scale
+from kpn_core.checkpoint import (
+    dilation_scale,
+    load_initial_weights,
+    load_model,
+    load_pretrained_onet,
+    save_model,
+    stride_scale,
+)
 from kpn_core.config import ModelConfig
 from kpn_core.model import KeypointNet
 
@@ -78,6 +85,27 @@ def test_a_pretrained_onet_must_have_this_runs_dilations_or_their_dilated_form(t
     mismatch = r"its O-Net \(channels 4, dilations \[1, 2, 4\], stride 1 at 16 px\) does not match"
     with pytest.raises(ValueError, match=mismatch):
         load_pretrained_onet(other, path)
+
+
+def test_a_classifier_onet_run_starts_from_a_points_models_keypoint_network(tmp_path):
+    source = _source()
+    path = save_model(tmp_path / "points", source)
+    target = KeypointNet(dataclasses.replace(source.cfg, onet_kind="classifier", onet_widths=(4, 8)))
+    fresh = {k: v.clone() for k, v in target.onet.state_dict().items()}
+    load_initial_weights(target, path)
+    theirs = source.state_dict()
+    kept = {k: v for k, v in target.state_dict().items() if not k.startswith("onet.")}
+    assert kept and all(torch.equal(v, theirs[k]) for k, v in kept.items())  # the keypoint network, exactly
+    assert all(torch.equal(v, fresh[k]) for k, v in target.onet.state_dict().items())  # the O-Net as initialised
+    # the model file keeps the kind, and a points run cannot take its O-Net
+    saved = save_model(tmp_path / "classifier", target)
+    loaded, _ = load_model(saved)
+    assert loaded.cfg.onet_kind == "classifier" and type(loaded.onet).__name__ == "FlagClassifier"
+    with pytest.raises(ValueError, match=r"its O-Net \(classifier, widths \[4, 8\]\) is not this run's \(points"):
+        load_pretrained_onet(KeypointNet(source.cfg), saved)
+    # any other difference is still refused
+    with pytest.raises(ValueError, match="differs from this run's in"):
+        load_initial_weights(KeypointNet(dataclasses.replace(target.cfg, channels=16)), path)
 
 
 @pytest.mark.parametrize("f", [2, 4])

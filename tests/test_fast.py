@@ -109,11 +109,13 @@ def test_fp32_fast_matches_eager(paper128):
         (64, {"fuse": False}),  # plain conv + LeakyReLU on polyphase tiles: the code CUDA runs
         (64, {"tile": 0, "fuse": False}),  # the graph ONNX exports
         (64, {"stride": 2}),  # the strided network: folded input, upsampled head maps
+        (64, {"stride": 2, "onet_kind": "classifier"}),  # the O-Net that scores the flag itself
     ],
 )
 def test_fast_path_variants_match_eager(size, kw):
     images = photos(size, PHOTOS[:2])
-    model = stand_in_model(ModelConfig.small(stride=kw.pop("stride", 1)), images)
+    cfg = ModelConfig.small(stride=kw.pop("stride", 1), onet_kind=kw.pop("onet_kind", "points"))
+    model = stand_in_model(cfg, images)
     ref = compile_for_inference(model, "cpu", "fp32")(images)
     out = compile_for_inference(model, "cpu", "fp32-fast", **kw)(images)
     assert max_uv_diff(out, ref).max() < 1e-2

@@ -120,7 +120,9 @@ def test_run_files_and_model_info(tiny, tmp_path):
     assert info["train_config"] == to_dict(cfg) and info["step"] == 6
     val = summarize_errors(rotation_errors_deg(model, PairDataset(tiny, size=16), torch.device("cpu"), max_pairs=6))
     acc = onet_flag_accuracy(model, PairDataset(tiny, size=16), torch.device("cpu"), max_pairs=6)
-    assert info["val"] == {"step": 6, **val, "onet_accuracy": acc}  # the saved weights' validation figures
+    # The saved weights' validation figures: equal up to float summation order, which oneDNN's AVX2
+    # kernels change with the thread count (training validated on one thread, this on the default).
+    assert info["val"] == pytest.approx({"step": 6, **val, "onet_accuracy": acc}, rel=1e-5)
     assert [v["step"] for v in result.val_history] == [0, 6]  # untrained figure first
     state = torch.load(run / "state.pt", weights_only=True)  # no pickled code needed
     assert state["step"] == 6 and state["world_size"] == 1
@@ -526,21 +528,28 @@ def test_accumulate_run_resumes_exactly_and_counts_images(tiny, tmp_path):
         assert torch.equal(a[k], b[k]), k
 
 
-def test_onet_only_trains_the_orientation_network_alone(tiny, tmp_path):
-    cfg = tiny_config(onet_only=True, steps=12, val_every=6)
+@pytest.mark.parametrize("kind", ["points", "classifier"])
+def test_onet_only_trains_the_orientation_network_alone(tiny, tmp_path, kind):
+    model_cfg = dataclasses.replace(TINY_MODEL, onet_kind=kind, onet_widths=(4, 8))
+    cfg = tiny_config(onet_only=True, steps=12, val_every=6, model=model_cfg)
     res = train(cfg, tiny, tmp_path / "onet", val_dir=tiny, progress=False, threads=1)
     torch.manual_seed(cfg.seed)
     from kpn_core.model import KeypointNet
 
-    init = KeypointNet(TINY_MODEL).state_dict()
+    init = KeypointNet(model_cfg).state_dict()
     trained = weights(tmp_path / "onet")
     moved = {k for k in trained if not torch.equal(trained[k].float(), init[k].float())}
     assert moved and all(k.startswith("onet.") for k in moved), sorted(moved)[:5]
     assert {"onet_accuracy"} <= set(res.val) and "median_deg" not in res.val
     assert 0.0 <= res.val["onet_accuracy"] <= 1.0
     # its O-Net then serves a pretrained-O-Net run
-    follow = tiny_config(onet_mode="pretrained", onet_checkpoint=str(res.model_path), steps=2)
+    follow = tiny_config(onet_mode="pretrained", onet_checkpoint=str(res.model_path), steps=2, model=model_cfg)
     assert train(follow, tiny, tmp_path / "kp", progress=False, threads=1).step == 2
+    # ... but not one with the other kind of O-Net
+    other = dataclasses.replace(model_cfg, onet_kind="points" if kind == "classifier" else "classifier")
+    wrong = tiny_config(onet_mode="pretrained", onet_checkpoint=str(res.model_path), steps=2, model=other)
+    with pytest.raises(ValueError, match="is not this run's"):
+        train(wrong, tiny, tmp_path / "kp2", progress=False, threads=1)
     with pytest.raises(ValueError, match="onet_only"):
         validate_config(tiny_config(onet_only=True, onet_mode="none"))
 

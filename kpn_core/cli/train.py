@@ -61,13 +61,14 @@ def dest_name(section: str, name: str) -> str:
     return f"{section}__{name}" if section else name
 
 
-def _dilations(text: str) -> tuple[int, ...]:
+def _positive_ints(text: str) -> tuple[int, ...]:
+    """A tuple field's value (``--dilations 1,2,4``, ``--onet-widths 24,48``)."""
     try:
         values = tuple(int(x) for x in text.split(",") if x.strip())
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
     if not values or min(values) < 1:
-        raise argparse.ArgumentTypeError(f"dilations must be positive integers, got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected positive integers, got {text!r}")
     return values
 
 
@@ -128,7 +129,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
             groups[section].add_argument(*names, action=argparse.BooleanOptionalAction, help=help_text, **kw)
             continue
         if isinstance(default, tuple):
-            kw["type"] = _dilations
+            kw["type"] = _positive_ints
         elif default is None:  # an optional field: its annotation says of what
             kw["type"] = float if str(f.type).startswith("float") else str
         else:
