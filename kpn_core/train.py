@@ -243,8 +243,9 @@ def _train(
         save_run_state(run, model, optimizer, step, extra)
         info = {"train_config": to_dict(cfg), "step": step, "val": val_history[-1] if val_history else None,
                 "world_size": ddp.world_size, "data": str(data_dir)}  # fmt: skip
-        if step == cfg.steps and train_data.canonical and not cfg.onet_only:
-            # the finished model's keypoint template, for object poses from one view (kpn_core.object_pose)
+        if step == cfg.steps and train_data.canonical and (not cfg.onet_only or cfg.init_checkpoint):
+            # the finished model's keypoint template, for object poses from one view (kpn_core.object_pose);
+            # an O-Net-only stage keeps its start's keypoint network, whose template this is
             info.update(template_to_info(template_from_views(model, train_data.data, device=dev)))
             set_train_mode(model, cfg)
         return save_model(run / MODEL_FILE, model, info)

@@ -573,6 +573,11 @@ def test_finished_run_stores_a_keypoint_template(tiny, tmp_path):
     assert t is not None and t.shape == (TINY_MODEL.num_keypoints, 3) and torch.isfinite(t).all()
     stopped = train(tiny_config(), tiny, tmp_path / "early", progress=False, threads=1, until_step=6)
     assert template_from_info(load_model(stopped.model_path)[1], TINY_MODEL.num_keypoints) is None
+    # An O-Net-only stage from that model keeps its keypoint network, and so its template, to the bit.
+    onet = dataclasses.replace(TINY_MODEL, onet_kind="classifier", onet_widths=(4,))
+    cfg = tiny_config(onet_only=True, steps=4, model=onet, init_checkpoint=str(res.model_path))
+    stage = train(cfg, tiny, tmp_path / "onet", progress=False, threads=1)
+    assert torch.equal(template_from_info(load_model(stage.model_path)[1], TINY_MODEL.num_keypoints), t)
 
 
 def test_augmented_training_composites_backgrounds_from_the_config(tiny_car_dataset, tmp_path, capsys):
