@@ -15,6 +15,10 @@ s x s pixel blocks folded into channels (:func:`to_backbone`) and its head maps 
 upsampled bilinearly back to the input size (:func:`to_input_size`) before the softmax,
 so everything downstream (keypoints, silhouette loss, confidence) sees input-size maps.
 Equivariance then holds for shifts by multiples of s.
+
+The O-Net is the paper's (:class:`OrientationNet`: the same backbone, two maps for where the
+front and back project) or, with ``cfg.onet_kind = "classifier"``, a pyramid that scores the
+flag itself (:class:`FlagClassifier`), which reports its score as front/back points too.
 """
 from __future__ import annotations
 
@@ -120,9 +124,9 @@ class OrientationNet(nn.Module):
 class FlagClassifier(nn.Module):
     """An O-Net that scores the orientation flag itself (``ModelConfig.onet_kind = "classifier"``).
 
-    A plain pyramid: per width of ``cfg.onet_widths`` a stride-2 3x3 convolution and a 3x3 one
-    (each BatchNorm at PyTorch's defaults -> LeakyReLU 0.2), then the mean and the maximum of the last features over the
-    image -> one linear score ``g``. The logit is ``g(x) - g(mirror(x))``: the mirror image of
+    A plain pyramid: per width of ``cfg.onet_widths`` a stride-2 3x3 convolution and a 3x3
+    one (each BatchNorm at PyTorch's defaults -> LeakyReLU 0.2), then the mean and the maximum
+    of the last features over the image -> one linear score ``g``. The logit is ``g(x) - g(mirror(x))``: the mirror image of
     an input gets exactly the opposite flag, by construction rather than by a second pass at
     inference. Unlike the paper's points O-Net it sees the whole object at a coarse scale and
     is trained on the flag (binary cross-entropy), so it need not put front and back apart by
