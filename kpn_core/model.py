@@ -126,11 +126,12 @@ class FlagClassifier(nn.Module):
 
     A plain pyramid: per width of ``cfg.onet_widths`` a stride-2 3x3 convolution and a 3x3
     one (each BatchNorm at PyTorch's defaults -> LeakyReLU 0.2), then the mean and the maximum
-    of the last features over the image -> one linear score ``g``. The logit is ``g(x) - g(mirror(x))``: the mirror image of
-    an input gets exactly the opposite flag, by construction rather than by a second pass at
-    inference. Unlike the paper's points O-Net it sees the whole object at a coarse scale and
-    is trained on the flag (binary cross-entropy), so it need not put front and back apart by
-    pixels where they project close (nose-on, tail-on, from above; docs/results.md).
+    of the last features over the image -> one linear score ``g``. The logit is
+    ``g(x) - g(mirror(x))``: the mirror image of an input gets exactly the opposite flag, by
+    construction rather than by a second pass at inference. Unlike the paper's points O-Net it
+    sees the whole object at a coarse scale and is trained on the flag (binary cross-entropy),
+    so it need not put front and back apart by pixels where they project close (nose-on,
+    tail-on, from above; docs/results.md).
 
     Everything downstream reads an O-Net's front/back points, so the logit is also reported as
     two points on the image's middle row, ``FLAG_PX_PER_LOGIT`` pixels apart per unit of
