@@ -19,9 +19,10 @@ The training and crop figures use stand-in weights (kpn_core.testing.stand_in_mo
 compute does not depend on them. Prints one JSON object with both networks' times and the ratios.
 
     .venv/bin/python benchmarks/strided.py --threads 1
-    # the previous default (full resolution) against the shipped strided model:
+    # the full-resolution model against the strided one (the shipped default's keypoint network):
     M=kpn_core/models
-    .venv/bin/python benchmarks/strided.py --threads 1 --models $M/car64-full.safetensors $M/default.safetensors
+    .venv/bin/python benchmarks/strided.py --threads 1 \
+        --models $M/car64-full.safetensors $M/car64-strided-points.safetensors
 """
 from __future__ import annotations
 

@@ -282,6 +282,7 @@ def _train(
                 window = LogWindow()
                 if (
                     cfg.onet_mode == "joint"
+                    and not cfg.onet_only  # no keypoint network is trained to switch
                     and switched_at is None
                     and cfg.flag_switch_accuracy is not None
                     and step >= round(cfg.flag_switch_fraction * cfg.steps)
