@@ -1,6 +1,7 @@
 """kpn finetune --real: starts from the base weights, votes or freezes the O-Net, adapts to a new domain."""
 from __future__ import annotations
 
+import dataclasses
 import shutil
 from pathlib import Path
 
@@ -84,6 +85,20 @@ def test_vote_trains_the_onet_on_voted_frames_and_leaves_nothing_behind(base, tm
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ft"]  # the voted copy of the data is gone
     with pytest.raises(ValueError, match="onet must be one of frozen, vote"):
         finetune_config(model_path, onet="learn")
+
+
+def test_vote_trains_a_classifier_onet_too(base, tmp_path):
+    """The shipped default's O-Net kind: voted flags reach its cross-entropy, and only the voted run learns."""
+    _, real = base
+    classifier = dataclasses.replace(tiny_config().model, onet_kind="classifier", onet_widths=(4, 8))
+    renders = write_tiny_dataset(tmp_path / "renders")
+    model_path = train(tiny_config(steps=4, model=classifier), renders, tmp_path / "base", progress=False,
+                       threads=1).model_path  # fmt: skip
+    cfg = finetune_config(model_path, steps=4, batch_size=2, num_workers=0, onet="vote")
+    result = finetune(model_path, real, tmp_path / "ft", progress=False, threads=1, cfg=cfg)
+    before, after = load_file(str(model_path)), load_file(str(result.model_path))
+    onet = [k for k in before if k.startswith("onet.fc.")]
+    assert onet and any(not np.array_equal(before[k].numpy(), after[k].numpy()) for k in onet)
 
 
 def test_finetune_of_another_network_shape_names_the_difference(base, tmp_path):
