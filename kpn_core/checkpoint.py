@@ -212,14 +212,12 @@ def load_initial_weights(model: KeypointNet, path: str | os.PathLike) -> None:
     """
     source, _ = load_model(path)
     theirs, ours = to_dict(source.cfg), to_dict(model.cfg)
-    if source.cfg.onet_kind != model.cfg.onet_kind and {k for k in ours if theirs.get(k) != ours[k]} <= ONET_FIELDS:
+    diff = sorted(k for k in ours if theirs.get(k) != ours[k])
+    if source.cfg.onet_kind != model.cfg.onet_kind and set(diff) <= ONET_FIELDS:
         # Another kind of O-Net on the same keypoint network: the keypoints start from the file, the O-Net afresh
         # (a classifier O-Net's --onet-only stage for a shipped model).
-        missing, unexpected = model.load_state_dict(
-            {k: v for k, v in source.state_dict().items() if not k.startswith("onet.")}, strict=False
-        )
-        if unexpected or not all(k.startswith("onet.") for k in missing):
-            raise ValueError(f"{path}: its keypoint network does not fit this run's ({(unexpected or missing)[0]!r})")
+        keypoint_net = {k: v for k, v in source.state_dict().items() if not k.startswith("onet.")}
+        model.load_state_dict({**model.state_dict(), **keypoint_net})
         log.info("%s: keypoint network loaded; its O-Net (%s) is not this run's (%s), which starts from random "
                  "weights", path, source.cfg.onet_kind, model.cfg.onet_kind)  # fmt: skip
         return
@@ -229,7 +227,6 @@ def load_initial_weights(model: KeypointNet, path: str | os.PathLike) -> None:
         model.load_state_dict({k: block_mean_stem(v, f) if k in _STEMS else v for k, v in state.items()})
         return
     if source.cfg != model.cfg and dilation_scale(source.cfg, model.cfg) is None:
-        diff = sorted(k for k in ours if theirs.get(k) != ours[k])
         hint = ""
         dilations = _dilated(source.cfg, _size_factor(source.cfg, model.cfg))
         if dilation_scale(source.cfg, dataclasses.replace(model.cfg, dilations=dilations)):

@@ -322,6 +322,15 @@ def _number(value: Any, name: str, *, integer: bool = False) -> float:
     return value
 
 
+def _ints_in(values: Any, lo: int, hi: int) -> bool:
+    """Whether ``values`` is a non-empty tuple or list of integers (not booleans) in [lo, hi]."""
+    return (
+        isinstance(values, (tuple, list))
+        and bool(values)
+        and all(isinstance(v, int) and not isinstance(v, bool) and lo <= v <= hi for v in values)
+    )
+
+
 def check_model_config(cfg: ModelConfig, prefix: str = "") -> None:
     """Raise ValueError naming the first field of a ModelConfig outside its range.
 
@@ -341,19 +350,10 @@ def check_model_config(cfg: ModelConfig, prefix: str = "") -> None:
     if cfg.onet_kind not in ONET_KINDS:
         raise ValueError(f"{p}onet_kind must be one of {', '.join(ONET_KINDS)}, got {cfg.onet_kind!r}")
     w = cfg.onet_widths
-    if (
-        not isinstance(w, (tuple, list))
-        or not w
-        or len(w) > 8
-        or not all(isinstance(c, int) and not isinstance(c, bool) and 1 <= c <= MAX_CHANNELS for c in w)
-    ):
+    if not _ints_in(w, 1, MAX_CHANNELS) or len(w) > 8:
         raise ValueError(f"{p}onet_widths must be 1 to 8 integers in [1, {MAX_CHANNELS}], got {w!r}")
     dil = cfg.dilations
-    if (
-        not isinstance(dil, (tuple, list))
-        or not dil
-        or not all(isinstance(d, int) and not isinstance(d, bool) and 1 <= d <= size for d in dil)
-    ):
+    if not _ints_in(dil, 1, size):
         raise ValueError(f"{p}dilations must be a non-empty list of integers in [1, image_size], got {dil!r}")
     stride = _number(cfg.stride, f"{p}stride", integer=True)
     if not 1 <= stride <= 8 or size % stride:

@@ -30,7 +30,7 @@ from torch import Tensor
 from .export import onnx_inference_session  # imports onnxruntime only when a session opens
 from .fused import DEFAULT_FLAG_MARGIN_PX, DEFAULT_GUARD_PX, DEFAULT_TILE, FastKeypointNet, map_spread_px
 from .hardware import native_bf16
-from .model import KeypointNet
+from .model import FlagClassifier, KeypointNet
 
 logger = logging.getLogger(__name__)
 
@@ -98,6 +98,8 @@ def compile_for_inference(
         raise ValueError("onet_mirror needs a model with an O-Net")
     if onet_mirror and precision == "onnx":
         raise ValueError("onet_mirror is not available with precision 'onnx' (the exported graph has one O-Net pass)")
+    if isinstance(model.onet, FlagClassifier):  # antisymmetric already: averaging would return its points as they are
+        onet_mirror = False
     if num_threads is not None:
         torch.set_num_threads(num_threads)
     if device.type == "cuda":

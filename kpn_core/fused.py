@@ -335,8 +335,7 @@ class FastKeypointNet(nn.Module):
         super().__init__()
         if onet_mirror and model.onet is None:
             raise ValueError("onet_mirror needs a model with an O-Net")
-        # A classifier O-Net is mirror-antisymmetric already: averaging would return its points as they are.
-        self.onet_mirror = onet_mirror and not isinstance(model.onet, FlagClassifier)
+        self.onet_mirror = onet_mirror
         fuse32 = fuse and _onednn_fusion_available(torch.float32)
         fuse = fuse and _onednn_fusion_available(dtype)
         low = dtype != torch.float32

@@ -166,7 +166,7 @@ class FlagClassifier(nn.Module):
         B, _, H, W = image.shape
         g = self.score(torch.cat([image, image.flip(-1)])).float()
         logit = g[:B] - g[B:]
-        return {"logit": logit, "uv": logit_as_points(logit, H, W), "flag": (logit > 0).float().detach()}
+        return {"logit": logit, "uv": logit_as_points(logit, H, W), "flag": (logit > 0).float()}
 
 
 FLAG_PX_PER_LOGIT = 4.0  # a classifier O-Net's points: pixels between front and back per unit of logit
@@ -190,6 +190,12 @@ def make_onet(cfg: ModelConfig) -> nn.Module | None:
     if not cfg.use_onet:
         return None
     return FlagClassifier(cfg) if cfg.onet_kind == "classifier" else OrientationNet(cfg)
+
+
+def onet_outputs(o: dict[str, Tensor]) -> dict[str, Tensor]:
+    """An O-Net's outputs under the network's names: ``onet_uv`` (B, 2, 2), and a classifier
+    O-Net's ``onet_logit`` (B,) (what :func:`kpn_core.losses.orientation_term` trains)."""
+    return {"onet_uv": o["uv"], **({"onet_logit": o["logit"]} if "logit" in o else {})}
 
 
 def flag_from_onet_uv(uv: Tensor) -> Tensor:
@@ -284,9 +290,7 @@ class KeypointNet(nn.Module):
         out: dict[str, Tensor] = {}
         if self.onet is not None:
             o = self.onet(image)
-            out["onet_uv"] = o["uv"]
-            if "logit" in o:
-                out["onet_logit"] = o["logit"]
+            out.update(onet_outputs(o))
             if flag is None:
                 flag = o["flag"]
         if flag is None:  # no O-Net and no flag given: the flag channel is constant

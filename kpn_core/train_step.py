@@ -19,7 +19,7 @@ from torch import Tensor, nn
 from .config import TRAINABLE, TrainConfig
 from .losses import orientation_term, supervised_loss, total_loss
 from .metrics import flag_accuracy
-from .model import KeypointNet, forward_pair
+from .model import KeypointNet, forward_pair, onet_outputs
 
 
 def apply_trainable(model: KeypointNet, trainable: str) -> None:
@@ -74,8 +74,7 @@ def forward_onet_pair(model: nn.Module, batch: dict[str, Tensor]) -> tuple[dict,
     (and a classifier O-Net's ``onet_logit`` (B,))."""
     net = model.module if hasattr(model, "module") else model
     images = torch.cat([batch["image_a"], batch["image_b"]])
-    o = net.onet(images)
-    out = {"onet_uv": o["uv"].float(), **({"onet_logit": o["logit"].float()} if "logit" in o else {})}
+    out = {k: v.float() for k, v in onet_outputs(net.onet(images)).items()}
     B = batch["image_a"].shape[0]
     return {k: v[:B] for k, v in out.items()}, {k: v[B:] for k, v in out.items()}
 
