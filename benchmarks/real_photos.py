@@ -11,6 +11,13 @@ and for both framings the AUROC of car photos against those (the chance that a c
 above a photo without one; ties count half) and the share over the model's threshold. Writes
 the keypoint picture of the framed crops (as ``make demo``) to ``OUT/<model>/real-photos/``.
 The photos are fetched once into ``--photos`` (``apt-get download``, or ``--debs``).
+
+``on_car`` says whether the framed crops' keypoints lie on the car and spread over it
+(:func:`kpn_core.metrics.keypoint_coverage` against each photo's tight box around the car, medians
+over the photos): the share inside the box, and the keypoints' range over the box's width and
+height. ``--renders DIR`` measures the same on a render set's views (each view's silhouette box,
+and the share on the silhouette itself), the reference for what "spread over the car" is when the
+model works: issue 14's "on the car and spread over it", in numbers.
 """
 
 from __future__ import annotations
@@ -24,9 +31,21 @@ import numpy as np
 
 from kpn_core.car_photos import DEFAULT_CACHE, NO_CAR_PHOTOS, fetch_car_photos, framed_crop, no_car_photo
 from kpn_core.confidence import auroc
-from kpn_core.data import read_rgb
+from kpn_core.data import read_pixels, read_rgb
+from kpn_core.dataset import load_dataset
 from kpn_core.demo import real_photos_step
+from kpn_core.metrics import keypoint_coverage, mask_box, spaced_indices
 from kpn_core.predict import Detector
+
+
+def render_coverage(det: Detector, root: Path, max_views: int = 200) -> dict[str, float]:
+    """Medians of :func:`keypoint_coverage` over a render set's views (whole image as crop; silhouette box, mask)."""
+    data = load_dataset(root)
+    ids = list(data.views)
+    pixels = [read_pixels(data.views[ids[i]]) for i in spaced_indices(len(ids), max_views)]
+    preds = det([rgb for rgb, _ in pixels])
+    rows = [keypoint_coverage(p.uv, mask_box(m), m) for p, (_, m) in zip(preds, pixels, strict=True)]
+    return {"views": len(rows), **{k: round(float(np.median([r[k] for r in rows])), 3) for k in rows[0]}}
 
 
 def main() -> int:
@@ -35,6 +54,7 @@ def main() -> int:
     ap.add_argument("--out", type=Path, required=True, help="folder for the pictures")
     ap.add_argument("--photos", type=Path, default=DEFAULT_CACHE, help="the car photos' folder (default: %(default)s)")
     ap.add_argument("--debs", type=Path, help="take .deb files from here instead of apt-get download")
+    ap.add_argument("--renders", type=Path, help="a render set (with masks) to measure on_car on, for reference")
     args = ap.parse_args()
     stems = [m.stem for m in args.models]
     if len(set(stems)) < len(stems):
@@ -55,6 +75,9 @@ def main() -> int:
                 "auroc_vs_no_car": round(auroc(conf, negative), 3),
                 "over_threshold": round(float(np.mean(conf >= det.confidence_threshold)), 3),
             }
+        row["on_car"] = framed["on_car"]
+        if args.renders is not None:
+            row["on_car_renders"] = {"data": str(args.renders), **render_coverage(det, args.renders)}
         row["no_car"] = {
             "confidence": dict(zip(NO_CAR_PHOTOS, np.round(negative, 3).tolist(), strict=True)),
             "median": round(float(np.median(negative)), 3),

@@ -122,13 +122,17 @@ def real_photos_step(
     ``model_path``).
 
     Returns:
-        the number of photos, the JSON and picture paths, and each photo's confidence.
+        the number of photos, the JSON and picture paths, each photo's confidence, and
+        ``on_car``: each photo's :func:`kpn_core.metrics.keypoint_coverage` against its tight
+        box around the car, with the medians over the photos.
     """
     import cv2
+    import numpy as np
 
     from .car_photos import fetch_car_photos
     from .crops import crop_and_resize, input_to_model_uv
     from .data import read_rgb
+    from .metrics import KEYPOINT_COVERAGE, keypoint_coverage
     from .predict import Detector
     from .viz import contact_sheet, draw_points, save_png
 
@@ -149,12 +153,17 @@ def real_photos_step(
     json_path = result_dir / "predictions.json"
     write_json(json_path, {e["file"]: {**p.to_dict(), "what": e["what"], "licence": e["licence"]}
                            for e, p in zip(entries, preds, strict=True)})  # fmt: skip
+    coverage = {e["file"]: keypoint_coverage(p.uv, e["box"]) for e, p in zip(entries, preds, strict=True)}
     return {
         "photos": len(entries),
         "json": str(json_path),
         "picture": str(picture),
         "confidence": [round(p.confidence, 3) for p in preds],
         "threshold": round(detector.confidence_threshold, 3),
+        "on_car": {
+            **{k: round(float(np.median([c[k] for c in coverage.values()])), 3) for k in KEYPOINT_COVERAGE},
+            "per_photo": {name: {k: round(v, 3) for k, v in c.items()} for name, c in coverage.items()},
+        },
     }
 
 
@@ -202,6 +211,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"\nshipped model on {r['photos']} real photographs of cars (Debian packages; docs/models.md):")
         print(f"  pictures: {r['picture']}  (keypoints, one colour per keypoint; confidence bottom left)")
         print(f"  numbers:  {r['json']}  (confidence {shown}; threshold {r['threshold']})")
+        c = r["on_car"]
+        print(f"  on the car: {c['in_box']:.0%} of the keypoints in its box, spread over {c['extent_u']:.0%} of its "
+              f"width and {c['extent_v']:.0%} of its height (medians over the photos)")
     print(f"  summary:  {out / 'summary.json'}")
     return 0
 

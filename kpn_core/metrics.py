@@ -180,3 +180,52 @@ def summarize_errors(errors_deg: np.ndarray) -> dict[str, float]:
     """Training's validation figures: ``pairs``, ``mean_deg`` and ``median_deg`` of :func:`rotation_error_summary`."""
     s = rotation_error_summary(errors_deg)
     return {"pairs": int(np.size(errors_deg)), "mean_deg": s["mean"], "median_deg": s["median"]}
+
+
+def mask_box(mask: np.ndarray) -> tuple[int, int, int, int]:
+    """The tight box ``(x0, y0, w, h)`` around a mask's True pixels (pixel ``x0`` to ``x0 + w - 1``).
+
+    Raises:
+        ValueError: for an empty mask.
+    """
+    rows, cols = np.flatnonzero(np.any(mask, axis=1)), np.flatnonzero(np.any(mask, axis=0))
+    if rows.size == 0:
+        raise ValueError("mask_box: the mask is empty")
+    return int(cols[0]), int(rows[0]), int(cols[-1] - cols[0] + 1), int(rows[-1] - rows[0] + 1)
+
+
+KEYPOINT_COVERAGE = ("in_box", "extent_u", "extent_v")  # keypoint_coverage's figures without a mask
+
+
+def keypoint_coverage(uv: np.ndarray, box: Sequence[float], mask: np.ndarray | None = None) -> dict[str, float]:
+    """How one image's keypoints sit on its object: on it, and spread over it.
+
+    The box is the object's tight box, ``(x0, y0, w, h)`` in the pixel-centre convention
+    of ``uv``: it covers pixels ``x0 .. x0 + w - 1``, so the area ``x0 - 0.5 .. x0 + w - 0.5``.
+
+    Args:
+        uv: (N, 2) keypoint pixels.
+        box: the object's box.
+        mask: optional (H, W) bool silhouette in the same pixels.
+    Returns:
+        ``in_box``: share of the keypoints inside the box; ``extent_u`` and ``extent_v``: the
+        keypoints' range in u and v over the box's width and height (1: from one end of the
+        object to the other); with ``mask``, ``in_mask``: share on a silhouette pixel (the one
+        each keypoint falls in; outside the image counts as off).
+    """
+    uv = np.asarray(uv, np.float64)
+    x0, y0, w, h = (float(b) for b in box)
+    lo, hi = np.array([x0 - 0.5, y0 - 0.5]), np.array([x0 + w - 0.5, y0 + h - 0.5])
+    out = {
+        "in_box": float(np.all((uv >= lo) & (uv <= hi), axis=1).mean()),
+        "extent_u": float(np.ptp(uv[:, 0]) / w),
+        "extent_v": float(np.ptp(uv[:, 1]) / h),
+    }
+    if mask is not None:
+        px = np.floor(uv + 0.5).astype(int)  # pixel k covers k - 0.5 <= x < k + 0.5
+        H, W = mask.shape
+        ok = (px[:, 0] >= 0) & (px[:, 0] < W) & (px[:, 1] >= 0) & (px[:, 1] < H)
+        on = np.zeros(len(uv), bool)
+        on[ok] = mask[px[ok, 1], px[ok, 0]]
+        out["in_mask"] = float(on.mean())
+    return out

@@ -48,6 +48,9 @@ def test_demo_writes_its_pictures_and_numbers(tmp_path, monkeypatch, capsys):
     assert real["photos"] == len(CAR_PHOTOS) and Path(real["picture"]).is_file()
     assert len(json.loads(Path(real["json"]).read_text())) == len(CAR_PHOTOS)
     assert all(0.0 <= c <= 1.0 for c in real["confidence"])
+    on_car = real["on_car"]
+    assert len(on_car["per_photo"]) == len(CAR_PHOTOS) and 0.0 <= on_car["in_box"] <= 1.0 and on_car["extent_u"] >= 0.0
     printed = capsys.readouterr().out
     assert "rendered 8 views (4 pairs) of 2 procedural cars" in printed and "median rotation error" in printed
     assert f"shipped model on {len(CAR_PHOTOS)} real photographs of cars" in printed
+    assert "of the keypoints in its box, spread over" in printed

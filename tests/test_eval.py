@@ -22,7 +22,9 @@ from kpn_core.dataset_writer import DatasetWriter, view_record
 from kpn_core.eval import evaluate, evaluate_predictions, landmark_predictions
 from kpn_core.geometry import intrinsics_from_fov, look_at
 from kpn_core.metrics import (
+    keypoint_coverage,
     keypoint_spread_3d,
+    mask_box,
     pair_rotation_errors_deg,
     rotation_error_summary,
     rotation_errors_deg,
@@ -137,6 +139,31 @@ def test_3d_se_matches_naive_loop():
     assert got["3d_se"] == pytest.approx(np.mean(spreads), rel=1e-12)
     assert got["objects"] == 3 and got["views"] == 10
     assert keypoint_spread_3d(pts[:1], objects[:1])["3d_se"] is None
+
+
+def test_mask_box_matches_opencv():
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        mask = np.zeros((40, 50), np.uint8)
+        pts = rng.integers(0, [50, 40], size=(5, 2)).astype(np.int32)
+        cv2.fillConvexPoly(mask, cv2.convexHull(pts), 1)
+        assert mask_box(mask.astype(bool)) == tuple(cv2.boundingRect(mask))
+    with pytest.raises(ValueError, match="empty"):
+        mask_box(np.zeros((4, 4), bool))
+
+
+def test_keypoint_coverage_closed_form():
+    box = (10, 20, 40, 10)  # pixels 10..49 x 20..29
+    uv = np.array([[9.5, 20.0], [49.4, 29.4], [30.0, 25.0], [60.0, 25.0]])  # near the edges, inside; one 10 px out
+    got = keypoint_coverage(uv, box)
+    assert got["in_box"] == 0.75
+    assert got["extent_u"] == pytest.approx((60.0 - 9.5) / 40) and got["extent_v"] == pytest.approx(9.4 / 10)
+    assert keypoint_coverage(np.array([[9.4, 25.0]]), box)["in_box"] == 0.0  # the box's area ends at x0 - 0.5
+    mask = np.zeros((40, 70), bool)
+    mask[20:30, 10:50] = True
+    mask[25, 30] = False  # a hole under the third point
+    assert keypoint_coverage(uv, box, mask)["in_mask"] == 0.5  # the two edge points round onto the mask
+    assert keypoint_coverage(np.array([[-3.0, 5.0]]), box, mask)["in_mask"] == 0.0  # outside the image
 
 
 @pytest.mark.parametrize("which", ["dataset", "rendered"])
