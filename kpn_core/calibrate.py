@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from .confidence import auroc, calibrate, output_features
+from .confidence import auroc, calibrate, calibration_error, output_features
 from .data import load_view
 from .dataset import Dataset, load_dataset
 from .fast import compile_for_inference
@@ -161,6 +161,7 @@ def calibrate_model(
         "flag_auroc": auroc(s["flag_score"][right], s["flag_score"][~right])
         if 0 < right.sum() < len(right)
         else None,
+        "flag_calibration_error": calibration_error(s["flag_score"], right),
         "views_over_threshold": float((s["confidence"] >= conf.threshold).mean()),
         "crops_over_threshold": float((_scores(conf, neg)["confidence"] >= conf.threshold).mean()),
     }
@@ -184,7 +185,8 @@ def held_out_check(
         data: other rendered views of the category (canonical frame); negatives: other photographs.
     Returns:
         ``auroc`` (object views vs photo crops, by the confidence), ``flag_auroc`` (right vs wrong
-        O-Net flags, by the flag score), the shares of views and of crops at or over the threshold,
+        O-Net flags, by the flag score), ``flag_calibration_error`` (the flag score against the
+        share of right flags, kpn_core.confidence.calibration_error), the shares of views and of crops at or over the threshold,
         and the sizes.
     """
     from .confidence import INFO_KEY, ConfidenceModel
@@ -204,6 +206,7 @@ def held_out_check(
         "auroc": auroc(c_pos, c_neg),
         "flag_accuracy": float(right.mean()),
         "flag_auroc": auroc(flag[right], flag[~right]) if 0 < right.sum() < len(right) else None,
+        "flag_calibration_error": calibration_error(flag, right),
         "threshold": conf.threshold,
         "views_over_threshold": float((c_pos >= conf.threshold).mean()),
         "crops_over_threshold": float((c_neg >= conf.threshold).mean()),

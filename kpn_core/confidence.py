@@ -12,11 +12,16 @@ Every prediction carries a score in [0, 1]::
   cloud), and how far their depth is from the training camera's distance.
 * ``flag_score``: probability that the O-Net's orientation flag is right, a
   logistic model of the O-Net's margin ``|u_front - u_back|`` (the two points
-  projecting close together is where flips happen). 1 without an O-Net.
+  projecting close together is where flips happen) over a floor of one half: the
+  O-Net picks the likelier of two flags, so a margin of zero is a coin toss, not a
+  sure flip. 1 without an O-Net.
 
 Both are fitted by :func:`calibrate` on held-out renders (positives, with true
 flags) and on photographs without the object (negatives), and stored in the model
-file's info under ``confidence``. The threshold stored with them maximises the
+file's info under ``confidence``. The object model weighs the two classes equally
+(how often a crop shows no object depends on where the camera is); the flag model
+does not, so its score is a calibrated probability (with balanced classes and 97%
+of the calibration flags right, flags that were right 61% of the time scored 0.00). The threshold stored with them maximises the
 balanced accuracy of ``confidence`` on that calibration set, or, given a
 false-positive budget, the recall among thresholds that let at most that share of
 the photo crops through (:func:`budget_threshold`). Without a stored
@@ -38,6 +43,7 @@ from torch import Tensor
 OBJECT_FEATURES = ("log_map_spread", "log_template_rms", "log_depth_ratio_sq")
 INFO_KEY = "confidence"
 EPS = 1e-4
+FLAG_FLOOR = 0.5  # the flag score of a zero O-Net margin: a coin toss
 
 
 def confidence_features(
@@ -103,7 +109,9 @@ class ConfidenceModel:
 
     ``object_weights`` apply to the :data:`OBJECT_FEATURES` standardised by
     ``feature_mean`` / ``feature_std``; ``flag_weight`` / ``flag_bias`` to
-    ``log_onet_margin``; ``flag_bias`` None (a model without an O-Net) means flag score 1.
+    ``log_onet_margin``, the logistic rising from ``flag_floor`` to 1; ``flag_bias`` None (a
+    model without an O-Net) means flag score 1. ``flag_floor`` is 0 in files calibrated before
+    it existed (2026-12-22: classes balanced, no floor), whose scores it keeps as they were.
     """
 
     object_weights: list[float]
@@ -114,6 +122,7 @@ class ConfidenceModel:
     flag_bias: float | None
     threshold: float
     calibration: dict[str, Any] = dataclasses.field(default_factory=dict)  # what it was fitted on, and its AUROC
+    flag_floor: float = 0.0
 
     def object_score(self, feats: dict[str, Tensor]) -> Tensor:
         x = torch.stack([feats[k] for k in OBJECT_FEATURES], dim=-1)
@@ -123,7 +132,8 @@ class ConfidenceModel:
     def flag_score(self, feats: dict[str, Tensor]) -> Tensor:
         if self.flag_bias is None:
             return torch.ones_like(feats["log_onet_margin"])
-        return torch.sigmoid(self.flag_weight * feats["log_onet_margin"] + self.flag_bias)
+        rise = torch.sigmoid(self.flag_weight * feats["log_onet_margin"] + self.flag_bias)
+        return self.flag_floor + (1.0 - self.flag_floor) * rise
 
     def scores(self, feats: dict[str, Tensor]) -> dict[str, Tensor]:
         """``object_score``, ``flag_score`` and ``confidence``, each (B,) float64 in [0, 1]."""
@@ -150,13 +160,15 @@ class ConfidenceModel:
             values += [] if m.flag_bias is None else [m.flag_bias]
             if not ok or not all(math.isfinite(float(v)) for v in values) or min(m.feature_std) <= 0:
                 raise ValueError("weights, means and stds must be finite lists of one value per feature")
+            if not 0.0 <= float(m.flag_floor) < 1.0:
+                raise ValueError(f"flag_floor must be in [0, 1), got {m.flag_floor}")
         except (TypeError, ValueError) as e:
             raise ValueError(f"model info {INFO_KEY!r}: malformed calibration ({e})") from None
         return m
 
 
-# Uncalibrated: every crop counts as an object; the flag score falls from ~1 to 0.5
-# as the O-Net margin shrinks below ~2% of the image side.
+# Uncalibrated: every crop counts as an object; the flag score falls from ~1 to 0.75
+# as the O-Net margin shrinks to ~2% of the image side, and on to its floor, 0.5.
 UNCALIBRATED = ConfidenceModel(
     object_weights=[0.0] * len(OBJECT_FEATURES),
     object_bias=50.0,
@@ -166,17 +178,23 @@ UNCALIBRATED = ConfidenceModel(
     flag_bias=2.0 * 3.9,
     threshold=0.5,
     calibration={"fitted": False},
+    flag_floor=FLAG_FLOOR,
 )
 
 
 # ----------------------------------------------------------------------------- fitting
 
 
-def fit_logistic(x: np.ndarray, y: np.ndarray, l2: float = 1e-3) -> tuple[np.ndarray, float]:
-    """L2-regularised logistic regression by L-BFGS (SciPy).
+def fit_logistic(
+    x: np.ndarray, y: np.ndarray, l2: float = 1e-3, balanced: bool = True, floor: float = 0.0
+) -> tuple[np.ndarray, float]:
+    """L2-regularised logistic regression by L-BFGS (SciPy): ``P(y = 1) = floor + (1 - floor) sigmoid(x w + b)``.
 
     Args:
         x: (M, F) features (standardise them first); y: (M,) 0/1 labels.
+        balanced: weigh the two classes equally (a 50/50 prior) instead of as they come
+            (a calibrated probability at the data's own rate).
+        floor: in [0, 1), the probability at ``x w + b -> -inf`` (0: plain logistic regression).
     Returns:
         (weights (F,), bias).
     """
@@ -185,21 +203,42 @@ def fit_logistic(x: np.ndarray, y: np.ndarray, l2: float = 1e-3) -> tuple[np.nda
     x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
     if x.ndim != 2 or len(x) != len(y) or len(np.unique(y)) < 2:
         raise ValueError("logistic regression needs (M, F) features and labels of both classes")
+    if not 0.0 <= floor < 1.0:
+        raise ValueError(f"floor must be in [0, 1), got {floor}")
     pos = y.mean()
-    w_cls = np.where(y > 0, 0.5 / pos, 0.5 / (1 - pos))  # balanced classes
+    w_cls = np.where(y > 0, 0.5 / pos, 0.5 / (1 - pos)) if balanced else np.ones_like(y)
+    log_floor = np.log(floor) if floor > 0 else -np.inf
+    log_rise = np.log1p(-floor)
 
     def loss(theta):
         w, b = theta[:-1], theta[-1]
         s = x @ w + b
-        # log(1 + exp(-s)) for y=1, log(1 + exp(s)) for y=0, stably
-        nll = w_cls * (np.logaddexp(0.0, s) - y * s)
-        p = 1.0 / (1.0 + np.exp(-s))
-        grad_s = w_cls * (p - y)
+        log_sig, log_1m_sig = -np.logaddexp(0.0, -s), -np.logaddexp(0.0, s)  # log sigmoid(+-s), stably
+        log_p = np.logaddexp(log_floor, log_rise + log_sig)  # log P(y = 1)
+        log_1m_p = log_rise + log_1m_sig
+        nll = -w_cls * (y * log_p + (1 - y) * log_1m_p)
+        # d(-log p)/ds = -(1 - floor) sigmoid(s) sigmoid(-s) / p;  d(-log(1 - p))/ds = sigmoid(s)
+        grad_s = w_cls * ((1 - y) * np.exp(log_sig) - y * np.exp(log_rise + log_sig + log_1m_sig - log_p))
         g = np.concatenate([x.T @ grad_s + 2 * l2 * w, [grad_s.sum()]]) / len(x)
         return nll.mean() + l2 * (w @ w) / len(x), g
 
     res = minimize(loss, np.zeros(x.shape[1] + 1), jac=True, method="L-BFGS-B")
     return res.x[:-1], float(res.x[-1])
+
+
+def calibration_error(scores: np.ndarray, labels: np.ndarray, bins: int = 10) -> float:
+    """Expected calibration error: the mean over equal-count bins of the scores of
+    ``|mean score - share of labels 1|``, weighted by the bins' sizes.
+
+    Args:
+        scores: (M,) predicted probabilities; labels: (M,) 0/1 outcomes.
+    """
+    scores, labels = np.asarray(scores, np.float64), np.asarray(labels, np.float64)
+    if len(scores) == 0 or len(scores) != len(labels):
+        raise ValueError("calibration error needs as many labels as scores, at least one")
+    order = np.argsort(scores, kind="stable")
+    parts = np.array_split(order, min(bins, len(scores)))
+    return float(sum(len(p) * abs(scores[p].mean() - labels[p].mean()) for p in parts) / len(scores))
 
 
 def auroc(scores_pos: np.ndarray, scores_neg: np.ndarray) -> float:
@@ -270,13 +309,15 @@ def calibrate(
     w, b = fit_logistic((x - mean) / std, np.concatenate([np.ones(len(xp)), np.zeros(len(xn))]))
     flag_right = np.asarray(flag_right, bool)
     if has_onet and 0 < flag_right.sum() < len(flag_right):
-        fw, fb = fit_logistic(pos["log_onet_margin"][:, None], flag_right.astype(float))
+        fw, fb = fit_logistic(pos["log_onet_margin"][:, None], flag_right.astype(float), balanced=False,
+                              floor=FLAG_FLOOR)  # fmt: skip
         fw = float(fw[0])
     elif has_onet:  # every flag right (or wrong): no slope to fit; keep the uncalibrated shape
         fw, fb = UNCALIBRATED.flag_weight, UNCALIBRATED.flag_bias
     else:
         fw, fb = 0.0, None
-    model = ConfidenceModel(w.tolist(), b, mean.tolist(), std.tolist(), fw, fb, 0.5)
+    model = ConfidenceModel(w.tolist(), b, mean.tolist(), std.tolist(), fw, fb, 0.5,
+                            flag_floor=FLAG_FLOOR if has_onet else 0.0)  # fmt: skip
     sp = model.scores({k: torch.from_numpy(np.asarray(v, np.float64)) for k, v in pos.items()})["confidence"].numpy()
     sn = model.scores({k: torch.from_numpy(np.asarray(v, np.float64)) for k, v in neg.items()})["confidence"].numpy()
     if max_false_positive_rate is None:
@@ -299,10 +340,12 @@ __all__ = [
     "OBJECT_FEATURES",
     "ConfidenceModel",
     "UNCALIBRATED",
+    "FLAG_FLOOR",
     "auroc",
     "balanced_threshold",
     "budget_threshold",
     "calibrate",
+    "calibration_error",
     "confidence_features",
     "output_features",
     "fit_logistic",

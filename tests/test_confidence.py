@@ -17,6 +17,7 @@ from kpn_core.confidence import (
     balanced_threshold,
     budget_threshold,
     calibrate,
+    calibration_error,
     confidence_features,
     fit_logistic,
 )
@@ -41,6 +42,67 @@ def test_logistic_fit_recovers_the_generating_weights():
     assert abs(b - b_true) < 0.2
     with pytest.raises(ValueError, match="both classes"):
         fit_logistic(x, np.ones(4000))
+
+
+def test_logistic_fit_with_a_floor_recovers_the_generating_curve():
+    rng = np.random.default_rng(5)
+    x = rng.normal(size=(6000, 1))
+    p_true = 0.5 + 0.5 / (1 + np.exp(-(3.0 * x[:, 0] + 1.0)))  # never below a coin toss
+    y = (rng.uniform(size=6000) < p_true).astype(float)
+    w, b = fit_logistic(x, y, l2=0.0, balanced=False, floor=0.5)
+    assert abs(w[0] - 3.0) < 0.5 and abs(b - 1.0) < 0.3
+    # without the floor the same data make the curve fall to 0 where the truth stays at 0.5
+    w0, b0 = fit_logistic(x, y, l2=0.0, balanced=False)
+    low = x[:, 0] < -2.0
+    assert 1 / (1 + np.exp(-(w0[0] * x[low, 0] + b0))).mean() < 0.4 < p_true[low].mean() - 0.05
+    with pytest.raises(ValueError, match="floor"):
+        fit_logistic(x, y, floor=1.0)
+
+    # the fit is where an independently written floored likelihood is stationary (its gradient exact)
+    def nll(theta, floor=0.3):
+        p = floor + (1 - floor) / (1 + np.exp(-(x[:200, 0] * theta[0] + theta[1])))
+        return -np.mean(y[:200] * np.log(p) + (1 - y[:200]) * np.log(1 - p))
+
+    wf, bf = fit_logistic(x[:200], y[:200], l2=0.0, balanced=False, floor=0.3)
+    theta = np.array([wf[0], bf])
+    eps = 1e-6
+    grad = [(nll(theta + d) - nll(theta - d)) / (2 * eps) for d in np.eye(2) * eps]
+    np.testing.assert_allclose(grad, 0.0, atol=1e-4)
+
+
+def test_calibration_error_of_a_calibrated_and_of_an_overconfident_score():
+    rng = np.random.default_rng(6)
+    p = rng.uniform(size=20000)
+    y = rng.uniform(size=20000) < p
+    assert calibration_error(p, y) < 0.02
+    assert calibration_error(np.where(p > 0.5, 1.0, 0.0), y) == pytest.approx(0.25, abs=0.02)  # closed form: E|1[p>.5]-p|
+
+
+def test_calibrated_flag_score_matches_the_share_of_right_flags():
+    # 95% of the flags right, as on renders: small margins a coin toss and a bit, large ones sure
+    rng = np.random.default_rng(7)
+    pos, neg = _features(rng, 1500, True), _features(rng, 300, False)
+    m = pos["log_onet_margin"]
+    p_right = 0.5 + 0.5 / (1 + np.exp(-(2.5 * m + 6.0)))
+    right = rng.uniform(size=len(m)) < p_right
+    model = calibrate(pos, right, neg)
+    flag = model.scores({k: torch.from_numpy(v) for k, v in pos.items()})["flag_score"].numpy()
+    assert model.flag_floor == 0.5 and flag.min() >= 0.5
+    assert calibration_error(flag, right) < 0.03
+    low = m < np.quantile(m, 0.05)  # the flip-prone views: right about 60% of the time, and scored so
+    assert abs(flag[low].mean() - right[low].mean()) < 0.1
+    assert flag[low].mean() < flag[~low].mean() - 0.2
+
+
+def test_files_calibrated_before_the_floor_keep_their_scores():
+    info = UNCALIBRATED.to_info()["confidence"] | {"flag_weight": 2.0, "flag_bias": 1.0}
+    del info["flag_floor"]
+    old = ConfidenceModel.from_info({"confidence": info})
+    assert old.flag_floor == 0.0
+    s = old.scores({k: torch.tensor([-3.0]) for k in (*OBJECT_FEATURES, "log_onet_margin")})
+    assert float(s["flag_score"]) == pytest.approx(1 / (1 + math.exp(5.0)))
+    with pytest.raises(ValueError, match="flag_floor"):
+        ConfidenceModel.from_info({"confidence": info | {"flag_floor": 1.5}})
 
 
 def test_balanced_threshold_separates_separable_scores():
