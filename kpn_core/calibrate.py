@@ -186,8 +186,8 @@ def held_out_check(
     Returns:
         ``auroc`` (object views vs photo crops, by the confidence), ``flag_auroc`` (right vs wrong
         O-Net flags, by the flag score), ``flag_calibration_error`` (the flag score against the
-        share of right flags, kpn_core.confidence.calibration_error), the shares of views and of crops at or over the threshold,
-        and the sizes.
+        share of right flags, kpn_core.confidence.calibration_error), the shares of views and of
+        crops at or over the threshold, and the sizes.
     """
     from .confidence import INFO_KEY, ConfidenceModel
 

@@ -21,12 +21,13 @@ flags) and on photographs without the object (negatives), and stored in the mode
 file's info under ``confidence``. The object model weighs the two classes equally
 (how often a crop shows no object depends on where the camera is); the flag model
 does not, so its score is a calibrated probability (with balanced classes and 97%
-of the calibration flags right, flags that were right 61% of the time scored 0.00). The threshold stored with them maximises the
-balanced accuracy of ``confidence`` on that calibration set, or, given a
-false-positive budget, the recall among thresholds that let at most that share of
-the photo crops through (:func:`budget_threshold`). Without a stored
-calibration, :data:`UNCALIBRATED` applies (object score 1, flag score from the
-margin with a fixed slope): a number that orders predictions, not a probability.
+of the calibration flags right, flags that were right 61% of the time scored 0.00).
+The threshold stored with them maximises the balanced accuracy of ``confidence`` on
+that calibration set, or, given a false-positive budget, the recall among thresholds
+that let at most that share of the photo crops through (:func:`budget_threshold`).
+Without a stored calibration, :data:`UNCALIBRATED` applies (object score 1, flag
+score from the margin with a fixed slope): a number that orders predictions, not a
+probability.
 """
 
 from __future__ import annotations

@@ -75,7 +75,8 @@ def test_calibration_error_of_a_calibrated_and_of_an_overconfident_score():
     p = rng.uniform(size=20000)
     y = rng.uniform(size=20000) < p
     assert calibration_error(p, y) < 0.02
-    assert calibration_error(np.where(p > 0.5, 1.0, 0.0), y) == pytest.approx(0.25, abs=0.02)  # closed form: E|1[p>.5]-p|
+    # closed form for the hard 0/1 score: E|1[p > 0.5] - p| = 1/4
+    assert calibration_error(np.where(p > 0.5, 1.0, 0.0), y) == pytest.approx(0.25, abs=0.02)
 
 
 def test_calibrated_flag_score_matches_the_share_of_right_flags():
