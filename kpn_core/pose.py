@@ -80,6 +80,18 @@ COV_FLOOR_TRANSLATION = 1e-4  # object units^2 (0.01 units std)
 COV_FLOOR_ROTATION = math.radians(0.5) ** 2  # rad^2
 
 
+def pair_flip_probability(flag_score_a: float, flag_score_b: float) -> float:
+    """Probability that the relative pose of two views is flipped, from their flag scores.
+
+    A wrong flag mirrors a view's keypoint order; the relative pose is about 180 degrees off
+    when exactly one of the two flags is wrong (both wrong mirror both orders alike, and the
+    pose between them is right). With independent views and ``q = 1 - flag_score``:
+    ``q_a (1 - q_b) + q_b (1 - q_a)``; 0.5 when either flag is a coin toss.
+    """
+    qa, qb = 1.0 - float(flag_score_a), 1.0 - float(flag_score_b)
+    return qa * (1.0 - qb) + qb * (1.0 - qa)
+
+
 def inflate_for_flip(cov: np.ndarray, flip_probability: float) -> np.ndarray:
     """A pose covariance that accounts for a possible orientation flip, and never reaches zero.
 
@@ -92,7 +104,7 @@ def inflate_for_flip(cov: np.ndarray, flip_probability: float) -> np.ndarray:
     Args:
         cov: (6, 6) covariance (tx, ty, tz, rx, ry, rz).
         flip_probability: in [0, 1], e.g. ``1 - flag_score`` (for a relative pose of two
-            views: the probability that their flags disagree).
+            views: :func:`pair_flip_probability`).
     Returns:
         (6, 6) symmetric positive definite covariance.
     """

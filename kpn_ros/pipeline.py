@@ -20,7 +20,7 @@ from typing import Generic, TypeVar
 
 import numpy as np
 
-from kpn_core.pose import inflate_for_flip, pose_covariance, pose_from_keypoints
+from kpn_core.pose import inflate_for_flip, pair_flip_probability, pose_covariance, pose_from_keypoints
 from kpn_core.predict import Prediction
 
 T = TypeVar("T")
@@ -221,7 +221,7 @@ class ReferenceTracker:
         Args:
             pred: keypoints of the current, confident frame (camera frame of that image,
                 object units); its ``flag_score`` and the reference's give the flip risk
-                of the pair, ``1 - flag_ref * flag_cur``.
+                of the pair (kpn_core.pose.pair_flip_probability: exactly one flag wrong).
         Returns:
             (T_cur_ref (4, 4) float64 with ``points_cur ~ T_cur_ref @ points_ref``,
             covariance (6, 6) over (tx, ty, tz, rx, ry, rz): the alignment residual's
@@ -239,7 +239,7 @@ class ReferenceTracker:
         if ref is None:
             return np.eye(4), inflate_for_flip(np.zeros((6, 6)), 0.0)
         T, rms = pose_from_keypoints(ref, pred)
-        flip = 1.0 - float(ref.flag_score) * float(pred.flag_score)
+        flip = pair_flip_probability(ref.flag_score, pred.flag_score)
         c = T[:3, :3] @ ref.points_cam.mean(axis=0)
         cov = pose_covariance(ref.points_cam, T, rms) + flip_translation_covariance(flip, c)
         return T, inflate_for_flip(cov, flip)
