@@ -76,6 +76,9 @@ PARAMETERS: tuple[Param, ...] = (
           choices=("k", "p")),
     Param("min_confidence", -1.0, "no relative_pose or object_pose below this confidence (0-1); "
           "negative: the model's own threshold (Detector.confidence_threshold)", dynamic=True),
+    Param("min_flag_score", 0.0, "no relative_pose or object_pose when the orientation flag's score (the "
+          "probability that it is right, 0.5-1) is below this; 0: the confidence alone gates (what 0.8 holds "
+          "back: docs/ros.md)", dynamic=True),
     Param("min_image_size", 32, "images whose shorter side is below this many pixels are rejected"),
     Param("time_jump_threshold", 1.0, "seconds: a frame stamped this much before the last processed one means "
           "the clock restarted (bag loop, simulation reset): the reference is reset and the frame processed; "
@@ -116,6 +119,7 @@ class NodeConfig:
     transport: str = _D["transport"]
     camera_info_matrix: str = _D["camera_info_matrix"]
     min_confidence: float = _D["min_confidence"]
+    min_flag_score: float = _D["min_flag_score"]
     min_image_size: int = _D["min_image_size"]
     time_jump_threshold: float = _D["time_jump_threshold"]
     loss_warn_share: float = _D["loss_warn_share"]
@@ -274,6 +278,8 @@ def parse_config(values: dict[str, Any]) -> NodeConfig:
     if not v["min_confidence"] <= 1:
         raise ValueError(f"parameter min_confidence: must be <= 1 (negative: the model's threshold), "
                          f"got {v['min_confidence']}")
+    if not 0 <= v["min_flag_score"] <= 1:
+        raise ValueError(f"parameter min_flag_score: must be in [0, 1], got {v['min_flag_score']}")
     if not 0 < v["loss_warn_share"] <= 1:
         raise ValueError(f"parameter loss_warn_share: must be in (0, 1], got {v['loss_warn_share']}")
     fields = {p.field: type(p.default)(v[p.name]) for p in PARAMETERS}

@@ -61,7 +61,7 @@ from kpn_core.predict import Detector, Prediction
 from . import conversions as conv
 from . import diagnostics, markers
 from .config import PARAMETERS, NodeConfig, check_known, parse_config, parse_crop, ros_args_error, worker_plan
-from .pipeline import InOrder, LatestSlot, ReferenceTracker, StampGate, scale_pose
+from .pipeline import InOrder, LatestSlot, ReferenceTracker, StampGate, pose_gate, scale_pose
 from .stats import FrameStats
 
 NODE_NAME = "keypoint_node"
@@ -274,6 +274,8 @@ class KeypointNode(LifecycleNode):
                 return SetParametersResult(successful=False, reason=f"marker_diameter must be >= 0, got {p.value}")
             if p.name == "min_confidence" and not p.value <= 1:
                 return SetParametersResult(successful=False, reason=f"min_confidence must be <= 1, got {p.value}")
+            if p.name == "min_flag_score" and not 0 <= p.value <= 1:
+                return SetParametersResult(successful=False, reason=f"min_flag_score must be in [0, 1], got {p.value}")
         if self.cfg is None:
             return SetParametersResult(successful=True)
         for p in params:
@@ -439,12 +441,12 @@ class KeypointNode(LifecycleNode):
         scale = cfg.object_size / 2.0 if cfg.object_size > 0 else 1.0  # model units (longest side 2) -> metres
         out = pred.scaled(scale) if scale != 1.0 else pred  # points, object pose and its covariance
         confidence = float(pred.confidence)
-        confident = confidence >= self.min_confidence
+        held_back = pose_gate(confidence, float(pred.flag_score), self.min_confidence, cfg.min_flag_score)
         self._last_confidence = confidence
         self.pub_keypoints.publish(conv.keypoints_to_pointcloud2(out.points_cam, out.uv, header, confidence))
         object_T = None
-        if not confident:
-            self.stats.count("frames_low_confidence")
+        if held_back:
+            self.stats.count(held_back)
         else:
             try:
                 T, cov = self.tracker.update(pred)  # object units

@@ -150,6 +150,20 @@ class StampGate:
         self.last = None
 
 
+def pose_gate(confidence: float, flag_score: float, min_confidence: float, min_flag_score: float) -> str | None:
+    """Whether a frame's poses are published: None if so, else the event it is counted as.
+
+    ``"frames_low_confidence"`` below ``min_confidence`` (no object, or keypoints not to be
+    trusted), else ``"frames_flip_prone"`` when the orientation flag's score is below
+    ``min_flag_score`` (the pose may be ~180 degrees off).
+    """
+    if not confidence >= min_confidence:
+        return "frames_low_confidence"
+    if not flag_score >= min_flag_score:
+        return "frames_flip_prone"
+    return None
+
+
 def flip_translation_covariance(flip_probability: float, centroid_ref: np.ndarray) -> np.ndarray:
     """The translation covariance a possible flip adds to a RELATIVE pose, (6, 6) over (t, r).
 

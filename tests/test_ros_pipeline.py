@@ -21,6 +21,7 @@ from kpn_ros.pipeline import (
     ReferenceTracker,
     StampGate,
     flip_translation_covariance,
+    pose_gate,
     scale_pose,
 )
 from kpn_ros.stats import FrameStats, estimate_stream_loss
@@ -118,6 +119,8 @@ def test_empty_override_on_the_command_line_is_named():
         ("time_jump_threshold", 0.0, "parameter time_jump_threshold: must be > 0"),
         ("min_image_size", 0, "parameter min_image_size: must be at least 1"),
         ("min_confidence", 1.5, "parameter min_confidence: must be <= 1"),
+        ("min_flag_score", 1.2, r"parameter min_flag_score: must be in \[0, 1\], got 1.2"),
+        ("min_flag_score", -0.1, "parameter min_flag_score: must be in"),
         ("loss_warn_share", 0.0, "parameter loss_warn_share: must be in"),
         ("transport", "theora", "parameter transport: expected one of raw, compressed, got 'theora'"),
         ("camera_info_matrix", "r", "parameter camera_info_matrix"),
@@ -329,6 +332,15 @@ def test_covariance_grows_with_flip_risk():
     c = T[:3, :3] @ P0.mean(axis=0)
     np.testing.assert_allclose((C_risky - C_sure)[:3, :3], flip_translation_covariance(0.3, c)[:3, :3], rtol=1e-9)
     assert np.all(np.linalg.eigvalsh(C_risky) > 0)
+
+
+def test_pose_gate_holds_back_low_confidence_then_flip_prone_frames():
+    assert pose_gate(0.9, 0.95, 0.5, 0.0) is None
+    assert pose_gate(0.9, 0.55, 0.5, 0.0) is None  # min_flag_score 0: the confidence alone gates
+    assert pose_gate(0.9, 0.55, 0.5, 0.8) == "frames_flip_prone"
+    assert pose_gate(0.4, 0.55, 0.5, 0.8) == "frames_low_confidence"  # counted once, as the first reason
+    assert pose_gate(0.5, 0.8, 0.5, 0.8) is None  # thresholds are inclusive
+    assert pose_gate(float("nan"), 1.0, 0.0, 0.0) == "frames_low_confidence"  # NaN never passes
 
 
 def test_flip_translation_covariance_is_the_second_moment_of_a_random_180_degree_error():

@@ -31,6 +31,9 @@
     # no relative_pose or object_pose below this confidence (0-1); negative: the model's own threshold
     # (Detector.confidence_threshold) (dynamic)
     min_confidence: -1.0
+    # no relative_pose or object_pose when the orientation flag's score (the probability that it is right,
+    # 0.5-1) is below this; 0: the confidence alone gates (what 0.8 holds back: docs/ros.md) (dynamic)
+    min_flag_score: 0.0
     # images whose shorter side is below this many pixels are rejected
     min_image_size: 32
     # seconds: a frame stamped this much before the last processed one means the clock restarted (bag loop,
