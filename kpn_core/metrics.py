@@ -102,6 +102,24 @@ def keypoint_spread_3d(points_obj: np.ndarray, objects: Sequence[str]) -> dict[s
     return {"3d_se": float(s.mean()), "per_keypoint": s.mean(axis=0).tolist(), "objects": len(s), "views": views}
 
 
+def nearest_keypoint_distances(points: np.ndarray) -> np.ndarray:
+    """Each keypoint's distance to the nearest other keypoint of the same set.
+
+    The separation loss ``max(0, delta - d^2)`` pushes these to at least ``sqrt(delta)``.
+
+    Args:
+        points: (..., N, 3), N >= 2.
+    Returns:
+        (..., N) distances, in the points' units.
+    """
+    p = np.asarray(points, dtype=np.float64)
+    if p.shape[-2] < 2:
+        raise ValueError(f"nearest keypoint distances need at least 2 keypoints, got {p.shape[-2]}")
+    d = np.linalg.norm(p[..., :, None, :] - p[..., None, :, :], axis=-1)
+    d[..., np.arange(p.shape[-2]), np.arange(p.shape[-2])] = np.inf
+    return d.min(axis=-1)
+
+
 def spaced_indices(n: int, count: int | None) -> list[int]:
     """All of ``range(n)``, or ``count`` of them evenly spaced (first and last included)."""
     if count is None or count >= n:

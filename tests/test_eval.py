@@ -141,6 +141,20 @@ def test_3d_se_matches_naive_loop():
     assert keypoint_spread_3d(pts[:1], objects[:1])["3d_se"] is None
 
 
+def test_nearest_keypoint_distances_match_scipy_kdtree():
+    from scipy.spatial import cKDTree
+
+    from kpn_core.metrics import nearest_keypoint_distances
+
+    pts = np.random.default_rng(3).normal(size=(5, 12, 3))
+    got = nearest_keypoint_distances(pts)
+    want = np.stack([cKDTree(p).query(p, k=2)[0][:, 1] for p in pts])  # k=2: the point itself, then its neighbour
+    np.testing.assert_allclose(got, want, rtol=1e-12)
+    assert nearest_keypoint_distances(np.array([[0.0, 0, 0], [3.0, 4.0, 0]])).tolist() == [5.0, 5.0]
+    with pytest.raises(ValueError, match="at least 2"):
+        nearest_keypoint_distances(np.zeros((1, 3)))
+
+
 def test_mask_box_matches_opencv():
     rng = np.random.default_rng(7)
     for _ in range(20):
