@@ -1,7 +1,8 @@
 """Evaluation as in the paper (Sec. 6, Table 1, Figure 2): pose from keypoints, 3D-SE.
 
 For every test pair (a, b) the keypoints of both views are predicted with the
-inference function (the O-Net's flag, no pose noise), lifted to 3D with each
+inference function (the O-Net's flag, no pose noise), their depths moved to each
+view's lens (:func:`at_view_focal`, as the ``Detector`` does), lifted to 3D with each
 view's intrinsics, and aligned by Procrustes; the error is the geodesic angle
 between the estimated rotation and the true one of ``T_b_a``.
 
@@ -29,6 +30,7 @@ of keypoints: :func:`landmark_predictions` feeds the ground-truth landmarks thro
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
 import time
@@ -47,6 +49,8 @@ from .data import load_view
 from .dataset import Dataset, load_dataset
 from .fast import InferenceFn, compile_for_inference
 from .geometry import (
+    depth_at_focal,
+    mean_focal,
     orientation_flag,
     project,
     relative_pose,
@@ -151,6 +155,19 @@ def predict_views(
     arrays = (np.concatenate(x) for x in (uv, z, flag, K))
     extra = (np.concatenate(x) if x else None for x in (spread, onet_uv))
     return ViewPredictions(list(view_ids), *arrays, *extra)
+
+
+def at_view_focal(preds: ViewPredictions, K_model: np.ndarray) -> ViewPredictions:
+    """The predictions with each view's depths moved to its own lens.
+
+    The network judges distance under the focal length it was trained with (``K_model``,
+    at the network's input size); a view whose lens differs (``preds.K``, at the same
+    size) shows the object at ``f / f_train`` times that distance, with the same relief
+    (:func:`kpn_core.geometry.depth_at_focal`, as the ``Detector`` does). Views at the
+    training lens are unchanged.
+    """
+    ratio = mean_focal(preds.K) / mean_focal(np.asarray(K_model, dtype=np.float64))
+    return dataclasses.replace(preds, z=depth_at_focal(preds.z, ratio))
 
 
 def landmark_predictions(dataset: Dataset, view_ids: Sequence[str], size: int | None = None) -> ViewPredictions:
@@ -372,6 +389,9 @@ def evaluate(
     start = time.perf_counter()
     preds = predict_views(fn, dataset, view_ids, size, batch_size, progress, workers)
     seconds = time.perf_counter() - start
+    from .predict import default_model_intrinsics
+
+    preds = at_view_focal(preds, default_model_intrinsics(size, info or {}))
     result = evaluate_predictions(dataset, preds, pairs, has_onet=model.onet is not None, size=size)
     result.metrics.update(trust_metrics(model, info or {}, dataset, preds, pairs, result.errors_deg))
     result.metrics["model"] = {"config": to_dict(model.cfg), "info": info or {}}

@@ -254,6 +254,39 @@ def intrinsics_from_fov(fov_deg: float, width: int, height: int) -> Tensor:
 
 
 @_numpy_io
+def mean_focal(K: Tensor) -> Tensor:
+    """Geometric mean of fx and fy: (*, 3, 3) -> (*,)."""
+    return (K[..., 0, 0] * K[..., 1, 1]).sqrt()
+
+
+@_numpy_io
+def depth_at_focal(depth: Tensor, focal_ratio: Tensor | float) -> Tensor:
+    """A network's keypoint depths moved to a lens of another focal length.
+
+    A network judges the object's distance from its apparent size under the focal
+    length it was trained with, ``f_train``. Through a lens of focal length ``f`` the
+    same pixels show the object at ``f / f_train`` times that distance, but the object
+    is as large as ever: its relief (each point's depth about their mean) stays as
+    predicted. With ``r = f / f_train``::
+
+        z' = r * mean(z) + (z - mean(z))
+
+    Scaling every depth by ``r`` instead would scale the lifted points uniformly, which
+    leaves every rotation from them unchanged and squashes (``r < 1``) or stretches the
+    object's depth against its width.
+
+    Args:
+        depth: (*, N) depths of N keypoints.
+        focal_ratio: ``f / f_train``, a float or (*,).
+    Returns:
+        (*, N) depths; equal to ``depth`` where ``focal_ratio`` is 1.
+    """
+    r = torch.as_tensor(focal_ratio, dtype=depth.dtype, device=depth.device)
+    centre = depth.mean(dim=-1, keepdim=True)
+    return depth + (r.unsqueeze(-1) - 1) * centre
+
+
+@_numpy_io
 def scale_intrinsics(K: Tensor, sx: float, sy: float) -> Tensor:
     """Intrinsics of an image resized by factors (sx, sy) (new size = old * s).
 

@@ -25,7 +25,9 @@ it was trained with, at S x S) are assumed for the network input and mapped back
 the input image (``intrinsics_source = "model_default"``). The network predicts depth
 from apparent size under its training focal length ``f_train``; a camera whose crop
 has focal length ``f`` (geometric mean of fx, fy at S x S) sees the same pixels at
-``f / f_train`` times that depth, so ``z = z_net * f / f_train`` (``depth_scale``).
+``f / f_train`` times that distance, while the object's relief (its points' depths about
+their mean) is what it is: ``z = depth_at_focal(z_net, f / f_train)`` (kpn_core.geometry;
+``depth_scale`` is the ratio).
 Units are object units (the canonical object's longest side is 2), not metres.
 """
 
@@ -33,7 +35,6 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import math
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -57,7 +58,7 @@ from .crops import (  # square_box_around: documented as kpn_core.predict.square
 )
 from .data import read_rgb
 from .fast import compile_for_inference
-from .geometry import intrinsics_from_fov, unproject
+from .geometry import depth_at_focal, intrinsics_from_fov, mean_focal, unproject
 from .hardware import resolve_device
 from .model import KeypointNet
 from .object_pose import object_pose, template_from_info
@@ -84,7 +85,7 @@ class Prediction:
         K: (3, 3) intrinsics of the input image used for ``points_cam``.
         intrinsics_source: ``"given"`` or ``"model_default"``.
         crop: (x0, y0, w, h) box of the input that the network saw.
-        depth_scale: ``f / f_train`` applied to the network's depth (see module doc).
+        depth_scale: ``f / f_train``, the factor on the network's mean depth (see module doc).
         image_size: (H, W) of the input image.
         uv_model: (N, 2) keypoint pixels in the S x S network input.
         confidence: in [0, 1], ``object_score * flag_score`` (kpn_core.confidence): whether
@@ -177,10 +178,6 @@ def _check_K(K: Any, where: str) -> np.ndarray:
             f"{where}: K must be a finite 3x3 [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0, got {K.tolist()}"
         )
     return K
-
-
-def _mean_focal(K: np.ndarray) -> float:
-    return math.sqrt(K[0, 0] * K[1, 1])
 
 
 # ----------------------------------------------------------------------------- the detector
@@ -319,8 +316,8 @@ class Detector:
             source, K_in, K_net = "model_default", model_to_input_K(self.K_model, box, self.size), self.K_model
         else:
             source, K_in, K_net = "given", K_input, input_to_model_K(K_input, box, self.size)
-        depth_scale = _mean_focal(K_net) / _mean_focal(self.K_model)
-        z = z_net * depth_scale
+        depth_scale = float(mean_focal(K_net) / mean_focal(self.K_model))
+        z = depth_at_focal(z_net, depth_scale)
         uv = model_to_input_uv(uv_model, box, self.size)
         pts = unproject(uv, z, K_in)
         return Prediction(

@@ -19,7 +19,7 @@ from kpn_core.config import DEFAULT_CAMERA_DISTANCE, DEFAULT_FOV_DEG
 from kpn_core.data import PairDataset
 from kpn_core.dataset import load_dataset
 from kpn_core.dataset_writer import DatasetWriter, view_record
-from kpn_core.eval import evaluate, evaluate_predictions, landmark_predictions
+from kpn_core.eval import at_view_focal, evaluate, evaluate_predictions, landmark_predictions
 from kpn_core.geometry import intrinsics_from_fov, look_at
 from kpn_core.metrics import (
     keypoint_coverage,
@@ -194,6 +194,20 @@ def test_ground_truth_keypoints_score_zero(which, request):
     # At another network size the same holds (intrinsics follow the resize).
     m = evaluate_predictions(dataset, landmark_predictions(dataset, views, size=2 * SIZE)).metrics
     assert m["rotation_error_deg"]["max"] < 1e-5 and m["3d_se"] < 1e-9
+
+
+def test_at_view_focal_moves_only_views_through_another_lens(dataset):
+    """A view at the training lens keeps its depths; one at twice the focal length is twice as far, same relief."""
+    views = list(dataset.views)
+    preds = landmark_predictions(dataset, views)
+    K_model = preds.K[0]
+    preds.K = preds.K.copy()
+    preds.K[1, :2, :2] *= 2
+    moved = at_view_focal(preds, K_model)
+    np.testing.assert_allclose(moved.z[0], preds.z[0])
+    assert moved.z[1].mean() == pytest.approx(2 * preds.z[1].mean())
+    np.testing.assert_allclose(moved.z[1] - moved.z[1].mean(), preds.z[1] - preds.z[1].mean(), atol=1e-12)
+    np.testing.assert_array_equal(moved.uv, preds.uv)
 
 
 def test_noisy_keypoints_and_the_90_degree_cut(dataset):

@@ -217,3 +217,35 @@ def test_camera_centers_and_vector_angle_closed_forms(rng):
         b = 2.5 * np.array([math.cos(angle), math.sin(angle), 0.0])
         assert abs(float(g.vector_angle(a, b)) - angle) < 1e-15 + 1e-12 * angle
     assert float(g.vector_angle(a, np.zeros(3))) == 0.0
+
+
+def test_depth_at_focal_keeps_relief_and_moves_distance(rng):
+    """Closed form: an object seen through a wider lens (f2 = r f1) from r times nearer fills the
+    crop as it did; a network that reports it at f1's distance with the right relief, moved by
+    depth_at_focal, gives back the true points, so Procrustes gets the true rotation, where
+    scaling every depth by r squashes the object and does not."""
+    f1 = float(g.intrinsics_from_fov(20.0, 64, 64)[0, 0])
+    K2 = g.intrinsics_from_fov(40.0, 64, 64)
+    r = float(K2[0, 0]) / f1
+    obj = torch.from_numpy(rng.uniform(-1, 1, (12, 3)) * np.array([1.0, 0.45, 0.3]))
+    R = torch.from_numpy(Rotation.random(random_state=1).as_matrix())
+    points = obj @ R.T + torch.tensor([0.0, 0.0, 7.0 * r], dtype=torch.float64)
+    uv = g.project(points, K2)
+    z = points[:, 2]
+    z_net = z.mean() / r + (z - z.mean())  # the object at f1's distance, with its relief
+    moved = g.depth_at_focal(z_net, r)
+    torch.testing.assert_close(moved, z)
+    torch.testing.assert_close(moved.mean(), r * z_net.mean())
+    torch.testing.assert_close(moved - moved.mean(), z_net - z_net.mean())
+    torch.testing.assert_close(g.unproject(uv, moved, K2), points)
+    R_moved = g.procrustes(obj, g.unproject(uv, moved, K2))[:3, :3]
+    R_scaled = g.procrustes(obj, g.unproject(uv, z_net * r, K2))[:3, :3]
+    assert math.degrees(g.rotation_distance(R_moved, R)) < 1e-6
+    assert math.degrees(g.rotation_distance(R_scaled, R)) > 2.0
+    # Per-item ratios over a batch; the training lens (ratio 1) changes nothing; numpy in, numpy out.
+    batch = np.stack([z_net.numpy(), z_net.numpy()])
+    out = g.depth_at_focal(batch, np.array([1.0, r]))
+    assert isinstance(out, np.ndarray)
+    np.testing.assert_allclose(out[0], batch[0])
+    np.testing.assert_allclose(out[1], z.numpy())
+    np.testing.assert_allclose(g.mean_focal(np.stack([K2.numpy()] * 2)), [float(K2[0, 0])] * 2)

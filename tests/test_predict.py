@@ -157,7 +157,8 @@ def test_default_intrinsics_and_depth_scale(detector):
     p0 = detector(img)
     assert p0.depth_scale == pytest.approx(1.0)
     np.testing.assert_allclose(input_to_model_K(p0.K, p0.crop, SIZE), detector.K_model, atol=1e-9)
-    # The same camera given explicitly changes nothing; twice the focal length doubles depth.
+    # The same camera given explicitly changes nothing; twice the focal length doubles the
+    # object's distance and keeps its relief (kpn_core.geometry.depth_at_focal).
     p1 = detector(img, K=p0.K)
     np.testing.assert_allclose(p1.points_cam, p0.points_cam, atol=1e-9)
     K2 = p0.K.copy()
@@ -165,7 +166,8 @@ def test_default_intrinsics_and_depth_scale(detector):
     K2[1, 1] *= 2
     p2 = detector(img, K=K2)
     assert p2.depth_scale == pytest.approx(2.0)
-    np.testing.assert_allclose(p2.z, 2 * p0.z, rtol=1e-9)
+    assert p2.z.mean() == pytest.approx(2 * p0.z.mean(), rel=1e-9)
+    np.testing.assert_allclose(p2.z - p2.z.mean(), p0.z - p0.z.mean(), atol=1e-9)
     np.testing.assert_allclose(p2.uv, p0.uv)
 
 
