@@ -11,7 +11,7 @@ export PYOPENGL_PLATFORM ?= egl
 # Spinning OpenMP threads are several times slower on a busy 2-core machine (docs/performance.md).
 export OMP_WAIT_POLICY ?= PASSIVE
 
-.PHONY: setup demo test bench clean
+.PHONY: setup demo test bench model clean
 
 setup: $(STAMP)
 
@@ -38,6 +38,11 @@ bench: $(STAMP)
 	$(PY) benchmarks/train_throughput.py
 	$(PY) benchmarks/sfm.py --threads 2
 	$(PY) benchmarks/node_latency.py
+
+# The shipped model from scratch, about 3 hours on 2 cores; run it again to resume (docs/models.md).
+RUNS ?= runs/default
+model: $(STAMP)
+	bash benchmarks/reproduce_default.sh $(RUNS)
 
 clean:
 	rm -rf $(VENV) demo_out .pytest_cache

@@ -1,0 +1,78 @@
+#!/usr/bin/env bash
+# Reproduce kpn_core/models/default.safetensors (docs/models.md), then print its figures next to
+# the shipped file's: the data, three training stages, calibration and the evaluation table.
+#
+#   make model                                   # = bash benchmarks/reproduce_default.sh runs/default
+#   bash benchmarks/reproduce_default.sh RUNS    # about 2.9 hours on 2 CPU cores, from car32-black
+#   STAGE1=kpn_core/models/car64-strided-points.safetensors bash benchmarks/reproduce_default.sh RUNS
+#                                                # stage 1 as shipped: about 1.3 hours
+#
+# Stages: 1. the strided keypoint network with a joint O-Net, from car32-black (18,000 steps);
+# 2. a classifier O-Net trained alone on 4,000 other procedural cars (20,000 steps); 3. the keypoint
+# network trained on against that O-Net, frozen, keypoints further apart (12,000 steps); then
+# `kpn calibrate`. Every step whose output exists is skipped and a stage that was stopped resumes,
+# so after a stop run the same command again. Nothing outside RUNS is written.
+set -euo pipefail
+
+ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
+RUNS=${1:-runs/default}
+KPN=${KPN:-$ROOT/.venv/bin/kpn}
+PY=${PY:-$ROOT/.venv/bin/python}
+THREADS=${THREADS:-2}
+export PYOPENGL_PLATFORM=${PYOPENGL_PLATFORM:-egl} OMP_WAIT_POLICY=${OMP_WAIT_POLICY:-PASSIVE}
+[ -x "$KPN" ] || { echo "reproduce_default.sh: $KPN not found: run make setup first" >&2; exit 2; }
+mkdir -p "$RUNS"
+cd "$RUNS"
+
+step() { echo "== $(date -u +%H:%M:%S) UTC: $*"; }
+
+render() {  # OUT ARGS...: a render set, unless it exists
+    local out=$1
+    shift
+    [ -d "$out" ] || { step "render $out"; "$KPN" render --category car --out "$out" --size 64 --workers 2 "$@"; }
+}
+
+stage() {  # OUT ARGS...: a training stage; resumed if it was stopped, skipped once done
+    local out=$1
+    shift
+    [ -f "$out/done" ] && return
+    step "train $out"
+    if [ -f "$out/config.json" ]; then
+        "$KPN" train --out "$out" --resume --threads "$THREADS"
+    else
+        "$KPN" train --out "$out" "$@" --threads "$THREADS"
+    fi
+    touch "$out/done"
+}
+
+NET=(--preset small --keypoints 12 --stride 2 --dilations 1,2,4,8,1,2,4,8 --augment-backgrounds pool/train
+     --val cars_val --val-pairs 100 --workers 1)
+
+[ -d pool ] || { step "background pool"; "$KPN" backgrounds fetch --out pool; }
+render cars_train --models 300 --pairs-per-model 20 --seed 1 --backgrounds none --roll-deg -20 20
+render cars_val --models 30 --pairs-per-model 10 --seed 1001 --backgrounds pool/heldout
+render cars_check --models 20 --pairs-per-model 5 --seed 2002 --backgrounds pool/heldout
+render cars_onet --models 4000 --pairs-per-model 4 --seed 3 --backgrounds none --roll-deg -20 20
+step "evaluation sets"  # each set is skipped when it exists
+"$PY" "$ROOT/benchmarks/eval_sets.py" --out eval14 --models 20 --pool pool
+
+if [ -z "${STAGE1:-}" ]; then
+    stage stage1 --data cars_train "${NET[@]}" --init-checkpoint "$ROOT/kpn_core/models/car32-black.safetensors" \
+        --loss-pose 1.0 --steps 18000 --lr-schedule cosine --lr-decay-start 14000 --lr-min-ratio 0.05 \
+        --val-every 200 --seed 0
+    STAGE1=stage1/model.safetensors
+else
+    case $STAGE1 in /*) ;; *) STAGE1=$ROOT/$STAGE1 ;; esac
+fi
+stage onet --data cars_onet "${NET[@]}" --onet-kind classifier --onet-only --init-checkpoint "$STAGE1" \
+    --steps 20000 --lr 1e-3 --lr-schedule cosine --lr-min-ratio 0.05 --val-every 1000 --seed 3
+stage stage3 --data cars_train "${NET[@]}" --loss-pose 1.0 --onet-kind classifier --onet-mode pretrained \
+    --onet-checkpoint onet/model.safetensors --init-checkpoint onet/model.safetensors \
+    --steps 12000 --lr 5e-4 --lr-schedule cosine --lr-decay-start 6000 --lr-min-ratio 0.05 \
+    --loss-separation-delta 0.15 --val-every 1000 --seed 2
+[ -f default.safetensors ] || { step "calibrate"; "$KPN" calibrate stage3 --data cars_val --negatives pool/train \
+    --check-data cars_check --check-negatives pool/heldout --max-false-positive-rate 0.03 --out default.safetensors; }
+step "evaluate: this run's model against the shipped one"
+"$PY" "$ROOT/benchmarks/eval_table.py" --models default.safetensors "$ROOT/kpn_core/models/default.safetensors" \
+    --sets eval14 --out eval
+step "done: $RUNS/default.safetensors"
