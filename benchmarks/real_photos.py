@@ -8,7 +8,8 @@ renders' 77% of the crop) and to the tight square around the car (``tight``: as 
 larger than training ever showed a car), the confidence of scikit-image's photographs without a
 car (:data:`kpn_core.car_photos.NO_CAR_PHOTOS`, centred square crops as the node takes a frame),
 and for both framings the AUROC of car photos against those (the chance that a car photo scores
-above a photo without one; ties count half) and the share over the model's threshold. Writes
+above a photo without one; ties count half) and the share over the model's threshold; for the
+framed crops also each photo's flag score (the node's ``min_flag_score`` compares it). Writes
 the keypoint picture of the framed crops (as ``make demo``) to ``OUT/<model>/real-photos/``.
 The photos are fetched once into ``--photos`` (``apt-get download``, or ``--debs``).
 
@@ -75,6 +76,9 @@ def main() -> int:
                 "auroc_vs_no_car": round(auroc(conf, negative), 3),
                 "over_threshold": round(float(np.mean(conf >= det.confidence_threshold)), 3),
             }
+        flag_scores = [p.flag_score for p in det(cars, crop=[framed_crop(e["box"]) for e in entries])]
+        names = [e["file"] for e in entries]
+        row["framed"]["flag_score"] = dict(zip(names, np.round(flag_scores, 3).tolist(), strict=True))
         row["on_car"] = framed["on_car"]
         if args.renders is not None:
             row["on_car_renders"] = {"data": str(args.renders), **render_coverage(det, args.renders)}
