@@ -21,6 +21,10 @@ PY=${PY:-$ROOT/.venv/bin/python}
 THREADS=${THREADS:-2}
 export PYOPENGL_PLATFORM=${PYOPENGL_PLATFORM:-egl} OMP_WAIT_POLICY=${OMP_WAIT_POLICY:-PASSIVE}
 [ -x "$KPN" ] || { echo "reproduce_default.sh: $KPN not found: run make setup first" >&2; exit 2; }
+if [ -n "${STAGE1:-}" ]; then  # relative to where the command runs, as any path argument
+    [ -f "$STAGE1" ] || { echo "reproduce_default.sh: STAGE1=$STAGE1: no such model file" >&2; exit 2; }
+    STAGE1=$(realpath "$STAGE1")
+fi
 mkdir -p "$RUNS"
 cd "$RUNS"
 
@@ -61,8 +65,6 @@ if [ -z "${STAGE1:-}" ]; then
         --loss-pose 1.0 --steps 18000 --lr-schedule cosine --lr-decay-start 14000 --lr-min-ratio 0.05 \
         --val-every 200 --seed 0
     STAGE1=stage1/model.safetensors
-else
-    case $STAGE1 in /*) ;; *) STAGE1=$ROOT/$STAGE1 ;; esac
 fi
 stage onet --data cars_onet "${NET[@]}" --onet-kind classifier --onet-only --init-checkpoint "$STAGE1" \
     --steps 20000 --lr 1e-3 --lr-schedule cosine --lr-min-ratio 0.05 --val-every 1000 --seed 3
