@@ -18,6 +18,7 @@ from kpn_core.dataset import load_dataset
 from kpn_core.dataset_writer import DatasetWriter, view_record
 from kpn_core.finetune import adapt_batchnorm, finetune, finetune_config
 from kpn_core.model import KeypointNet
+from kpn_core.predict import Detector
 from kpn_core.train import train
 
 # The 32 px model trained on black (shipped before the 64 px photo model): the learning test's
@@ -72,6 +73,21 @@ def test_finetune_changes_the_keypoint_net_and_keeps_the_onet(base, tmp_path):
     onet = [k for k in before if k.startswith("onet.")]
     assert onet and all(np.array_equal(before[k].numpy(), after[k].numpy()) for k in onet)
     assert any(not np.array_equal(before[k].numpy(), after[k].numpy()) for k in before if k.startswith("backbone."))
+
+
+def test_finetuned_model_takes_the_fine_tuning_camera_as_its_own(base, tmp_path):
+    """Training reads depths in each view's camera, so the Detector must move them from the fine-tuning
+    camera's lens, not the renderer's: the model file records that camera at the network's size."""
+    model_path, real = base
+    data = load_dataset(real)
+    result = finetune(model_path, real, tmp_path / "ft", progress=False, threads=1,
+                      cfg=finetune_config(model_path, steps=2, batch_size=2, num_workers=0, onet="frozen"))
+    size = tiny_config().model.image_size
+    (h, w), K = data.image_size, next(iter(data.views.values())).K
+    expected = K * np.array([[size / w], [size / h], [1.0]])  # fx, cx scale with width; fy, cy with height
+    expected[0, 2] = (K[0, 2] + 0.5) * size / w - 0.5  # pixel-centre convention (geometry.scale_intrinsics)
+    expected[1, 2] = (K[1, 2] + 0.5) * size / h - 0.5
+    np.testing.assert_allclose(Detector.from_checkpoint(result.model_path).K_model, expected, atol=1e-5)
 
 
 def test_vote_trains_the_onet_on_voted_frames_and_leaves_nothing_behind(base, tmp_path):
