@@ -450,11 +450,16 @@ def test_a_burst_leaves_in_stamp_order_from_several_workers(client, nodes):
     connect(client, nodes["default"], pub, ["/keypoints", "/relative_pose"])
     kps.clear()
     burst = [image(900 + i) for i in range(30)]  # back to back: the workers overlap, some frames are replaced
-    for msg in burst:
+    sent = {cv.header_key(m.header) for m in burst}
+    # In two halves, the second once some frame of the first is out: on a loaded machine the
+    # transport may keep only the newest of 30 back-to-back frames, and one frame is trivially in order.
+    for msg in burst[:15]:
+        pub.publish(msg)
+    client.wait_for(lambda: any(cv.header_key(m.header) in sent for m in kps), 20, "keypoints of the first half")
+    for msg in burst[15:]:
         pub.publish(msg)
     last = cv.header_key(burst[-1].header)
     client.wait_for(lambda: last in by_stamp(kps), 20, "keypoints of the burst's last frame")
-    sent = {cv.header_key(m.header) for m in burst}
     got = [cv.header_key(m.header) for m in kps if cv.header_key(m.header) in sent]
     assert len(got) >= 2 and got == sorted(got) and len(set(got)) == len(got)  # in stamp order, each once
     client.wait_for(lambda: last in by_stamp(poses), 10, "relative_pose of the last frame")
