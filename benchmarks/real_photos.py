@@ -76,9 +76,7 @@ def main() -> int:
                 "auroc_vs_no_car": round(auroc(conf, negative), 3),
                 "over_threshold": round(float(np.mean(conf >= det.confidence_threshold)), 3),
             }
-        flag_scores = [p.flag_score for p in det(cars, crop=[framed_crop(e["box"]) for e in entries])]
-        names = [e["file"] for e in entries]
-        row["framed"]["flag_score"] = dict(zip(names, np.round(flag_scores, 3).tolist(), strict=True))
+        row["framed"]["flag_score"] = dict(zip([e["file"] for e in entries], framed["flag_score"], strict=True))
         row["on_car"] = framed["on_car"]
         if args.renders is not None:
             row["on_car_renders"] = {"data": str(args.renders), **render_coverage(det, args.renders)}

@@ -122,7 +122,7 @@ def real_photos_step(
     ``model_path``).
 
     Returns:
-        the number of photos, the JSON and picture paths, each photo's confidence, and
+        the number of photos, the JSON and picture paths, each photo's confidence and flag score, and
         ``on_car``: each photo's :func:`kpn_core.metrics.keypoint_coverage` against its tight
         box around the car, with the medians over the photos.
     """
@@ -159,6 +159,7 @@ def real_photos_step(
         "json": str(json_path),
         "picture": str(picture),
         "confidence": [round(p.confidence, 3) for p in preds],
+        "flag_score": [round(p.flag_score, 3) for p in preds],
         "threshold": round(detector.confidence_threshold, 3),
         "on_car": {
             **{k: round(float(np.median([c[k] for c in coverage.values()])), 3) for k in KEYPOINT_COVERAGE},

@@ -101,7 +101,7 @@ class ViewPredictions:
         return {v: i for i, v in enumerate(self.view_ids)}
 
 
-def _view_K(dataset: Dataset, view_id: str, size: int | None) -> np.ndarray:
+def view_intrinsics(dataset: Dataset, view_id: str, size: int | None) -> np.ndarray:
     """Intrinsics of a view after load_view's resize to size x size (without reading the image)."""
     view = dataset.views[view_id]
     h, w = dataset.image_size
@@ -184,7 +184,7 @@ def landmark_predictions(dataset: Dataset, view_ids: Sequence[str], size: int | 
         view = dataset.views[vid]
         if view.landmarks is None:
             raise ValueError(f"view {vid!r} of {dataset.root} has no landmarks")
-        Kv, T = _view_K(dataset, vid, size), view.cam_from_world
+        Kv, T = view_intrinsics(dataset, vid, size), view.cam_from_world
         pts = transform_points(T, view.landmarks)
         uv.append(project(pts, Kv))
         z.append(pts[:, 2])

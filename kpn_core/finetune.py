@@ -151,11 +151,9 @@ def camera_at_network_size(dataset, size: int) -> np.ndarray:
     camera's views therefore judges distance under that camera's focal length, which is what a
     model file's ``intrinsics`` says (kpn_core.predict.default_model_intrinsics).
     """
-    from .geometry import scale_intrinsics
+    from .eval import view_intrinsics
 
-    h, w = dataset.image_size
-    Ks = np.stack([scale_intrinsics(v.K, size / w, size / h) for v in dataset.views.values()])
-    return np.median(Ks, axis=0)
+    return np.median(np.stack([view_intrinsics(dataset, v, size) for v in dataset.views]), axis=0)
 
 
 def record_camera(model_file: str | os.PathLike, dataset) -> None:
