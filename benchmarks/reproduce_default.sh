@@ -3,7 +3,7 @@
 # the shipped file's: the data, three training stages, calibration and the evaluation table.
 #
 #   make model                                   # = bash benchmarks/reproduce_default.sh runs/default
-#   bash benchmarks/reproduce_default.sh RUNS    # about 2.9 hours on 2 CPU cores, from car32-black
+#   bash benchmarks/reproduce_default.sh RUNS    # about 2.8 hours on 2 CPU cores, from car32-black
 #   STAGE1=kpn_core/models/car64-strided-points.safetensors bash benchmarks/reproduce_default.sh RUNS
 #                                                # stage 1 as shipped: about 1.3 hours
 #
@@ -15,6 +15,10 @@
 set -euo pipefail
 
 ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
+case ${1:-} in
+    -h | --help) sed -n '2,/^set -euo/p' "${BASH_SOURCE[0]}" | sed '$d; s/^# \{0,1\}//'; exit 0 ;;
+    -*) echo "reproduce_default.sh: unknown option $1 (the one argument is the run folder; --help)" >&2; exit 2 ;;
+esac
 RUNS=${1:-runs/default}
 KPN=${KPN:-$ROOT/.venv/bin/kpn}
 PY=${PY:-$ROOT/.venv/bin/python}
