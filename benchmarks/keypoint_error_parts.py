@@ -17,7 +17,19 @@ mean, degrees):
   with ``z*``; ``template_mean_z``: the network's relief about ``z*``'s mean (an oracle distance).
 
 Also the median pixel error, the median depth error about each view's mean (the relief) and
-of the mean. One JSON line per set.
+of the mean. With ``--estimators``, what another pose estimator on the same keypoints could win:
+
+* ``by_true_angle``: the network row's median per bin of the true relative rotation (small turns
+  err as much as large ones when the error is each view's own);
+* ``spread_weighted``: Procrustes weighted by 1 / keypoint-map spread (and the correlation of
+  spread and relief error over all keypoints);
+* ``oracle_weighted``: weighted by 1 / (0.05 + each keypoint's true relief error), the best any
+  per-keypoint weighting could do;
+* ``composed`` and ``composed_average``: ``R_b R_a^T`` from the two views' template object poses,
+  and its chordal mean with the network row's rotation;
+* ``two_view_refined``: a two-view adjustment (SciPy least squares over the pose and a's 3D
+  keypoints) of pixel residuals in both views (sigma 2 px) and depth residuals (sigma 0.1):
+  pixels trusted as correspondences, depths as priors.
 """
 
 from __future__ import annotations
@@ -38,6 +50,7 @@ from kpn_core.geometry import (
     procrustes,
     project,
     relative_pose,
+    rotation_angle,
     rotation_distance,
     transform_points,
     unproject,
@@ -46,7 +59,92 @@ from kpn_core.object_pose import template_from_info
 from kpn_core.predict import default_model_intrinsics
 
 
-def error_parts(model_path: Path, render_set: Path) -> dict:
+def by_true_angle(errors: np.ndarray, true_deg: np.ndarray) -> dict[str, float]:
+    """Median error (degrees) per bin of the true rotation angle, "lo-hi": median."""
+    bins = [0, 30, 60, 90, 120, 181]
+    return {
+        f"{lo}-{min(hi, 180)}": round(float(np.median(errors[(true_deg >= lo) & (true_deg < hi)])), 1)
+        for lo, hi in zip(bins[:-1], bins[1:], strict=True)
+        if ((true_deg >= lo) & (true_deg < hi)).any()
+    }
+
+
+def chordal_mean(Rs: list[np.ndarray], weights: list[float]) -> np.ndarray:
+    """(P, 3, 3) rotation nearest (Frobenius) to the weighted sum of (P, 3, 3) rotations."""
+    U, _, Vt = np.linalg.svd(sum(w * R for R, w in zip(Rs, weights, strict=True)))
+    D = np.ones(U.shape[:-1])
+    D[:, 2] = np.sign(np.linalg.det(U @ Vt))
+    return U @ (D[..., None] * Vt)
+
+
+def two_view_refined(uv_a, z_a, K_a, uv_b, z_b, K_b, T0, sigma_px: float = 2.0, sigma_z: float = 0.1) -> np.ndarray:
+    """(3, 3) rotation b <- a after adjusting the pose and a's (N, 3) keypoints to both views.
+
+    Residuals: reprojection in a and b over ``sigma_px`` (2N each), depth in a and b over
+    ``sigma_z`` (N each); start: the Procrustes pose ``T0`` (4, 4) and a's lifted keypoints.
+    """
+    from scipy.optimize import least_squares
+    from scipy.spatial.transform import Rotation
+
+    n = len(z_a)
+
+    def pix(X, K):
+        x = X @ K.T
+        return x[:, :2] / x[:, 2:3]
+
+    def residuals(x):
+        R, t, Xa = Rotation.from_rotvec(x[:3]).as_matrix(), x[3:6], x[6:].reshape(n, 3)
+        Xb = Xa @ R.T + t
+        return np.concatenate(
+            [
+                ((pix(Xa, K_a) - uv_a) / sigma_px).ravel(),
+                (Xa[:, 2] - z_a) / sigma_z,
+                ((pix(Xb, K_b) - uv_b) / sigma_px).ravel(),
+                (Xb[:, 2] - z_b) / sigma_z,
+            ]
+        )
+
+    x0 = np.concatenate([Rotation.from_matrix(T0[:3, :3]).as_rotvec(), T0[:3, 3], unproject(uv_a, z_a, K_a).ravel()])
+    return Rotation.from_rotvec(least_squares(residuals, x0, method="lm").x[:3]).as_matrix()
+
+
+def estimator_rows(preds, template: torch.Tensor, ia, ib, T_true, z_t) -> dict:
+    """The ``--estimators`` rows of the module docstring, as [median, mean] degrees."""
+    R_true = T_true[..., :3, :3]
+    P = torch.from_numpy(preds.points_cam())
+
+    def score(R) -> list[float]:
+        e = np.degrees(rotation_distance(torch.as_tensor(np.ascontiguousarray(R)), R_true).numpy())
+        return [round(float(np.median(e)), 1), round(float(e.mean()), 1)]
+
+    def weighted(w: np.ndarray) -> np.ndarray:
+        w = torch.from_numpy(w)
+        return procrustes(P[ia], P[ib], w[ia] * w[ib])[..., :3, :3].numpy()
+
+    T_direct = procrustes(P[ia], P[ib]).numpy()
+    R_direct = T_direct[:, :3, :3]
+    e_direct = np.degrees(rotation_distance(torch.from_numpy(R_direct), R_true).numpy())
+    z = preds.z
+    relief_error = np.abs((z - z.mean(-1, keepdims=True)) - (z_t - z_t.mean(-1, keepdims=True)))
+    R_obj = procrustes(template.expand(len(P), -1, -1), P)[..., :3, :3].numpy()  # cam <- object
+    R_composed = R_obj[ib] @ np.transpose(R_obj[ia], (0, 2, 1))
+    refined = [
+        two_view_refined(preds.uv[a], z[a], preds.K[a], preds.uv[b], z[b], preds.K[b], T)
+        for a, b, T in zip(ia, ib, T_direct, strict=True)
+    ]
+    spread_corr = np.corrcoef(preds.spread.ravel(), relief_error.ravel())[0, 1]
+    return {
+        "by_true_angle": by_true_angle(e_direct, np.degrees(rotation_angle(R_true).numpy())),
+        "spread_weighted": score(weighted(1.0 / preds.spread)),
+        "spread_relief_error_correlation": round(float(spread_corr), 3),
+        "oracle_weighted": score(weighted(1.0 / (0.05 + relief_error))),
+        "composed": score(R_composed),
+        "composed_average": score(chordal_mean([R_direct, R_composed], [0.5, 0.5])),
+        "two_view_refined": score(np.stack(refined)),
+    }
+
+
+def error_parts(model_path: Path, render_set: Path, estimators: bool = False) -> dict:
     model, info = load_model(model_path)
     template = template_from_info(info, model.cfg.num_keypoints)
     if template is None:
@@ -78,7 +176,7 @@ def error_parts(model_path: Path, render_set: Path) -> dict:
 
     ratio = torch.from_numpy(mean_focal(preds.K) / mean_focal(K_model)).unsqueeze(-1)
     z_mean, zt_mean = z.mean(-1, keepdim=True), z_t.mean(-1, keepdim=True)
-    return {
+    out = {
         "set": render_set.name,
         "pairs": len(pairs),
         "network": pair_errors(uv, z),
@@ -91,15 +189,19 @@ def error_parts(model_path: Path, render_set: Path) -> dict:
         "distance_error_median": round(float((z_mean - zt_mean).abs().median()), 3),
         "template_relief_range_median": round(float((z_t.amax(-1) - z_t.amin(-1)).median()), 3),
     }
+    if estimators:
+        out.update(estimator_rows(preds, template.double(), ia, ib, T_true, z_t.numpy()))
+    return out
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--model", type=Path, default=Path("kpn_core/models/default.safetensors"))
     p.add_argument("--sets", type=Path, nargs="+", required=True, help="render sets in the canonical frame")
+    p.add_argument("--estimators", action="store_true", help="also the rows of other pose estimators (slower)")
     args = p.parse_args()
     for s in args.sets:
-        print(json.dumps(error_parts(args.model, s)), flush=True)
+        print(json.dumps(error_parts(args.model, s, args.estimators)), flush=True)
 
 
 if __name__ == "__main__":
