@@ -4,10 +4,12 @@
     .venv/bin/python benchmarks/eval_sets.py --out data/eval14 --trigger    # plus Trigger Rally's car meshes
     kpn eval --ckpt RUN --data data/eval14/a-heldout --out reports/a        # then, per set
 
-Sets (every one on the *held-out* part of the background pool, never seen in training):
+Sets (every one but ``a-black`` on the *held-out* part of the background pool, never seen in training):
 
 * ``a-heldout``: procedural cars of a seed no training set uses (``--seed``, default 1014), the
   render defaults (20-degree lens, size +-15%, off-centre +-10%, random lights and materials).
+* ``a-black``: the cars and poses of ``a-heldout`` with no photograph behind them (a black
+  background): what the backgrounds cost, everything else equal.
 * ``b-fov40``, ``b-fov15-60``, ``b-roll30``: the same cars at a 40-degree lens, at a lens drawn
   per view in 15-60 degrees, and with +-30 degrees of camera roll. Through every lens the car
   fills the crop as it does in ``a-heldout`` (as a detector's box would crop it: the camera
@@ -121,6 +123,7 @@ def main() -> int:
     procedural = dict(common, models=args.models, pairs_per_model=args.pairs, seed=args.seed)
     sets = {
         "a-heldout": procedural,
+        "a-black": dict(procedural, backgrounds="none"),  # the same cars and poses: a set's draws do not use the photos
         # A fixed lens keeps kpn render's distance; the car framed as at 20 degrees needs it closer
         # (a range of lenses, as b-fov15-60, is framed so per view).
         "b-fov40": dict(procedural, fov_deg=40.0, distance=framing_distance(DEFAULT_CAMERA_DISTANCE, 40.0)),

@@ -17,7 +17,10 @@ mean, degrees):
   with ``z*``; ``template_mean_z``: the network's relief about ``z*``'s mean (an oracle distance).
 
 Also the median pixel error, the median depth error about each view's mean (the relief) and
-of the mean. With ``--estimators``, what another pose estimator on the same keypoints could win:
+of the mean; and, with no template, how far view a's keypoints moved by the true pose are from
+view b's (``pair_residual_xy_median`` / ``_z_median``: across and along b's line of sight, each
+set centred, object units). With ``--estimators``, what another pose estimator on the same
+keypoints could win:
 
 * ``by_true_angle``: the network row's median per bin of the true relative rotation (small turns
   err as much as large ones when the error is each view's own);
@@ -175,6 +178,9 @@ def error_parts(model_path: Path, render_set: Path, estimators: bool = False) ->
         return [round(float(np.median(e)), 1), round(float(e.mean()), 1)]
 
     ratio = torch.from_numpy(mean_focal(preds.K) / mean_focal(K_model)).unsqueeze(-1)
+    points = unproject(uv, z, K)
+    residual = transform_points(T_true, points[ia]) - points[ib]  # the true pose applied
+    residual = residual - residual.mean(-2, keepdim=True)
     z_mean, zt_mean = z.mean(-1, keepdim=True), z_t.mean(-1, keepdim=True)
     out = {
         "set": render_set.name,
@@ -188,6 +194,8 @@ def error_parts(model_path: Path, render_set: Path, estimators: bool = False) ->
         "relief_error_median": round(float(((z - z_mean) - (z_t - zt_mean)).abs().median()), 3),
         "distance_error_median": round(float((z_mean - zt_mean).abs().median()), 3),
         "template_relief_range_median": round(float((z_t.amax(-1) - z_t.amin(-1)).median()), 3),
+        "pair_residual_xy_median": round(float(residual[..., :2].norm(dim=-1).median()), 3),
+        "pair_residual_z_median": round(float(residual[..., 2].abs().median()), 3),
     }
     if estimators:
         out.update(estimator_rows(preds, template.double(), ia, ib, T_true, z_t.numpy()))
