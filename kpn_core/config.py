@@ -92,6 +92,11 @@ class LossConfig:
 
     pose: float = opt(0.2, "weight of the relative-pose loss")
     consistency: float = opt(1.0, "weight of the multi-view consistency loss")
+    rigidity: float = opt(
+        0.0,
+        "weight of the 3D consistency loss: the shape of view a's keypoints turned by the true rotation against "
+        "view b's, each set centred and scaled to unit RMS (not in the paper; 0 = off)",
+    )
     separation: float = opt(1.0, "weight of the separation loss")
     silhouette: float = opt(1.0, "weight of the silhouette loss")
     orientation: float = opt(1.0, "weight of the O-Net loss")

@@ -89,6 +89,32 @@ def consistency_loss(
     return err_a + err_b
 
 
+def rigidity_loss(points_a: Tensor, points_b: Tensor, R_b_a: Tensor) -> Tensor:
+    """3D consistency: the shape of view a's keypoints, turned by the true rotation, against b's.
+
+    Each set is centred and divided by its RMS distance to its centre (``s = sqrt(mean_i
+    ||a_i - mean(a)||^2)``), and the loss is ``mean_i ||R_b_a a^_i - b^_i||^2`` averaged over
+    the batch: zero when the two views' keypoints are one rigid set of points, whatever
+    distance and size the network gives each view, and blind to scale, so that it pays
+    neither to shrink the keypoints nor to spread them. The image-space consistency loss sees
+    a depth error only through the parallax it makes, small at a narrow lens; this term sees
+    it whole. Not in the paper (weight 0 keeps it out).
+
+    Args:
+        points_a, points_b: (B, N, 3) keypoints in cameras a and b.
+        R_b_a: (B, 3, 3) true rotation of camera a's frame into camera b's.
+    Returns:
+        () scalar in [0, 4], dimensionless.
+    """
+
+    def shape(p: Tensor) -> Tensor:
+        c = p - p.mean(dim=-2, keepdim=True)
+        return c / safe_sqrt((c**2).sum(-1).mean(-1, keepdim=True)).clamp(min=1e-6).unsqueeze(-1)
+
+    a, b = shape(points_a), shape(points_b)
+    return ((a @ R_b_a.to(a.dtype).transpose(-1, -2) - b) ** 2).sum(-1).mean()
+
+
 def rotation_angle_loss(R_hat: Tensor, R: Tensor) -> Tensor:
     """The paper's pose loss ``2 asin(min(1, ||R_hat - R||_F / (2 sqrt 2)))`` per item.
 
@@ -361,7 +387,7 @@ def total_loss(
     Returns:
         (total, parts): the weighted sum and each unweighted term (detached is up to
         the caller), keys ``pose``, ``consistency``, ``separation``, ``silhouette``,
-        ``variance`` and ``orientation`` (when included).
+        ``variance``, ``rigidity`` (when its weight is over 0) and ``orientation`` (when included).
     """
     hw = tuple(out_a["prob"].shape[-2:])
     p_a = keypoints_3d(out_a["uv"], out_a["z"], batch["K_a"])
@@ -375,6 +401,8 @@ def total_loss(
         "silhouette": silhouette_loss(out_a["prob"], batch["mask_a"]) + silhouette_loss(out_b["prob"], batch["mask_b"]),
         "variance": variance_loss(out_a["prob"], out_a["uv"]) + variance_loss(out_b["prob"], out_b["uv"]),
     }
+    if cfg.rigidity > 0:
+        parts["rigidity"] = rigidity_loss(p_a, p_b, batch["T_b_a"][:, :3, :3])
     if orientation and "onet_uv" in out_a:
         parts["orientation"] = orientation_term(out_a, out_b, batch, hw, cfg.flag, cfg.flag_softness_px)
     total = sum(getattr(cfg, name) * value for name, value in parts.items())
@@ -408,6 +436,7 @@ def supervised_loss(
 
 __all__ = [
     "consistency_loss",
+    "rigidity_loss",
     "pose_loss",
     "estimate_rotation",
     "rotation_angle_loss",

@@ -29,7 +29,9 @@ def loss_names(cfg: TrainConfig) -> list[str]:
         return ["orientation"]
     if cfg.supervised:
         return ["landmarks"] + (["orientation"] if joint else [])
-    return ["pose", "consistency", "separation", "silhouette", "variance"] + (["orientation"] if joint else [])
+    unsupervised = ["pose", "consistency", "separation", "silhouette", "variance"]
+    rigidity = ["rigidity"] if cfg.loss.rigidity > 0 else []
+    return unsupervised + rigidity + (["orientation"] if joint else [])
 
 
 def validation_columns(v: dict[str, Any]) -> dict[str, float]:

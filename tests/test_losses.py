@@ -18,6 +18,7 @@ from kpn_core.losses import (
     landmark_loss,
     orientation_loss,
     pose_loss,
+    rigidity_loss,
     rotation_angle_loss,
     safe_sqrt,
     separation_loss,
@@ -404,6 +405,55 @@ def test_total_loss_is_the_weighted_sum_of_its_parts():
     )
     _, parts = total_loss(out_a, out_b, batch, cfg, orientation=False)
     assert "orientation" not in parts
+    # the 3D consistency term is off at the paper's weights and joins the sum when weighted
+    assert cfg.rigidity == 0.0 and "rigidity" not in parts
+    cfg3 = LossConfig(pose_noise=0.0, rigidity=2.0)
+    total3, parts3 = total_loss(out_a, out_b, batch, cfg3, orientation=False)
+    assert float(parts3["rigidity"]) < 1e-20
+    assert float(total3) == pytest.approx(sum(getattr(cfg3, k) * float(v) for k, v in parts3.items()), rel=1e-12)
+
+
+# ----------------------------------------------------------------------------- rigidity (3D consistency)
+
+
+def test_rigidity_is_zero_for_one_rigid_set_whatever_distance_and_size_each_view_gets():
+    p = rigid_pair(seed=21, batch=4, n=7)
+    R = p["T_b_a"][:, :3, :3]
+    assert float(rigidity_loss(p["pa"], p["pb"], R)) < 1e-24
+    shift = torch.tensor([0.3, -0.2, 1.5], dtype=D)  # a view placed at another distance, at another size
+    assert float(rigidity_loss(0.5 * p["pa"] + shift, p["pb"], R)) < 1e-24
+
+
+def shape_loop(a: np.ndarray, b: np.ndarray, rotation: Rotation) -> float:
+    """Oracle: one pair's centred, unit-RMS point sets; a turned by SciPy's rotation against b."""
+    a, b = a - a.mean(0), b - b.mean(0)
+    a, b = a / np.sqrt(np.mean(np.sum(a**2, 1))), b / np.sqrt(np.mean(np.sum(b**2, 1)))
+    return float(np.mean(np.sum((rotation.apply(a) - b) ** 2, axis=1)))
+
+
+def test_rigidity_matches_a_scipy_loop_when_deformed_or_turned_wrong():
+    p = rigid_pair(seed=22, batch=3, n=6)
+    R = p["T_b_a"][:, :3, :3]
+    b = p["pb"] + torch.tensor(np.random.default_rng(5).normal(0, 0.1, (3, 6, 3)), dtype=D)
+    wrong = Rotation.from_euler("z", 90, degrees=True)  # the true rotation given 90 degrees off about b's z
+    true = [Rotation.from_matrix(r) for r in R.numpy()]
+    cases = ((R, true), (torch.tensor(wrong.as_matrix(), dtype=D) @ R, [wrong * r for r in true]))
+    for R_given, rot in cases:
+        loop = np.mean([shape_loop(p["pa"][i].numpy(), b[i].numpy(), rot[i]) for i in range(3)])
+        assert loop > 1e-3
+        assert float(rigidity_loss(p["pa"], b, R_given)) == pytest.approx(loop, rel=1e-10)
+
+
+def test_rigidity_gradient_does_not_shrink_or_spread_the_keypoints():
+    """Blind to scale: the gradient is orthogonal to scaling each view's centred set."""
+    p = rigid_pair(seed=23, batch=2, n=8)
+    a = p["pa"].clone().requires_grad_(True)
+    b = (p["pb"] + torch.tensor(np.random.default_rng(6).normal(0, 0.1, (2, 8, 3)), dtype=D)).requires_grad_(True)
+    rigidity_loss(a, b, p["T_b_a"][:, :3, :3]).backward()
+    for pts, g in ((a, a.grad), (b, b.grad)):
+        radial = pts.detach() - pts.detach().mean(1, keepdim=True)
+        assert torch.all((g * radial).sum((1, 2)).abs() < 1e-12)
+        assert float(g.abs().max()) > 1e-3
 
 
 def test_supervised_loss_is_zero_at_the_landmarks():

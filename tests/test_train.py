@@ -28,6 +28,7 @@ from kpn_core.data import PairBatchSampler, PairDataset
 from kpn_core.metrics import onet_flag_accuracy, rotation_errors_deg, summarize_errors
 from kpn_core.run_files import read_run_config
 from kpn_core.train import train
+from kpn_core.train_log import loss_names
 from kpn_core.train_step import uses_true_flag
 
 # TINY_MODEL as kpn train flags
@@ -130,6 +131,16 @@ def test_run_files_and_model_info(tiny, tmp_path):
     assert rows[0].startswith("step,epoch,elapsed_s,images_per_s,loss,pose,consistency")
     assert [r.split(",")[0] for r in rows[1:]] == ["0", "4", "6"]
     assert not list(run.glob(".*.tmp*"))  # atomic writes leave no temporaries
+
+
+def test_log_columns_follow_the_objective():
+    base = TrainConfig(onet_mode="pretrained")
+    replace = dataclasses.replace
+    assert loss_names(base) == ["pose", "consistency", "separation", "silhouette", "variance"]
+    assert loss_names(replace(base, loss=LossConfig(rigidity=1.0))) == [*loss_names(base), "rigidity"]
+    assert loss_names(replace(base, onet_mode="joint")) == [*loss_names(base), "orientation"]
+    assert loss_names(replace(base, supervised=True)) == ["landmarks"]
+    assert loss_names(replace(base, onet_only=True)) == ["orientation"]
 
 
 def test_resume_refuses_other_settings_and_fresh_runs_refuse_existing_ones(tiny, tmp_path):
