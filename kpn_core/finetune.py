@@ -19,7 +19,7 @@ labels can and cannot supervise taken into account:
 The loss weights are the base model's own (from its stored training config), so a
 model fine-tunes with the objective it was trained with. The fine-tuned model file
 records the fine-tuning camera at the network's size as its ``intrinsics``
-(:func:`record_camera`): training reads the network's depths in each view's own camera,
+(:func:`camera_at_network_size`): training reads the network's depths in each view's own camera,
 so the ``Detector`` must move them to another lens from that camera's, not the renderer's.
 """
 from __future__ import annotations
@@ -128,20 +128,20 @@ def finetune(
         log.info("%s holds %s data, not SfM labels: fine-tuning on it all the same", real_dir, data.meta["source"])
     if not data.pairs:
         raise ValueError(f"{real_dir}: the dataset has no pairs to fine-tune on")
+    # The Detector moves the network's depths to another lens from the fine-tuning camera's.
+    camera = np.round(camera_at_network_size(data, cfg.model.image_size), 6).tolist()
+    train_kwargs = {**train_kwargs, "model_info": {"intrinsics": camera}}
     if cfg.onet_mode != "joint":  # frozen or no O-Net: the SfM frames as they are
-        result = train(cfg, real_dir, out_dir, val_dir=val_dir, **train_kwargs)
-    else:
-        from .voted_frame import voted_flag_accuracy, write_voted_dataset
+        return train(cfg, real_dir, out_dir, val_dir=val_dir, **train_kwargs)
+    from .voted_frame import voted_flag_accuracy, write_voted_dataset
 
-        out = Path(out_dir)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryDirectory(prefix=f".{out.name}-voted-", dir=out.parent) as tmp:
-            votes = write_voted_dataset(model_path, real_dir, Path(tmp) / "data")
-            log.info("the base O-Net agrees with its sequences' voted fronts on %.1f%% of the views",
-                     100 * voted_flag_accuracy(votes))
-            result = train(cfg, Path(tmp) / "data", out_dir, val_dir=val_dir, **train_kwargs)
-    record_camera(result.model_path, data)
-    return result
+    out = Path(out_dir)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(prefix=f".{out.name}-voted-", dir=out.parent) as tmp:
+        votes = write_voted_dataset(model_path, real_dir, Path(tmp) / "data")
+        log.info("the base O-Net agrees with its sequences' voted fronts on %.1f%% of the views",
+                 100 * voted_flag_accuracy(votes))
+        return train(cfg, Path(tmp) / "data", out_dir, val_dir=val_dir, **train_kwargs)
 
 
 def camera_at_network_size(dataset, size: int) -> np.ndarray:
@@ -154,20 +154,6 @@ def camera_at_network_size(dataset, size: int) -> np.ndarray:
     from .eval import view_intrinsics
 
     return np.median(np.stack([view_intrinsics(dataset, v, size) for v in dataset.views]), axis=0)
-
-
-def record_camera(model_file: str | os.PathLike, dataset) -> None:
-    """Store the fine-tuning camera in the model file's info as ``intrinsics``.
-
-    The render-trained base judges distance under the renderer's lens; after fine-tuning
-    the network's depths are those of the fine-tuning camera, and the ``Detector`` moves
-    them to another lens from that one (kpn_core.geometry.depth_at_focal). Rewritten in place.
-    """
-    from .checkpoint import load_model, save_model
-
-    model, info = load_model(model_file)
-    info["intrinsics"] = np.round(camera_at_network_size(dataset, model.cfg.image_size), 6).tolist()
-    save_model(model_file, model, info)
 
 
 def adapt_batchnorm(

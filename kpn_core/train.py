@@ -95,6 +95,7 @@ def train(
     until_step: int | None = None,
     progress: bool = True,
     threads: int | None = None,
+    model_info: dict | None = None,
 ) -> TrainResult:
     """Train a KeypointNet on the pairs of a dataset.
 
@@ -112,6 +113,8 @@ def train(
         threads: CPU threads for this process's PyTorch ops during the run (None: PyTorch's
             default, one per core). On a shared CPU, 1 avoids OpenMP threads spinning
             against other processes, which measured up to 10x slower here.
+        model_info: extra keys for the info of every model file the run saves (JSON values;
+            e.g. the fine-tuning camera, kpn_core.finetune).
     Returns:
         the model path, the step reached and the validation figures.
     """
@@ -133,9 +136,8 @@ def train(
             lock = OutputLock(run, "training run")
         if threads is not None:
             torch.set_num_threads(threads)
-        return _train(
-            cfg, Path(data_dir), run, None if val_dir is None else Path(val_dir), resume, dev, ddp, until_step, progress
-        )
+        val = None if val_dir is None else Path(val_dir)
+        return _train(cfg, Path(data_dir), run, val, resume, dev, ddp, until_step, progress, model_info or {})
     finally:
         if lock is not None:
             lock.release()
@@ -173,6 +175,7 @@ def _train(
     ddp: Dist,
     until_step: int | None,
     progress: bool,
+    model_info: dict,
 ) -> TrainResult:
     state = open_run(cfg, run, resume, ddp)
     train_data = PairDataset(data_dir, size=cfg.model.image_size, augment=cfg.augment, seed=cfg.seed)
@@ -242,7 +245,7 @@ def _train(
                  "onet_accuracy_ema": float(onet_acc_ema)}  # fmt: skip
         save_run_state(run, model, optimizer, step, extra)
         info = {"train_config": to_dict(cfg), "step": step, "val": val_history[-1] if val_history else None,
-                "world_size": ddp.world_size, "data": str(data_dir)}  # fmt: skip
+                "world_size": ddp.world_size, "data": str(data_dir), **model_info}  # fmt: skip
         if step == cfg.steps and train_data.canonical and (not cfg.onet_only or cfg.init_checkpoint):
             # the finished model's keypoint template, for object poses from one view (kpn_core.object_pose);
             # an O-Net-only stage keeps its start's keypoint network, whose template this is
