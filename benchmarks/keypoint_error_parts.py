@@ -91,18 +91,14 @@ def two_view_refined(uv_a, z_a, K_a, uv_b, z_b, K_b, T0, sigma_px: float = 2.0, 
 
     n = len(z_a)
 
-    def pix(X, K):
-        x = X @ K.T
-        return x[:, :2] / x[:, 2:3]
-
     def residuals(x):
         R, t, Xa = Rotation.from_rotvec(x[:3]).as_matrix(), x[3:6], x[6:].reshape(n, 3)
         Xb = Xa @ R.T + t
         return np.concatenate(
             [
-                ((pix(Xa, K_a) - uv_a) / sigma_px).ravel(),
+                ((project(Xa, K_a) - uv_a) / sigma_px).ravel(),
                 (Xa[:, 2] - z_a) / sigma_z,
-                ((pix(Xb, K_b) - uv_b) / sigma_px).ravel(),
+                ((project(Xb, K_b) - uv_b) / sigma_px).ravel(),
                 (Xb[:, 2] - z_b) / sigma_z,
             ]
         )
@@ -111,10 +107,10 @@ def two_view_refined(uv_a, z_a, K_a, uv_b, z_b, K_b, T0, sigma_px: float = 2.0, 
     return Rotation.from_rotvec(least_squares(residuals, x0, method="lm").x[:3]).as_matrix()
 
 
-def estimator_rows(preds, template: torch.Tensor, ia, ib, T_true, z_t) -> dict:
-    """The ``--estimators`` rows of the module docstring, as [median, mean] degrees."""
+def estimator_rows(preds, P: torch.Tensor, template: torch.Tensor, ia, ib, T_true, z_t) -> dict:
+    """The ``--estimators`` rows of the module docstring, as [median, mean] degrees (P: the (V, N, 3)
+    camera-frame keypoints of ``preds``)."""
     R_true = T_true[..., :3, :3]
-    P = torch.from_numpy(preds.points_cam())
 
     def score(R) -> list[float]:
         e = np.degrees(rotation_distance(torch.as_tensor(np.ascontiguousarray(R)), R_true).numpy())
@@ -198,7 +194,7 @@ def error_parts(model_path: Path, render_set: Path, estimators: bool = False) ->
         "pair_residual_z_median": round(float(residual[..., 2].abs().median()), 3),
     }
     if estimators:
-        out.update(estimator_rows(preds, template.double(), ia, ib, T_true, z_t.numpy()))
+        out.update(estimator_rows(preds, points, template.double(), ia, ib, T_true, z_t.numpy()))
     return out
 
 
