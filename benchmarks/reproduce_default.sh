@@ -9,7 +9,8 @@
 #
 # Stages: 1. the strided keypoint network with a joint O-Net, from car32-black (18,000 steps);
 # 2. a classifier O-Net trained alone on 4,000 other procedural cars (20,000 steps); 3. the keypoint
-# network trained on against that O-Net, frozen, keypoints further apart (12,000 steps); then
+# network trained on against that O-Net, frozen, with a 3D consistency term, half the pose noise and
+# keypoints further apart (12,000 steps); then
 # `kpn calibrate`. Every step whose output exists is skipped and a stage that was stopped resumes,
 # so after a stop run the same command again. Nothing outside RUNS is written.
 set -euo pipefail
@@ -75,7 +76,7 @@ stage onet --data cars_onet "${NET[@]}" --onet-kind classifier --onet-only --ini
 stage stage3 --data cars_train "${NET[@]}" --loss-pose 1.0 --onet-kind classifier --onet-mode pretrained \
     --onet-checkpoint onet/model.safetensors --init-checkpoint onet/model.safetensors \
     --steps 12000 --lr 5e-4 --lr-schedule cosine --lr-decay-start 6000 --lr-min-ratio 0.05 \
-    --loss-separation-delta 0.15 --val-every 1000 --seed 2
+    --loss-pose-noise 0.05 --loss-rigidity 3 --loss-separation-delta 0.3 --val-every 1000 --seed 2
 [ -f default.safetensors ] || { step "calibrate"; "$KPN" calibrate stage3 --data cars_val --negatives pool/train \
     --check-data cars_check --check-negatives pool/heldout --max-false-positive-rate 0.03 --out default.safetensors; }
 step "evaluate: this run's model against the shipped one"
