@@ -46,8 +46,12 @@ stage() {  # OUT ARGS...: a training stage; resumed if it was stopped, skipped o
     shift
     [ -f "$out/done" ] && return
     step "train $out"
-    if [ -f "$out/config.json" ]; then
-        "$KPN" train --out "$out" --resume --threads "$THREADS"
+    if [ -f "$out/config.json" ]; then  # the run's config.json has the rest; not where its data is
+        local data=()
+        while [ $# -gt 0 ]; do
+            case $1 in --data | --val) data+=("$1" "$2"); shift 2 ;; *) shift ;; esac
+        done
+        "$KPN" train --out "$out" --resume "${data[@]}" --threads "$THREADS"
     else
         "$KPN" train --out "$out" "$@" --threads "$THREADS"
     fi
