@@ -43,6 +43,17 @@ def row(metrics: dict) -> dict[str, str]:
     return cells
 
 
+def model_labels(paths: list[Path]) -> list[str]:
+    """One label per model file for the table and its report folder: the file's stem (a run's
+    ``model.safetensors``: the run's folder), with the folder above in front where two would be
+    equal (``make model``'s last step compares ``RUNS/default`` with ``models/default``)."""
+    short = [p.parent.name if p.stem == "model" else p.stem for p in paths]
+    labels = [f"{p.parent.name}/{s}" if short.count(s) > 1 else s for p, s in zip(paths, short, strict=True)]
+    if len(set(labels)) < len(labels):
+        raise ValueError(f"--models: two files would share the label {max(labels, key=labels.count)!r}")
+    return labels
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--models", nargs="+", required=True, help="model files (or run directories)")
@@ -59,10 +70,14 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     print("| model | set | pairs: median / mean / over 90 | O-Net | both flags right | object pose |")
     print("| --- | --- | --- | --- | --- | --- |")
-    for spec in args.models:
-        path = resolve_model_path(spec)
+    paths = [resolve_model_path(spec) for spec in args.models]
+    try:
+        labels = model_labels(paths)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    for path, name in zip(paths, labels, strict=True):
         model, info = load_model(path)
-        name = path.parent.name if path.stem == "model" else path.stem
         for s in args.names:
             result = evaluate(model, args.sets / s, info=info, progress=False, workers=0, onet_mirror=args.onet_mirror)
             result.metrics["model"]["path"] = str(path)

@@ -67,3 +67,17 @@ def test_finished_steps_are_skipped(runs, tmp_path):
     (runs / "stage3" / "done").touch()
     (runs / "default.safetensors").touch()
     assert kpn_calls(runs, tmp_path) == []
+
+
+def test_the_two_default_files_get_two_labels():
+    """The script's last step tables RUNS/default.safetensors against the shipped default.safetensors."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("eval_table", ROOT / "benchmarks" / "eval_table.py")
+    eval_table = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(eval_table)
+    labels = eval_table.model_labels([Path("runs/default.safetensors"), ROOT / "kpn_core/models/default.safetensors"])
+    assert labels == ["runs/default", "models/default"]
+    assert eval_table.model_labels([Path("runs/s3/model.safetensors"), Path("x/other.safetensors")]) == ["s3", "other"]
+    with pytest.raises(ValueError, match="x/default"):
+        eval_table.model_labels([Path("a/x/default.safetensors"), Path("b/x/default.safetensors")])
