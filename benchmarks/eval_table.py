@@ -68,14 +68,14 @@ def main(argv: list[str] | None = None) -> int:
     if missing:
         print(f"error: {args.sets / missing[0]}: no such set (make them with benchmarks/eval_sets.py)", file=sys.stderr)
         return 2
-    print("| model | set | pairs: median / mean / over 90 | O-Net | both flags right | object pose |")
-    print("| --- | --- | --- | --- | --- | --- |")
     paths = [resolve_model_path(spec) for spec in args.models]
     try:
         labels = model_labels(paths)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    print("| model | set | pairs: median / mean / over 90 | O-Net | both flags right | object pose |")
+    print("| --- | --- | --- | --- | --- | --- |")
     for path, name in zip(paths, labels, strict=True):
         model, info = load_model(path)
         for s in args.names:

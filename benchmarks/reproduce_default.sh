@@ -10,9 +10,9 @@
 # Stages: 1. the strided keypoint network with a joint O-Net, from car32-black (18,000 steps);
 # 2. a classifier O-Net trained alone on 4,000 other procedural cars (20,000 steps); 3. the keypoint
 # network trained on against that O-Net, frozen, with a 3D consistency term, half the pose noise and
-# keypoints further apart (12,000 steps); then
-# `kpn calibrate`. Every step whose output exists is skipped and a stage that was stopped resumes,
-# so after a stop run the same command again. Nothing outside RUNS is written.
+# keypoints further apart (12,000 steps); then `kpn calibrate`. Every step whose output exists is
+# skipped and a stage that was stopped resumes, so after a stop run the same command again.
+# Nothing outside RUNS is written.
 set -euo pipefail
 
 ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
