@@ -82,6 +82,29 @@ def load_run_state(run: Path) -> dict[str, Any]:
         raise ValueError(f"{path}: not a readable training state ({str(e).splitlines()[0]})") from None
 
 
+def resumed_data(
+    state: dict[str, Any], run: Path, data_dir: Path | None, val_dir: Path | None
+) -> tuple[Path, Path | None]:
+    """The training and validation folders of a resumed run: those given, else the ones its state
+    recorded (absolute paths, saved with every checkpoint).
+
+    Raises:
+        ValueError: no training folder given and the state predates recorded folders.
+        FileNotFoundError: a recorded folder is no longer there.
+    """
+    if data_dir is None:
+        if "data_dir" not in state:
+            raise ValueError(f"{run}: its state does not say which data it was trained on: resume with --data")
+        data_dir = Path(state["data_dir"])
+        if not data_dir.is_dir():
+            raise FileNotFoundError(f"{run}: it was trained on {data_dir}, which is gone: resume with --data")
+    if val_dir is None and state.get("val_dir") is not None:
+        val_dir = Path(state["val_dir"])
+        if not val_dir.is_dir():
+            raise FileNotFoundError(f"{run}: it was validated on {val_dir}, which is gone: resume with --val")
+    return data_dir, val_dir
+
+
 def read_run_config(run: str | os.PathLike) -> TrainConfig:
     """The TrainConfig stored in RUN/config.json."""
     path = Path(run) / CONFIG_FILE

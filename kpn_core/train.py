@@ -49,6 +49,7 @@ from .run_files import (
     dataset_facts,
     open_run,
     read_run_config,
+    resumed_data,
     save_run_state,
     set_rng_state,
 )
@@ -87,7 +88,7 @@ def _check_data(data: PairDataset, cfg: TrainConfig, where: str) -> None:
 
 def train(
     cfg: TrainConfig,
-    data_dir: str | os.PathLike,
+    data_dir: str | os.PathLike | None,
     out_dir: str | os.PathLike,
     val_dir: str | os.PathLike | None = None,
     resume: bool = False,
@@ -101,10 +102,12 @@ def train(
 
     Args:
         cfg: the run's configuration.
-        data_dir: a kpn dataset (kpn_core.dataset).
+        data_dir: a kpn dataset (kpn_core.dataset); None when resuming: the one the run
+            was started on (its absolute path is saved with every checkpoint).
         out_dir: the run directory; it must not hold a run unless ``resume``.
         val_dir: optional held-out dataset: its median rotation error is logged
             every ``cfg.val_every`` steps (and at step 0) and stored with the model.
+            Resuming without it, the run's own (if it had one).
         resume: continue the run in ``out_dir`` from its last checkpoint, exactly.
         device: ``auto``, ``cpu``, ``cuda`` or ``cuda:N`` (torchrun: the local rank's GPU).
         until_step: stop early after this step with a checkpoint, as if the job were
@@ -136,8 +139,11 @@ def train(
             lock = OutputLock(run, "training run")
         if threads is not None:
             torch.set_num_threads(threads)
+        if data_dir is None and not resume:
+            raise ValueError("train: a new run needs its training data (data_dir)")
+        data = None if data_dir is None else Path(data_dir)
         val = None if val_dir is None else Path(val_dir)
-        return _train(cfg, Path(data_dir), run, val, resume, dev, ddp, until_step, progress, model_info or {})
+        return _train(cfg, data, run, val, resume, dev, ddp, until_step, progress, model_info or {})
     finally:
         if lock is not None:
             lock.release()
@@ -167,7 +173,7 @@ def _build_model(cfg: TrainConfig, dev: torch.device) -> tuple[KeypointNet, torc
 
 def _train(
     cfg: TrainConfig,
-    data_dir: Path,
+    data_dir: Path | None,
     run: Path,
     val_dir: Path | None,
     resume: bool,
@@ -178,6 +184,8 @@ def _train(
     model_info: dict,
 ) -> TrainResult:
     state = open_run(cfg, run, resume, ddp)
+    if state is not None:  # the data not named: the run's own
+        data_dir, val_dir = resumed_data(state, run, data_dir, val_dir)
     train_data = PairDataset(data_dir, size=cfg.model.image_size, augment=cfg.augment, seed=cfg.seed)
     _check_data(train_data, cfg, str(data_dir))
     data_facts = dataset_facts(train_data.data.meta)
@@ -237,11 +245,12 @@ def _train(
         log.info("step 0 (untrained): %s", describe_validation(v))
         out.row({"step": 0}, v)
     window, t0 = LogWindow(), time.perf_counter() - elapsed0
+    data_record = {"data_dir": str(data_dir.resolve()), "val_dir": None if val_dir is None else str(val_dir.resolve())}
     step, model_path = start_step, run / MODEL_FILE
 
     def checkpoint(step: int) -> Path:
         extra = {"elapsed_s": time.perf_counter() - t0, "val_history": val_history, "world_size": ddp.world_size,
-                 "data_facts": data_facts, "flag_switched_at": switched_at,
+                 "data_facts": data_facts, "flag_switched_at": switched_at, **data_record,
                  "onet_accuracy_ema": float(onet_acc_ema)}  # fmt: skip
         save_run_state(run, model, optimizer, step, extra)
         info = {"train_config": to_dict(cfg), "step": step, "val": val_history[-1] if val_history else None,

@@ -427,13 +427,36 @@ def test_cli_trains_and_resumes(tiny, tmp_path, capsys):
             "--workers", "0", "--no-progress", "--device", "cpu", "--threads", "1"]  # fmt: skip
     assert kpn_main(args + ["--until-step", "2"]) == 0
     assert "(step 2)" in capsys.readouterr().out
-    assert (
-        kpn_main(
-            ["train", "--data", str(tiny), "--out", str(tmp_path / "r"), "--resume", "--no-progress", "--threads", "1"]
-        )
-        == 0
-    )
+    # the run's data need not be named again: its state recorded the folder
+    assert kpn_main(["train", "--out", str(tmp_path / "r"), "--resume", "--no-progress", "--threads", "1"]) == 0
     assert "(step 4)" in capsys.readouterr().out
+    assert kpn_main(["train", "--out", str(tmp_path / "new"), *TINY_FLAGS, "--no-progress"]) == 2
+    assert "--data" in capsys.readouterr().err and not (tmp_path / "new").exists()
+
+
+def test_resume_finds_the_runs_own_data_or_names_what_is_gone(tiny, tmp_path):
+    """Resumed without data folders, a run trains and validates on the ones it started on; if they
+    have moved, it says which and that --data (or --val) is needed, and a folder given is used."""
+    import shutil
+
+    data, val = tmp_path / "data", tmp_path / "val"
+    shutil.copytree(tiny, data)
+    shutil.copytree(tiny, val)
+    cfg = tiny_config(val_every=2, val_pairs=2)
+    train(cfg, data, tmp_path / "run", val_dir=val, progress=False, threads=1, until_step=2)
+    resumed = train(cfg, None, tmp_path / "run", resume=True, progress=False, threads=1, until_step=4)
+    assert resumed.step == 4 and resumed.val["step"] == 4  # validated on the recorded val folder
+    val.rename(tmp_path / "val-moved")
+    with pytest.raises(FileNotFoundError, match=f"validated on {val}.*--val"):
+        train(cfg, None, tmp_path / "run", resume=True, progress=False, threads=1)
+    data.rename(tmp_path / "data-moved")
+    with pytest.raises(FileNotFoundError, match=f"trained on {data}.*--data"):
+        train(cfg, None, tmp_path / "run", resume=True, progress=False, threads=1)
+    done = train(cfg, tmp_path / "data-moved", tmp_path / "run", val_dir=tmp_path / "val-moved", resume=True,
+                 progress=False, threads=1)  # fmt: skip
+    assert done.step == cfg.steps
+    with pytest.raises(ValueError, match="needs its training data"):
+        train(cfg, None, tmp_path / "fresh", progress=False, threads=1)
 
 
 # ----------------------------------------------------------------------------- learning

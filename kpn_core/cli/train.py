@@ -79,9 +79,11 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         description="Train KeypointNet on the pairs of a kpn dataset. Defaults are the paper's setup; "
         "--preset small trains on a CPU, --preset strided about 3x faster a step. See docs/training.md.",
     )
-    p.add_argument("--data", required=True, type=Path, help="training dataset directory")
+    p.add_argument("--data", type=Path, default=None,
+                   help="training dataset directory (with --resume: default the run's own, saved in its state)")
     p.add_argument("--out", required=True, type=Path, help="run directory (model, state, logs)")
-    p.add_argument("--val", type=Path, default=None, help="held-out dataset for the validation figure")
+    p.add_argument("--val", type=Path, default=None,
+                   help="held-out dataset for the validation figure (with --resume: default the run's own)")
     p.add_argument("--config", type=Path, default=None, help="JSON file with TrainConfig fields (as RUN/config.json)")
     p.add_argument(
         "--preset",
@@ -201,6 +203,8 @@ def run(args: argparse.Namespace) -> int:
     from ..config import validate_config
     from ..train import train
 
+    if args.data is None and not args.resume:
+        raise ValueError("--data: a new run needs its training dataset (only --resume finds the run's own)")
     cfg = resolve_config(args)
     validate_config(cfg)
     if args.show_config:
