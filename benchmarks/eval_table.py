@@ -46,7 +46,9 @@ def row(metrics: dict) -> dict[str, str]:
 def model_labels(paths: list[Path]) -> list[str]:
     """One label per model file for the table and its report folder: the file's stem (a run's
     ``model.safetensors``: the run's folder), with the folder above in front where two would be
-    equal (``make model``'s last step compares ``RUNS/default`` with ``models/default``)."""
+    equal (``make model``'s last step compares ``RUNS/default`` with ``models/default``); a bare
+    file name counts from the working directory."""
+    paths = [p.absolute() for p in paths]
     short = [p.parent.name if p.stem == "model" else p.stem for p in paths]
     labels = [f"{p.parent.name}/{s}" if short.count(s) > 1 else s for p, s in zip(paths, short, strict=True)]
     if len(set(labels)) < len(labels):

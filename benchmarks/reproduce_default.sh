@@ -11,8 +11,9 @@
 # 2. a classifier O-Net trained alone on 4,000 other procedural cars (20,000 steps); 3. the keypoint
 # network trained on against that O-Net, frozen, with a 3D consistency term, half the pose noise and
 # keypoints further apart (12,000 steps); then `kpn calibrate`. Every step whose output exists is
-# skipped and a stage that was stopped resumes, so after a stop run the same command again.
-# Nothing outside RUNS is written.
+# skipped and a stage that was stopped resumes, so after a stop run the same command again; a
+# finished stage's `done` file holds its command, and a run folder made by another recipe is
+# refused rather than mixed in. Nothing outside RUNS is written.
 set -euo pipefail
 
 ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
@@ -44,18 +45,20 @@ render() {  # OUT ARGS...: a render set, unless it exists
 stage() {  # OUT ARGS...: a training stage; resumed if it was stopped, skipped once done
     local out=$1
     shift
-    [ -f "$out/done" ] && return
+    if [ -f "$out/done" ]; then  # it holds the stage's command: a folder of another recipe is refused, not mixed in
+        [ "$(cat "$out/done")" = "$*" ] || {
+            echo "reproduce_default.sh: $RUNS/$out was made by another recipe than this script's: use a new run folder" >&2
+            exit 2
+        }
+        return
+    fi
     step "train $out"
-    if [ -f "$out/config.json" ]; then  # the run's config.json has the rest; not where its data is
-        local data=()
-        while [ $# -gt 0 ]; do
-            case $1 in --data | --val) data+=("$1" "$2"); shift 2 ;; *) shift ;; esac
-        done
-        "$KPN" train --out "$out" --resume "${data[@]}" --threads "$THREADS"
+    if [ -f "$out/config.json" ]; then  # stopped: the run has its configuration and data folders
+        "$KPN" train --out "$out" --resume --threads "$THREADS"
     else
         "$KPN" train --out "$out" "$@" --threads "$THREADS"
     fi
-    touch "$out/done"
+    printf '%s\n' "$*" > "$out/done"
 }
 
 NET=(--preset small --keypoints 12 --stride 2 --dilations 1,2,4,8,1,2,4,8 --augment-backgrounds pool/train

@@ -1,8 +1,8 @@
 """benchmarks/reproduce_default.sh's control flow, with a stand-in for the kpn command that logs its calls.
 
 The training itself is hours (docs/models.md); what is checked here is which `kpn` calls the
-script makes: every finished step skipped, a stopped stage resumed with the data it needs (its
-config.json holds everything else), a new stage started with the recipe's flags.
+script makes: every finished step skipped, a stopped stage resumed (the run knows its data), a
+new stage started with the recipe's flags, and a stage finished by another recipe refused.
 """
 
 from __future__ import annotations
@@ -23,37 +23,31 @@ def kpn_calls(runs: Path, tmp_path: Path) -> list[list[str]]:
     """Run the script on ``runs`` (from the shipped stage 1) and return the argument lists it gave kpn."""
     log = tmp_path / "calls.txt"
     fake = tmp_path / "kpn"
-    fake.write_text(  # logs its arguments and makes the --out folder, as kpn train would
-        f'#!/bin/sh\nprintf "%s\\n" "$*" >> {shlex.quote(str(log))}\n'
-        'while [ $# -gt 0 ]; do [ "$1" = --out ] && mkdir -p "$2"; shift; done; exit 0\n'
+    fake.write_text(  # logs its arguments and makes the --out folder (train) or file (calibrate), as kpn would
+        f'#!/bin/sh\nprintf "%s\\n" "$*" >> {shlex.quote(str(log))}\nkind=$1\n'
+        'while [ $# -gt 0 ]; do [ "$1" = --out ] && out=$2; shift; done\n'
+        'case $kind in train) mkdir -p "$out" ;; calibrate) : > "$out" ;; esac; exit 0\n'
     )
     fake.chmod(0o755)
     env = {**os.environ, "KPN": str(fake), "PY": "true", "STAGE1": str(STAGE1)}
     subprocess.run(["bash", str(SCRIPT), str(runs)], env=env, check=True, capture_output=True, text=True)
-    return [line.split() for line in log.read_text().splitlines()] if log.exists() else []
+    calls = [line.split() for line in log.read_text().splitlines()] if log.exists() else []
+    log.unlink(missing_ok=True)
+    return calls
 
 
 @pytest.fixture
 def runs(tmp_path: Path) -> Path:
-    """A run folder whose data and O-Net stage exist (so only stage 3 and calibration are left)."""
+    """A run folder whose data exist, so that only the training stages and calibration are left."""
     r = tmp_path / "runs"
-    for d in ("pool", "cars_train", "cars_val", "cars_check", "cars_onet", "eval14", "onet"):
+    for d in ("pool", "cars_train", "cars_val", "cars_check", "cars_onet", "eval14"):
         (r / d).mkdir(parents=True)
-    (r / "onet" / "done").touch()
     return r
 
 
-def test_a_stopped_stage_resumes_with_its_data(runs, tmp_path):
-    (runs / "stage3").mkdir()
-    (runs / "stage3" / "config.json").write_text("{}")
-    train, calibrate = kpn_calls(runs, tmp_path)
-    assert train == ["train", "--out", "stage3", "--resume", "--data", "cars_train", "--val", "cars_val",
-                     "--threads", "2"]  # fmt: skip
-    assert calibrate[:2] == ["calibrate", "stage3"]
-
-
 def test_a_new_stage_gets_the_recipe(runs, tmp_path):
-    train, calibrate = kpn_calls(runs, tmp_path)
+    onet, train, calibrate = kpn_calls(runs, tmp_path)
+    assert onet[:3] == ["train", "--out", "onet"] and "--onet-only" in onet
     assert train[:3] == ["train", "--out", "stage3"] and "--resume" not in train
     flags = " ".join(train)
     for flag in ("--data cars_train", "--val cars_val", "--preset small", "--onet-mode pretrained",
@@ -62,11 +56,24 @@ def test_a_new_stage_gets_the_recipe(runs, tmp_path):
     assert calibrate[:2] == ["calibrate", "stage3"]
 
 
-def test_finished_steps_are_skipped(runs, tmp_path):
-    (runs / "stage3").mkdir()
-    (runs / "stage3" / "done").touch()
-    (runs / "default.safetensors").touch()
-    assert kpn_calls(runs, tmp_path) == []
+def test_finished_steps_are_skipped_and_a_stopped_stage_resumes(runs, tmp_path):
+    kpn_calls(runs, tmp_path)
+    assert kpn_calls(runs, tmp_path) == []  # everything done
+    (runs / "stage3" / "done").unlink()
+    (runs / "stage3" / "config.json").write_text("{}")
+    (runs / "default.safetensors").unlink()
+    train, calibrate = kpn_calls(runs, tmp_path)
+    assert train == ["train", "--out", "stage3", "--resume", "--threads", "2"]  # the run knows its data
+    assert calibrate[:2] == ["calibrate", "stage3"]
+
+
+def test_a_stage_done_by_another_recipe_is_refused(runs, tmp_path):
+    (runs / "onet").mkdir()
+    (runs / "onet" / "done").write_text("--data cars_onet --steps 10\n")
+    with pytest.raises(subprocess.CalledProcessError) as e:
+        kpn_calls(runs, tmp_path)
+    assert e.value.returncode == 2 and "onet was made by another recipe" in e.value.stderr
+    assert not (tmp_path / "calls.txt").exists()  # nothing ran
 
 
 def test_the_two_default_files_get_two_labels():
@@ -79,5 +86,8 @@ def test_the_two_default_files_get_two_labels():
     labels = eval_table.model_labels([Path("runs/default.safetensors"), ROOT / "kpn_core/models/default.safetensors"])
     assert labels == ["runs/default", "models/default"]
     assert eval_table.model_labels([Path("runs/s3/model.safetensors"), Path("x/other.safetensors")]) == ["s3", "other"]
+    here = Path.cwd().name  # the script runs it in RUNS, on a bare default.safetensors
+    assert eval_table.model_labels([Path("default.safetensors"), Path("/m/models/default.safetensors")]) == [
+        f"{here}/default", "models/default"]  # fmt: skip
     with pytest.raises(ValueError, match="x/default"):
         eval_table.model_labels([Path("a/x/default.safetensors"), Path("b/x/default.safetensors")])
