@@ -126,6 +126,8 @@ def train(
     dev = resolve_device(device)
     if threads is not None and threads < 1:
         raise ValueError(f"threads must be at least 1, got {threads}")
+    if data_dir is None and not resume:
+        raise ValueError("train: a new run needs its training data (data_dir)")
     if until_step is not None and until_step < 1:
         raise ValueError(f"until_step must be at least 1 (the step to stop after), got {until_step}")
     ddp, owns_group = init_distributed(dev)
@@ -139,8 +141,6 @@ def train(
             lock = OutputLock(run, "training run")
         if threads is not None:
             torch.set_num_threads(threads)
-        if data_dir is None and not resume:
-            raise ValueError("train: a new run needs its training data (data_dir)")
         data = None if data_dir is None else Path(data_dir)
         val = None if val_dir is None else Path(val_dir)
         return _train(cfg, data, run, val, resume, dev, ddp, until_step, progress, model_info or {})

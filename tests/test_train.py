@@ -457,6 +457,7 @@ def test_resume_finds_the_runs_own_data_or_names_what_is_gone(tiny, tmp_path):
     assert done.step == cfg.steps
     with pytest.raises(ValueError, match="needs its training data"):
         train(cfg, None, tmp_path / "fresh", progress=False, threads=1)
+    assert not (tmp_path / "fresh").exists()  # refused before anything is written
 
 
 # ----------------------------------------------------------------------------- learning
