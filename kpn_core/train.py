@@ -189,6 +189,8 @@ def _train(
     train_data = PairDataset(data_dir, size=cfg.model.image_size, augment=cfg.augment, seed=cfg.seed)
     _check_data(train_data, cfg, str(data_dir))
     data_facts = dataset_facts(train_data.data.meta)
+    # where the data are, saved with every checkpoint so that a resume need not be told (run_files.resumed_data)
+    data_record = {"data_dir": str(data_dir.resolve()), "val_dir": None if val_dir is None else str(val_dir.resolve())}
     if state is not None and state.get("data_facts") not in (None, data_facts):
         saved = state["data_facts"]
         diff = sorted(k for k in data_facts if saved.get(k) != data_facts[k])
@@ -245,7 +247,6 @@ def _train(
         log.info("step 0 (untrained): %s", describe_validation(v))
         out.row({"step": 0}, v)
     window, t0 = LogWindow(), time.perf_counter() - elapsed0
-    data_record = {"data_dir": str(data_dir.resolve()), "val_dir": None if val_dir is None else str(val_dir.resolve())}
     step, model_path = start_step, run / MODEL_FILE
 
     def checkpoint(step: int) -> Path:
