@@ -19,6 +19,7 @@ from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
 from torch import Tensor
 
+from .confidence import INFO_KEY as CONFIDENCE_KEY
 from .config import ModelConfig, check_model_config, from_dict, to_dict
 from .files import atomic_write
 from .model import KeypointNet
@@ -110,13 +111,15 @@ def load_model(path: str | os.PathLike, device: str | torch.device = "cpu") -> t
     return model.to(device).eval(), info
 
 
-def load_pretrained_onet(model: KeypointNet, path: str | os.PathLike) -> None:
+def load_pretrained_onet(model: KeypointNet, path: str | os.PathLike) -> dict:
     """Copy the O-Net weights of a model file into ``model`` and freeze them.
 
+    Returns:
+        the file's info.
     Raises:
         ValueError: the file has no O-Net or one of another width/depth.
     """
-    source, _ = load_model(path)
+    source, source_info = load_model(path)
     if source.onet is None or model.onet is None:
         raise ValueError(f"{path}: model file has no orientation network to load")
     theirs, ours = source.cfg, model.cfg
@@ -124,13 +127,13 @@ def load_pretrained_onet(model: KeypointNet, path: str | os.PathLike) -> None:
         ours.onet_kind == "classifier" and tuple(theirs.onet_widths) != tuple(ours.onet_widths)
     ):
         raise ValueError(
-            f"{path}: its O-Net ({theirs.onet_kind}, widths {list(theirs.onet_widths)}) is not this run's "
-            f"({ours.onet_kind}, widths {list(ours.onet_widths)}): set --onet-kind and --onet-widths as the file's"
+            f"{path}: its O-Net ({theirs.onet_kind}, widths {list(theirs.onet_widths)}) is not this model's "
+            f"({ours.onet_kind}, widths {list(ours.onet_widths)}): a run sets them with --onet-kind and --onet-widths"
         )
     if ours.onet_kind == "classifier":  # independent of the keypoint network's shape
         model.onet.load_state_dict(source.onet.state_dict())
         model.onet.requires_grad_(False)
-        return
+        return source_info
     dilations = tuple(ours.dilations)
     if ours.onet_channels != theirs.onet_channels or ours.stride != theirs.stride or dilations not in (
         tuple(theirs.dilations),
@@ -138,11 +141,29 @@ def load_pretrained_onet(model: KeypointNet, path: str | os.PathLike) -> None:
     ):
         raise ValueError(
             f"{path}: its O-Net (channels {theirs.onet_channels}, dilations {list(theirs.dilations)}, stride "
-            f"{theirs.stride} at {theirs.image_size} px) does not match this run's (channels {ours.onet_channels}, "
+            f"{theirs.stride} at {theirs.image_size} px) does not match this model's (channels {ours.onet_channels}, "
             f"dilations {list(ours.dilations)}, stride {ours.stride} at {ours.image_size} px)"
         )
     model.onet.load_state_dict(source.onet.state_dict())  # same widths and depth, so the shapes match
     model.onet.requires_grad_(False)
+    return source_info
+
+
+def replace_onet(model: KeypointNet, info: dict[str, Any], path: str | os.PathLike) -> dict[str, Any]:
+    """Put the O-Net of the model file ``path`` into ``model`` (checked as :func:`load_pretrained_onet`).
+
+    For a model whose keypoint network and O-Net were trained in different runs (the O-Net of
+    ``kpn train --onet-only``). The O-Net's flag chooses the keypoint network's orientation
+    input at inference; the keypoint template (fitted with the true flag) stays valid.
+
+    Returns:
+        ``info`` recording the O-Net's file, step and validation figures under ``onet_from``,
+        without the confidence model: that was fitted to the old O-Net's flag margins
+        (``kpn calibrate`` fits it again).
+    """
+    source_info = load_pretrained_onet(model, path)
+    onet_from = {"file": str(path), **{k: source_info[k] for k in ("step", "val") if k in source_info}}
+    return {**{k: v for k, v in info.items() if k != CONFIDENCE_KEY}, "onet_from": onet_from}
 
 
 def _size_factor(source: ModelConfig, target: ModelConfig) -> int:

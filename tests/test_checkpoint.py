@@ -101,7 +101,7 @@ def test_a_classifier_onet_run_starts_from_a_points_models_keypoint_network(tmp_
     saved = save_model(tmp_path / "classifier", target)
     loaded, _ = load_model(saved)
     assert loaded.cfg.onet_kind == "classifier" and type(loaded.onet).__name__ == "FlagClassifier"
-    with pytest.raises(ValueError, match=r"its O-Net \(classifier, widths \[4, 8\]\) is not this run's \(points"):
+    with pytest.raises(ValueError, match=r"its O-Net \(classifier, widths \[4, 8\]\) is not this model's \(points"):
         load_pretrained_onet(KeypointNet(source.cfg), saved)
     # any other difference is still refused
     with pytest.raises(ValueError, match="differs from this run's in"):

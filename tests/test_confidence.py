@@ -250,3 +250,46 @@ def test_cli_calibrates_and_checks_on_other_views(tmp_path, capsys):
     bad = ["calibrate", str(base), "--data", str(data), "--out", str(tmp_path / "bad")]
     assert kpn_main([*bad, "--max-false-positive-rate", "1.5"]) == 2
     assert "--max-false-positive-rate" in capsys.readouterr().err
+
+
+def test_cli_calibrates_with_the_onet_of_another_run(tmp_path, capsys):
+    """``kpn calibrate --onet``: the copy has MODEL's keypoint network and FILE's O-Net exactly,
+    says where its O-Net came from, and its confidence is fitted to that O-Net's flags."""
+    import dataclasses
+
+    from helpers import tiny_config, write_tiny_dataset
+
+    from kpn_core.checkpoint import load_model
+    from kpn_core.cli import main as kpn_main
+    from kpn_core.train import train
+
+    data = write_tiny_dataset(tmp_path / "renders")
+    base = train(tiny_config(steps=2), data, tmp_path / "run", progress=False, threads=1).model_path
+    onet_run = train(tiny_config(steps=4, seed=5, onet_only=True), data, tmp_path / "onet", progress=False, threads=1)
+    out = tmp_path / "grafted.safetensors"
+    args = ["calibrate", str(base), "--data", str(data), "--out", str(out), "--crops-per-photo", "2"]
+    assert kpn_main([*args, "--onet", str(tmp_path / "onet")]) == 0
+    report = json.loads(capsys.readouterr().out)
+    grafted, info = load_model(out)
+    keypoints, _ = load_model(base)
+    onet, onet_info = load_model(onet_run.model_path)
+    for name, t in grafted.state_dict().items():
+        source = onet if name.startswith("onet.") else keypoints
+        assert torch.equal(t, source.state_dict()[name]), name
+    assert not torch.equal(grafted.onet.head.weight, keypoints.onet.head.weight)  # another O-Net indeed
+    assert info["onet_from"] == {"file": str(onet_run.model_path), "step": 4, "val": onet_info["val"]}
+    assert info["step"] == 2  # the keypoint network's own record stays
+    # the confidence was fitted anew: its flag accuracy is the new O-Net's on these views
+    from kpn_core.calibrate import held_out_check
+    from kpn_core.photos import builtin_background_files
+
+    check = held_out_check(grafted, info, data, builtin_background_files()[:2], crops_per_photo=2)
+    assert check["flag_accuracy"] == report["flag_accuracy"]
+    # an O-Net of another kind is refused in one line, and nothing is written
+    other = train(tiny_config(steps=1, model=dataclasses.replace(tiny_config().model, onet_kind="classifier",
+                                                                onet_widths=(4, 8))),
+                  data, tmp_path / "classifier", progress=False, threads=1).model_path
+    refused = tmp_path / "refused.safetensors"
+    args = ["calibrate", str(base), "--data", str(data), "--out", str(refused), "--onet", str(other)]
+    assert kpn_main(args) == 2
+    assert "is not this model's" in capsys.readouterr().err and not refused.exists()

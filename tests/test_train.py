@@ -583,7 +583,7 @@ def test_onet_only_trains_the_orientation_network_alone(tiny, tmp_path, kind):
     # ... but not one with the other kind of O-Net
     other = dataclasses.replace(model_cfg, onet_kind="points" if kind == "classifier" else "classifier")
     wrong = tiny_config(onet_mode="pretrained", onet_checkpoint=str(res.model_path), steps=2, model=other)
-    with pytest.raises(ValueError, match="is not this run's"):
+    with pytest.raises(ValueError, match="is not this model's"):
         train(wrong, tiny, tmp_path / "kp2", progress=False, threads=1)
     with pytest.raises(ValueError, match="onet_only"):
         validate_config(tiny_config(onet_only=True, onet_mode="none"))

@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from ..checkpoint import load_model, resolve_model_path, save_model
+from ..checkpoint import load_model, replace_onet, resolve_model_path, save_model
 from ..photos import background_files
 
 
@@ -30,6 +30,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, type=Path, help="the calibrated model file to write (must not exist)")
     p.add_argument("--crops-per-photo", type=int, default=24, help="random crops per negative photo (default: 24)")
     p.add_argument("--max-views", type=int, default=512, help="rendered views used (default: 512)")
+    p.add_argument("--onet", type=Path, default=None, metavar="FILE",
+                   help="put the O-Net of this model file into the copy (one of kpn train --onet-only, trained apart "
+                   "from MODEL's keypoint network) and fit the confidence to it; the info records it under onet_from")
     p.add_argument("--retemplate", action="store_true", help="recompute the keypoint template even if the file has one")
     p.add_argument("--seed", type=int, default=0, help="seed of the photo crops")
     p.add_argument("--max-false-positive-rate", type=float, default=None, metavar="RATE",
@@ -57,6 +60,8 @@ def run(args: argparse.Namespace) -> int:
     if rate is not None and not 0.0 <= rate < 1.0:
         raise ValueError(f"--max-false-positive-rate must be in [0, 1), got {rate}")
     model, info = load_model(resolve_model_path(args.model))
+    if args.onet:
+        info = replace_onet(model, info, resolve_model_path(args.onet))
     result = calibrate_model(
         model,
         info,
