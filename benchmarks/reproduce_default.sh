@@ -3,17 +3,21 @@
 # the shipped file's: the data, three training stages, calibration and the evaluation table.
 #
 #   make model                                   # = bash benchmarks/reproduce_default.sh runs/default
-#   bash benchmarks/reproduce_default.sh RUNS    # about 2.8 hours on 2 CPU cores, from car32-black
+#   bash benchmarks/reproduce_default.sh RUNS    # about 3 hours on 2 CPU cores, from car32-black
 #   STAGE1=kpn_core/models/car64-strided-points.safetensors bash benchmarks/reproduce_default.sh RUNS
-#                                                # stage 1 as shipped: about 1.3 hours
+#                                                # stage 1 as shipped: about 2.6 hours
 #
 # Stages: 1. the strided keypoint network with a joint O-Net, from car32-black (18,000 steps);
 # 2. a classifier O-Net trained alone on 4,000 other procedural cars (20,000 steps); 3. the keypoint
-# network trained on against that O-Net, frozen, with a 3D consistency term, half the pose noise and
-# keypoints further apart (12,000 steps); then `kpn calibrate`. Every step whose output exists is
-# skipped and a stage that was stopped resumes, so after a stop run the same command again; a
-# finished stage's `done` file holds its command, and a run folder made by another recipe is
-# refused rather than mixed in. Nothing outside RUNS is written.
+# network of stage 1 trained on against that O-Net, frozen, with a 3D consistency term, half the
+# pose noise and keypoints further apart (12,000 steps); 4. the O-Net that ships, trained alone on
+# 8,000 other cars (50,000 steps); then `kpn calibrate` puts stage 4's O-Net beside stage 3's
+# keypoint network and fits the confidence to it. The O-Net stages never run the keypoint network,
+# so from car32-black they run beside stage 1, a thread each (docs/models.md); with STAGE1 given,
+# every stage runs alone on THREADS threads. Every step whose output exists is skipped and a stage
+# that was stopped resumes, so after a stop (Ctrl-C stops every stage, each after saving) run the
+# same command again; a finished stage's `done` file holds its command, and a run folder made by
+# another recipe is refused rather than mixed in. Nothing outside RUNS is written.
 set -euo pipefail
 
 ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
@@ -61,6 +65,27 @@ stage() {  # OUT ARGS...: a training stage; resumed if it was stopped, skipped o
     printf '%s\n' "$*" > "$out/done"
 }
 
+side_by_side() {  # wait for the background jobs PIDS...; a stop or a failure stops them all (each saves first)
+    local stopping="" status=0 s
+    stop_all() {
+        [ -n "$stopping" ] && return  # a second SIGTERM would end a stage before it saves
+        stopping=1
+        for p in "$@"; do pkill -TERM -P "$p" 2>/dev/null || true; done
+    }
+    # shellcheck disable=SC2064  # the PIDs are fixed now
+    trap "stop_all $*" INT TERM
+    while [ -n "$(jobs -pr)" ]; do
+        s=0
+        wait -n || s=$?
+        if [ "$s" -ne 0 ]; then
+            [ "$status" -ne 0 ] || status=$s
+            stop_all "$@"
+        fi
+    done
+    trap - INT TERM
+    return "$status"
+}
+
 NET=(--preset small --keypoints 12 --stride 2 --dilations 1,2,4,8,1,2,4,8 --augment-backgrounds pool/train
      --val cars_val --val-pairs 100 --workers 1)
 
@@ -69,23 +94,34 @@ render cars_train --models 300 --pairs-per-model 20 --seed 1 --backgrounds none 
 render cars_val --models 30 --pairs-per-model 10 --seed 1001 --backgrounds pool/heldout
 render cars_check --models 20 --pairs-per-model 5 --seed 2002 --backgrounds pool/heldout
 render cars_onet --models 4000 --pairs-per-model 4 --seed 3 --backgrounds none --roll-deg -20 20
+render cars_onet8k --models 8000 --pairs-per-model 4 --seed 3 --backgrounds none --roll-deg -20 20
 step "evaluation sets"  # each set is skipped when it exists
 "$PY" "$ROOT/benchmarks/eval_sets.py" --out eval14 --models 20 --pool pool
 
+ONET=("${NET[@]}" --onet-kind classifier --onet-only --lr 1e-3 --lr-schedule cosine --lr-min-ratio 0.05
+      --val-every 1000 --seed 3)
+onets() {  # stage 2 (stage 3's O-Net) and stage 4 (the shipped one)
+    stage onet --data cars_onet "${ONET[@]}" --steps 20000
+    stage onet_shipped --data cars_onet8k "${ONET[@]}" --steps 50000
+}
 if [ -z "${STAGE1:-}" ]; then
-    stage stage1 --data cars_train "${NET[@]}" --init-checkpoint "$ROOT/kpn_core/models/car32-black.safetensors" \
+    THREADS=1 stage stage1 --data cars_train "${NET[@]}" --init-checkpoint "$ROOT/kpn_core/models/car32-black.safetensors" \
         --loss-pose 1.0 --steps 18000 --lr-schedule cosine --lr-decay-start 14000 --lr-min-ratio 0.05 \
-        --val-every 200 --seed 0
+        --val-every 200 --seed 0 &
+    stage1=$!
+    THREADS=1 onets &
+    side_by_side "$stage1" $!
     STAGE1=stage1/model.safetensors
+else
+    onets
 fi
-stage onet --data cars_onet "${NET[@]}" --onet-kind classifier --onet-only --init-checkpoint "$STAGE1" \
-    --steps 20000 --lr 1e-3 --lr-schedule cosine --lr-min-ratio 0.05 --val-every 1000 --seed 3
 stage stage3 --data cars_train "${NET[@]}" --loss-pose 1.0 --onet-kind classifier --onet-mode pretrained \
-    --onet-checkpoint onet/model.safetensors --init-checkpoint onet/model.safetensors \
+    --onet-checkpoint onet/model.safetensors --init-checkpoint "$STAGE1" \
     --steps 12000 --lr 5e-4 --lr-schedule cosine --lr-decay-start 6000 --lr-min-ratio 0.05 \
     --loss-pose-noise 0.05 --loss-rigidity 3 --loss-separation-delta 0.3 --val-every 1000 --seed 2
-[ -f default.safetensors ] || { step "calibrate"; "$KPN" calibrate stage3 --data cars_val --negatives pool/train \
-    --check-data cars_check --check-negatives pool/heldout --max-false-positive-rate 0.03 --out default.safetensors; }
+[ -f default.safetensors ] || { step "calibrate"; "$KPN" calibrate stage3 --onet onet_shipped --data cars_val \
+    --negatives pool/train --check-data cars_check --check-negatives pool/heldout --max-false-positive-rate 0.03 \
+    --out default.safetensors; }
 step "evaluate: this run's model against the shipped one"
 "$PY" "$ROOT/benchmarks/eval_table.py" --models default.safetensors "$ROOT/kpn_core/models/default.safetensors" \
     --sets eval14 --out eval

@@ -19,18 +19,26 @@ SCRIPT = ROOT / "benchmarks" / "reproduce_default.sh"
 STAGE1 = ROOT / "kpn_core" / "models" / "car64-strided-points.safetensors"
 
 
-def kpn_calls(runs: Path, tmp_path: Path) -> list[list[str]]:
-    """Run the script on ``runs`` (from the shipped stage 1) and return the argument lists it gave kpn."""
+FAKE_KPN = (  # logs its arguments and makes the --out folder (train) or file (calibrate), as kpn would
+    '#!/bin/sh\nprintf "%s\\n" "$*" >> {log}\nkind=$1\n'
+    'while [ $# -gt 0 ]; do [ "$1" = --out ] && out=$2; shift; done\n'
+    '{extra}'
+    'case $kind in train) mkdir -p "$out" ;; calibrate) : > "$out" ;; esac; exit 0\n'
+)
+
+
+def kpn_calls(runs: Path, tmp_path: Path, stage1: Path | None = STAGE1, extra: str = "") -> list[list[str]]:
+    """Run the script on ``runs`` (from the shipped stage 1 unless ``stage1`` is None) and return the
+    argument lists it gave kpn; ``extra``: shell lines the stand-in runs first, with ``$out`` set."""
     log = tmp_path / "calls.txt"
     fake = tmp_path / "kpn"
-    fake.write_text(  # logs its arguments and makes the --out folder (train) or file (calibrate), as kpn would
-        f'#!/bin/sh\nprintf "%s\\n" "$*" >> {shlex.quote(str(log))}\nkind=$1\n'
-        'while [ $# -gt 0 ]; do [ "$1" = --out ] && out=$2; shift; done\n'
-        'case $kind in train) mkdir -p "$out" ;; calibrate) : > "$out" ;; esac; exit 0\n'
-    )
+    fake.write_text(FAKE_KPN.format(log=shlex.quote(str(log)), extra=extra))
     fake.chmod(0o755)
-    env = {**os.environ, "KPN": str(fake), "PY": "true", "STAGE1": str(STAGE1)}
-    subprocess.run(["bash", str(SCRIPT), str(runs)], env=env, check=True, capture_output=True, text=True)
+    env = {**os.environ, "KPN": str(fake), "PY": "true"}
+    env.pop("STAGE1", None)
+    if stage1 is not None:
+        env["STAGE1"] = str(stage1)
+    subprocess.run(["bash", str(SCRIPT), str(runs)], env=env, check=True, capture_output=True, text=True, timeout=60)
     calls = [line.split() for line in log.read_text().splitlines()] if log.exists() else []
     log.unlink(missing_ok=True)
     return calls
@@ -40,20 +48,50 @@ def kpn_calls(runs: Path, tmp_path: Path) -> list[list[str]]:
 def runs(tmp_path: Path) -> Path:
     """A run folder whose data exist, so that only the training stages and calibration are left."""
     r = tmp_path / "runs"
-    for d in ("pool", "cars_train", "cars_val", "cars_check", "cars_onet", "eval14"):
+    for d in ("pool", "cars_train", "cars_val", "cars_check", "cars_onet", "cars_onet8k", "eval14"):
         (r / d).mkdir(parents=True)
     return r
 
 
 def test_a_new_stage_gets_the_recipe(runs, tmp_path):
-    onet, train, calibrate = kpn_calls(runs, tmp_path)
-    assert onet[:3] == ["train", "--out", "onet"] and "--onet-only" in onet
+    onet, onet_shipped, train, calibrate = kpn_calls(runs, tmp_path)
+    assert onet[:3] == ["train", "--out", "onet"] and "--onet-only" in onet and "--init-checkpoint" not in onet
+    assert onet_shipped[:5] == ["train", "--out", "onet_shipped", "--data", "cars_onet8k"]
+    assert "--onet-only" in onet_shipped and "--steps 50000" in " ".join(onet_shipped)
     assert train[:3] == ["train", "--out", "stage3"] and "--resume" not in train
     flags = " ".join(train)
     for flag in ("--data cars_train", "--val cars_val", "--preset small", "--onet-mode pretrained",
+                 "--onet-checkpoint onet/model.safetensors", f"--init-checkpoint {STAGE1}",
                  "--loss-rigidity 3", "--loss-pose-noise 0.05", "--loss-separation-delta 0.3", "--seed 2"):  # fmt: skip
         assert flag in flags, flag
-    assert calibrate[:2] == ["calibrate", "stage3"]
+    assert all(c[-2:] == ["--threads", "2"] for c in (onet, onet_shipped, train))  # alone: every thread
+    assert calibrate[:4] == ["calibrate", "stage3", "--onet", "onet_shipped"]
+
+
+def test_from_scratch_the_onets_run_beside_stage_one(runs, tmp_path):
+    calls = kpn_calls(runs, tmp_path, stage1=None)
+    outs = [c[2] for c in calls[:4]]
+    assert sorted(outs[:3]) == ["onet", "onet_shipped", "stage1"] and outs[3] == "stage3"
+    assert calls[4][:2] == ["calibrate", "stage3"] and len(calls) == 5
+    assert outs.index("onet") < outs.index("onet_shipped")  # one after the other, beside stage 1
+    assert all(c[-2:] == ["--threads", "1"] for c in calls[:3])  # a thread each
+    assert calls[3][-2:] == ["--threads", "2"] and "--init-checkpoint stage1/model.safetensors" in " ".join(calls[3])
+
+
+def test_a_failed_stage_stops_the_one_beside_it(runs, tmp_path):
+    """The O-Net stage fails at once: stage 1 (a stand-in that would take 30 s) is sent SIGTERM,
+    nothing after them runs, and the script ends with the failure's status."""
+    extra = (
+        'if [ "$out" = stage1 ]; then trap \'echo "stopped stage1" >> {log}; kill $!; exit 143\' TERM; '
+        'sleep 30 & wait $!; fi\n'
+        '[ "$out" = onet ] && exit 1\n'
+    ).format(log=shlex.quote(str(tmp_path / "calls.txt")))
+    with pytest.raises(subprocess.CalledProcessError) as e:
+        kpn_calls(runs, tmp_path, stage1=None, extra=extra)
+    assert e.value.returncode == 1
+    lines = (tmp_path / "calls.txt").read_text().splitlines()
+    assert "stopped stage1" in lines and not any("stage3" in line or "onet_shipped" in line for line in lines)
+    assert not (runs / "stage1" / "done").exists() and not (runs / "onet" / "done").exists()
 
 
 def test_finished_steps_are_skipped_and_a_stopped_stage_resumes(runs, tmp_path):
