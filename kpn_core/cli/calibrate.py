@@ -30,9 +30,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, type=Path, help="the calibrated model file to write (must not exist)")
     p.add_argument("--crops-per-photo", type=int, default=24, help="random crops per negative photo (default: 24)")
     p.add_argument("--max-views", type=int, default=512, help="rendered views used (default: 512)")
-    p.add_argument("--onet", type=Path, default=None, metavar="FILE",
-                   help="put the O-Net of this model file into the copy (one of kpn train --onet-only, trained apart "
-                   "from MODEL's keypoint network) and fit the confidence to it; the info records it under onet_from")
+    p.add_argument("--onet", type=Path, default=None, metavar="ONET",
+                   help="put the O-Net of this model file or run into the copy (one of kpn train --onet-only, trained "
+                   "apart from MODEL's keypoint network) and fit the confidence to it; recorded under onet_from")
     p.add_argument("--retemplate", action="store_true", help="recompute the keypoint template even if the file has one")
     p.add_argument("--seed", type=int, default=0, help="seed of the photo crops")
     p.add_argument("--max-false-positive-rate", type=float, default=None, metavar="RATE",
