@@ -19,6 +19,10 @@ over the photos): the share inside the box, and the keypoints' range over the bo
 height. ``--renders DIR`` measures the same on a render set's views (each view's silhouette box,
 and the share on the silhouette itself), the reference for what "spread over the car" is when the
 model works: issue 14's "on the car and spread over it", in numbers.
+
+``flag_by_margin`` is the O-Net's flag on each photo framed with the margins of
+:data:`FLAG_MARGINS` around the car's box (0.3 is the crop policy's): a flag that changes with
+the framing is one the O-Net is guessing; ``flag_steady`` counts the photos whose flag does not.
 """
 
 from __future__ import annotations
@@ -49,6 +53,20 @@ def render_coverage(det: Detector, root: Path, max_views: int = 200) -> dict[str
     return {"views": len(rows), **{k: round(float(np.median([r[k] for r in rows])), 3) for k in rows[0]}}
 
 
+FLAG_MARGINS = (0.1, 0.2, 0.3, 0.4, 0.5)
+
+
+def flag_by_margin(det: Detector, cars: list[np.ndarray], entries: list[dict]) -> dict:
+    """Each photo's O-Net flag at every margin of FLAG_MARGINS (a string of 0/1), and how many keep one flag."""
+    flags = np.array([[p.flag for p in det(cars, crop=[framed_crop(e["box"], m) for e in entries])]
+                      for m in FLAG_MARGINS])  # (margins, photos)  # fmt: skip
+    return {
+        "margins": list(FLAG_MARGINS),
+        "flags": {e["file"]: "".join(map(str, flags[:, i])) for i, e in enumerate(entries)},
+        "flag_steady": int((flags == flags[:1]).all(axis=0).sum()),
+    }
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--models", nargs="+", type=Path, required=True, help="model files to compare")
@@ -77,6 +95,7 @@ def main() -> int:
                 "over_threshold": round(float(np.mean(conf >= det.confidence_threshold)), 3),
             }
         row["framed"]["flag_score"] = dict(zip([e["file"] for e in entries], framed["flag_score"], strict=True))
+        row["flag_by_margin"] = flag_by_margin(det, cars, entries)
         row["on_car"] = framed["on_car"]
         if args.renders is not None:
             row["on_car_renders"] = {"data": str(args.renders), **render_coverage(det, args.renders)}
