@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Reproduce kpn_core/models/default.safetensors (docs/models.md), then print its figures next to
-# the shipped file's: the data, three training stages, calibration and the evaluation table.
+# the shipped file's: the data, four training stages, calibration and the evaluation table.
 #
 #   make model                                   # = bash benchmarks/reproduce_default.sh runs/default
 #   bash benchmarks/reproduce_default.sh RUNS    # about 3 hours on 2 CPU cores, from car32-black
