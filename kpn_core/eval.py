@@ -110,6 +110,16 @@ def view_intrinsics(dataset: Dataset, view_id: str, size: int | None) -> np.ndar
     return scale_intrinsics(view.K, size / w, size / h)
 
 
+def median_intrinsics(dataset: Dataset, size: int | None) -> np.ndarray:
+    """(3, 3) float64 intrinsics of a dataset's views at the network's S x S input, the median over views.
+
+    The lens a model trained on ``dataset`` judges distance under: training takes the network's
+    depths in each view's own camera (recorded as a model file's ``intrinsics``, read by
+    :func:`kpn_core.predict.default_model_intrinsics`).
+    """
+    return np.median(np.stack([view_intrinsics(dataset, v, size) for v in dataset.views]), axis=0)
+
+
 class _Views(TorchDataset):
     """Views of a dataset as network inputs: (3, S, S) image and (3, 3) K per item."""
 

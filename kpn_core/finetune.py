@@ -17,10 +17,10 @@ labels can and cannot supervise taken into account:
   them to the camera's images rather than relearning them.
 
 The loss weights are the base model's own (from its stored training config), so a
-model fine-tunes with the objective it was trained with. The fine-tuned model file
-records the fine-tuning camera at the network's size as its ``intrinsics``
-(:func:`camera_at_network_size`): training reads the network's depths in each view's own camera,
-so the ``Detector`` must move them to another lens from that camera's, not the renderer's.
+model fine-tunes with the objective it was trained with. Like every trained model file, the
+fine-tuned one records its training camera at the network's size as its ``intrinsics``
+(kpn_core.train): training reads the network's depths in each view's own camera, so the
+``Detector`` must move them to another lens from that camera's, not the renderer's.
 """
 from __future__ import annotations
 
@@ -29,8 +29,6 @@ import logging
 import os
 import tempfile
 from pathlib import Path
-
-import numpy as np
 
 from .checkpoint import read_header
 from .config import TrainConfig, from_dict
@@ -128,9 +126,6 @@ def finetune(
         log.info("%s holds %s data, not SfM labels: fine-tuning on it all the same", real_dir, data.meta["source"])
     if not data.pairs:
         raise ValueError(f"{real_dir}: the dataset has no pairs to fine-tune on")
-    # The Detector moves the network's depths to another lens from the fine-tuning camera's.
-    camera = np.round(camera_at_network_size(data, cfg.model.image_size), 6).tolist()
-    train_kwargs = {**train_kwargs, "model_info": {"intrinsics": camera}}
     if cfg.onet_mode != "joint":  # frozen or no O-Net: the SfM frames as they are
         return train(cfg, real_dir, out_dir, val_dir=val_dir, **train_kwargs)
     from .voted_frame import voted_flag_accuracy, write_voted_dataset
@@ -142,18 +137,6 @@ def finetune(
         log.info("the base O-Net agrees with its sequences' voted fronts on %.1f%% of the views",
                  100 * voted_flag_accuracy(votes))
         return train(cfg, Path(tmp) / "data", out_dir, val_dir=val_dir, **train_kwargs)
-
-
-def camera_at_network_size(dataset, size: int) -> np.ndarray:
-    """(3, 3) intrinsics of a dataset's views at the network's S x S input, the median over views.
-
-    Training takes the network's depths in each view's own camera; a model fine-tuned on one
-    camera's views therefore judges distance under that camera's focal length, which is what a
-    model file's ``intrinsics`` says (kpn_core.predict.default_model_intrinsics).
-    """
-    from .eval import view_intrinsics
-
-    return np.median(np.stack([view_intrinsics(dataset, v, size) for v in dataset.views]), axis=0)
 
 
 def adapt_batchnorm(

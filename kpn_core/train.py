@@ -3,7 +3,7 @@
 One run lives in a directory ``RUN``::
 
     RUN/config.json         the resolved TrainConfig
-    RUN/model.safetensors   latest weights; info = {train_config, step, val, ...}
+    RUN/model.safetensors   latest weights; info = {train_config, step, val, category, intrinsics, ...}
     RUN/state.pt            weights + optimizer + step + RNG states, for --resume
     RUN/log.csv             one row per logged step (losses, throughput, validation)
     RUN/tb/                 TensorBoard events, when tensorboard is installed
@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 import torch.distributed as dist
 from torch import nn
@@ -39,6 +40,7 @@ from .config import TrainConfig, model_config_for, preset, to_dict, validate_con
 from .data import PairBatchSampler, PairDataset, to_device
 from .distributed import Dist, any_process, init_distributed
 from .errors import ignore_stop_signals, stop_between_steps
+from .eval import median_intrinsics
 from .files import OutputLock
 from .hardware import autocast_dtype, resolve_device
 from .metrics import onet_flag_accuracy, rotation_errors_deg, summarize_errors
@@ -199,6 +201,9 @@ def _train(
             f"{data_dir} has {', '.join(f'{k} {data_facts[k]!r}' for k in diff)}: resume with the run's own dataset"
         )
     val_data = PairDataset(val_dir, size=cfg.model.image_size) if val_dir is not None else None
+    # what the model is of and the lens it judges distance under (the Detector moves its depths from this one)
+    data_info = {"category": data_facts["category"],
+                 "intrinsics": np.round(median_intrinsics(train_data.data, cfg.model.image_size), 6).tolist()}
 
     model, optimizer = _build_model(cfg, dev)
     start_step, elapsed0, val_history = 0, 0.0, []
@@ -255,7 +260,7 @@ def _train(
                  "onet_accuracy_ema": float(onet_acc_ema)}  # fmt: skip
         save_run_state(run, model, optimizer, step, extra)
         info = {"train_config": to_dict(cfg), "step": step, "val": val_history[-1] if val_history else None,
-                "world_size": ddp.world_size, "data": str(data_dir), **model_info}  # fmt: skip
+                "world_size": ddp.world_size, "data": str(data_dir), **data_info, **model_info}  # fmt: skip
         if step == cfg.steps and train_data.canonical and (not cfg.onet_only or cfg.init_checkpoint):
             # the finished model's keypoint template, for object poses from one view (kpn_core.object_pose);
             # an O-Net-only stage keeps its start's keypoint network, whose template this is

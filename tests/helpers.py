@@ -54,11 +54,12 @@ def tiny_config(**kw) -> TrainConfig:
 
 
 def write_tiny_dataset(
-    out: Path, landmarks: int = 4, objects: int = 3, views: int = 4, size: int = 16, seed: int = 0
+    out: Path, landmarks: int = 4, objects: int = 3, views: int = 4, size: int = 16, seed: int = 0,
+    fov_deg: float = 20.0,
 ) -> Path:
     """A real kpn dataset with noise images: enough for the mechanics, not for learning."""
     rng = np.random.default_rng(seed)
-    K = intrinsics_from_fov(20.0, size, size).numpy()
+    K = intrinsics_from_fov(fov_deg, size, size).numpy()
     meta = {
         "image_size": [size, size],
         "category": "test",

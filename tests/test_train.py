@@ -25,7 +25,9 @@ from kpn_core.cli import main as kpn_main
 from kpn_core.cli.train import ALIASES, DERIVED, flag_name, resolve_config
 from kpn_core.config import LossConfig, ModelConfig, TrainConfig, from_dict, preset, to_dict, validate_config
 from kpn_core.data import PairBatchSampler, PairDataset
+from kpn_core.geometry import intrinsics_from_fov
 from kpn_core.metrics import onet_flag_accuracy, rotation_errors_deg, summarize_errors
+from kpn_core.predict import Detector
 from kpn_core.run_files import read_run_config
 from kpn_core.train import train
 from kpn_core.train_log import loss_names
@@ -131,6 +133,19 @@ def test_run_files_and_model_info(tiny, tmp_path):
     assert rows[0].startswith("step,epoch,elapsed_s,images_per_s,loss,pose,consistency")
     assert [r.split(",")[0] for r in rows[1:]] == ["0", "4", "6"]
     assert not list(run.glob(".*.tmp*"))  # atomic writes leave no temporaries
+
+
+def test_model_file_records_its_category_and_the_lens_it_was_trained_under(tmp_path):
+    """Training reads the network's depths in each view's camera, so a model trained through a 35-degree lens
+    judges distance under that lens: the Detector must move depths from it (not from the renderer's 20)."""
+    data = write_tiny_dataset(tmp_path / "wide", fov_deg=35.0, size=32)
+    train(tiny_config(steps=2), data, tmp_path / "run", progress=False, threads=1)
+    _, info = load_model(tmp_path / "run")
+    assert info["category"] == "test"
+    size = tiny_config().model.image_size  # 16: the stored 32 px views' lens at the network's input
+    np.testing.assert_allclose(Detector.from_checkpoint(tmp_path / "run").K_model,
+                               intrinsics_from_fov(35.0, size, size).numpy(), atol=1e-5)
+    assert not np.allclose(intrinsics_from_fov(35.0, size, size).numpy(), intrinsics_from_fov(20.0, size, size).numpy())
 
 
 def test_log_columns_follow_the_objective():
