@@ -119,9 +119,16 @@ stage stage3 --data cars_train "${NET[@]}" --loss-pose 1.0 --onet-kind classifie
     --onet-checkpoint onet/model.safetensors --init-checkpoint "$STAGE1" \
     --steps 12000 --lr 5e-4 --lr-schedule cosine --lr-decay-start 6000 --lr-min-ratio 0.05 \
     --loss-pose-noise 0.05 --loss-rigidity 3 --loss-separation-delta 0.3 --val-every 1000 --seed 2
+# the model card in one line, stored in the file (kpn calibrate --note)
+NOTE="shipped default (issues 9, 14): benchmarks/reproduce_default.sh (make model): the strided keypoint "
+NOTE+="network of car64-strided-points.safetensors, trained 12,000 more steps against a classifier O-Net "
+NOTE+="trained alone on 4,000 other procedural cars, frozen, with a 3D consistency term (weight 3), pose "
+NOTE+="noise 0.05 and separation threshold 0.3; shipped with another classifier O-Net, trained alone for "
+NOTE+="50,000 steps on 8,000 other cars (onet_from); procedural cars on random real photographs, 64 px "
+NOTE+="(docs/models.md)"
 [ -f default.safetensors ] || { step "calibrate"; "$KPN" calibrate stage3 --onet onet_shipped --data cars_val \
     --negatives pool/train --check-data cars_check --check-negatives pool/heldout --max-false-positive-rate 0.03 \
-    --out default.safetensors; }
+    --note "$NOTE" --out default.safetensors; }
 step "evaluate: this run's model against the shipped one"
 "$PY" "$ROOT/benchmarks/eval_table.py" --models default.safetensors "$ROOT/kpn_core/models/default.safetensors" \
     --sets eval14 --out eval

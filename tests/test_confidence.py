@@ -239,6 +239,7 @@ def test_cli_calibrates_and_checks_on_other_views(tmp_path, capsys):
     assert held["threshold"] == report["threshold"] and 0.0 <= held["auroc"] <= 1.0
     assert held["photo_crops"] == report["photo_crops"]  # same photos, other crops (seed + 1)
     model, info = load_model(out)
+    assert "note" not in info
     again = held_out_check(model, info, other, builtin_background_files(), crops_per_photo=2)
     assert again["views"] == 12  # the other dataset: 3 objects x 4 views
     assert kpn_main(args) == 2 and "exists" in capsys.readouterr().err  # a model file is never overwritten
@@ -247,6 +248,9 @@ def test_cli_calibrates_and_checks_on_other_views(tmp_path, capsys):
     assert kpn_main([*budget, "--max-false-positive-rate", "0"]) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["crops_over_threshold"] == 0.0 and report["threshold_rule"] == "false-positive rate <= 0"
+    noted = tmp_path / "noted.safetensors"
+    assert kpn_main([*args[:5], str(noted), *args[6:], "--note", "test cars: a tiny run"]) == 0
+    assert load_model(noted)[1]["note"] == "test cars: a tiny run"
     bad = ["calibrate", str(base), "--data", str(data), "--out", str(tmp_path / "bad")]
     assert kpn_main([*bad, "--max-false-positive-rate", "1.5"]) == 2
     assert "--max-false-positive-rate" in capsys.readouterr().err

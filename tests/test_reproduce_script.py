@@ -14,6 +14,8 @@ from pathlib import Path
 
 import pytest
 
+from kpn_core.checkpoint import read_header
+
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "benchmarks" / "reproduce_default.sh"
 STAGE1 = ROOT / "kpn_core" / "models" / "car64-strided-points.safetensors"
@@ -66,6 +68,10 @@ def test_a_new_stage_gets_the_recipe(runs, tmp_path):
         assert flag in flags, flag
     assert all(c[-2:] == ["--threads", "2"] for c in (onet, onet_shipped, train))  # alone: every thread
     assert calibrate[:4] == ["calibrate", "stage3", "--onet", "onet_shipped"]
+    # the script's file gets the shipped file's card line (the stand-in logs it split at its spaces)
+    assert f"--note {read_header(ROOT / 'kpn_core' / 'models' / 'default.safetensors')[1]['note']} --out" in " ".join(
+        calibrate
+    )
 
 
 def test_from_scratch_the_onets_run_beside_stage_one(runs, tmp_path):

@@ -33,6 +33,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--onet", type=Path, default=None, metavar="ONET",
                    help="put the O-Net of this model file or run into the copy (one of kpn train --onet-only, trained "
                    "apart from MODEL's keypoint network) and fit the confidence to it; recorded under onet_from")
+    p.add_argument("--note", default=None, metavar="TEXT",
+                   help="what the model is and how it was made, for whoever loads the file: stored in its info as "
+                   "note (a shipped model's card in one line)")
     p.add_argument("--retemplate", action="store_true", help="recompute the keypoint template even if the file has one")
     p.add_argument("--seed", type=int, default=0, help="seed of the photo crops")
     p.add_argument("--max-false-positive-rate", type=float, default=None, metavar="RATE",
@@ -73,7 +76,7 @@ def run(args: argparse.Namespace) -> int:
         seed=args.seed,
         max_false_positive_rate=rate,
     )
-    path = save_model(out, model, result.info)
+    path = save_model(out, model, {**result.info, **({"note": args.note} if args.note else {})})
     report = {"model": str(path), **result.report}
     if args.check_data:
         from ..calibrate import held_out_check
