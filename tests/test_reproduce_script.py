@@ -56,7 +56,7 @@ def runs(tmp_path: Path) -> Path:
 
 
 def test_a_new_stage_gets_the_recipe(runs, tmp_path):
-    onet, onet_shipped, train, stage5, calibrate = kpn_calls(runs, tmp_path)
+    onet, onet_shipped, train, stage5, stage6, calibrate = kpn_calls(runs, tmp_path)
     assert onet[:3] == ["train", "--out", "onet"] and "--onet-only" in onet and "--init-checkpoint" not in onet
     assert onet_shipped[:5] == ["train", "--out", "onet_shipped", "--data", "cars_onet8k"]
     assert "--onet-only" in onet_shipped and "--steps 50000" in " ".join(onet_shipped)
@@ -66,13 +66,15 @@ def test_a_new_stage_gets_the_recipe(runs, tmp_path):
                  "--onet-checkpoint onet/model.safetensors", f"--init-checkpoint {STAGE1}",
                  "--loss-rigidity 3", "--loss-pose-noise 0.05", "--loss-separation-delta 0.3", "--seed 2"):  # fmt: skip
         assert flag in flags, flag
-    assert stage5[:3] == ["train", "--out", "stage5"]
-    flags = " ".join(stage5)  # stage 3 trained on against the shipped O-Net, at half the learning rate
-    for flag in ("--data cars_train", "--onet-mode pretrained", "--onet-checkpoint onet_shipped/model.safetensors",
-                 "--init-checkpoint stage3/model.safetensors", "--lr 2.5e-4", "--loss-rigidity 3", "--seed 5"):
-        assert flag in flags, flag
-    assert all(c[-2:] == ["--threads", "2"] for c in (onet, onet_shipped, train, stage5))  # alone: every thread
-    assert calibrate[:4] == ["calibrate", "stage5", "--onet", "onet_shipped"]
+    for call, start, seed in ((stage5, "stage3", 5), (stage6, "stage5", 6)):  # trained on twice, at half the rate
+        assert call[:3] == ["train", "--out", f"stage{seed}"]
+        flags = " ".join(call)
+        for flag in ("--data cars_train", "--onet-mode pretrained", "--onet-checkpoint onet_shipped/model.safetensors",
+                     f"--init-checkpoint {start}/model.safetensors", "--lr 2.5e-4", "--loss-rigidity 3",
+                     f"--seed {seed}"):  # fmt: skip
+            assert flag in flags, flag
+    assert all(c[-2:] == ["--threads", "2"] for c in (onet, onet_shipped, train, stage5, stage6))  # alone: every thread
+    assert calibrate[:4] == ["calibrate", "stage6", "--onet", "onet_shipped"]
     # the script's file gets the shipped file's card line (the stand-in logs it split at its spaces)
     assert f"--note {read_header(ROOT / 'kpn_core' / 'models' / 'default.safetensors')[1]['note']} --out" in " ".join(
         calibrate
@@ -81,13 +83,13 @@ def test_a_new_stage_gets_the_recipe(runs, tmp_path):
 
 def test_from_scratch_the_onets_run_beside_stage_one(runs, tmp_path):
     calls = kpn_calls(runs, tmp_path, stage1=None)
-    outs = [c[2] for c in calls[:5]]
-    assert sorted(outs[:3]) == ["onet", "onet_shipped", "stage1"] and outs[3:] == ["stage3", "stage5"]
-    assert calls[5][:2] == ["calibrate", "stage5"] and len(calls) == 6
+    outs = [c[2] for c in calls[:6]]
+    assert sorted(outs[:3]) == ["onet", "onet_shipped", "stage1"] and outs[3:] == ["stage3", "stage5", "stage6"]
+    assert calls[6][:2] == ["calibrate", "stage6"] and len(calls) == 7
     assert outs.index("onet") < outs.index("onet_shipped")  # one after the other, beside stage 1
     assert all(c[-2:] == ["--threads", "1"] for c in calls[:3])  # a thread each
     assert calls[3][-2:] == ["--threads", "2"] and "--init-checkpoint stage1/model.safetensors" in " ".join(calls[3])
-    assert calls[4][-2:] == ["--threads", "2"]
+    assert calls[4][-2:] == calls[5][-2:] == ["--threads", "2"]
 
 
 def test_a_failed_stage_stops_the_one_beside_it(runs, tmp_path):
@@ -102,7 +104,7 @@ def test_a_failed_stage_stops_the_one_beside_it(runs, tmp_path):
         kpn_calls(runs, tmp_path, stage1=None, extra=extra)
     assert e.value.returncode == 1
     lines = (tmp_path / "calls.txt").read_text().splitlines()
-    later = ("stage3", "stage5", "onet_shipped")
+    later = ("stage3", "stage5", "stage6", "onet_shipped")
     assert "stopped stage1" in lines and not any(s in line for line in lines for s in later)
     assert not (runs / "stage1" / "done").exists() and not (runs / "onet" / "done").exists()
 
@@ -110,12 +112,12 @@ def test_a_failed_stage_stops_the_one_beside_it(runs, tmp_path):
 def test_finished_steps_are_skipped_and_a_stopped_stage_resumes(runs, tmp_path):
     kpn_calls(runs, tmp_path)
     assert kpn_calls(runs, tmp_path) == []  # everything done
-    (runs / "stage5" / "done").unlink()
-    (runs / "stage5" / "config.json").write_text("{}")
+    (runs / "stage6" / "done").unlink()
+    (runs / "stage6" / "config.json").write_text("{}")
     (runs / "default.safetensors").unlink()
     train, calibrate = kpn_calls(runs, tmp_path)
-    assert train == ["train", "--out", "stage5", "--resume", "--threads", "2"]  # the run knows its data
-    assert calibrate[:2] == ["calibrate", "stage5"]
+    assert train == ["train", "--out", "stage6", "--resume", "--threads", "2"]  # the run knows its data
+    assert calibrate[:2] == ["calibrate", "stage6"]
 
 
 def test_a_stage_done_by_another_recipe_is_refused(runs, tmp_path):
