@@ -12,8 +12,8 @@
 # network of stage 1 trained on against that O-Net, frozen, with a 3D consistency term, half the
 # pose noise and keypoints further apart (12,000 steps); 4. the O-Net that ships, trained alone on
 # 8,000 other cars (50,000 steps); 5. stage 3 trained on at half the learning rate against stage 4's
-# O-Net, frozen (12,000 steps); 6. stage 5 trained on the same way (12,000 steps); then
-# `kpn calibrate` fits the confidence to stage 6's keypoint network and stage 4's O-Net (recorded
+# O-Net, frozen (12,000 steps); 6, 7, 8. each stage trained on the same way (12,000 steps each); then
+# `kpn calibrate` fits the confidence to stage 8's keypoint network and stage 4's O-Net (recorded
 # as its onet_from). The O-Net stages never run the keypoint network, so from car32-black they run
 # beside stage 1, a thread each (docs/models.md); with STAGE1 given,
 # every stage runs alone on THREADS threads. Every step whose output exists is skipped and a stage
@@ -121,22 +121,22 @@ stage stage3 --data cars_train "${NET[@]}" --loss-pose 1.0 --onet-kind classifie
     --onet-checkpoint onet/model.safetensors --init-checkpoint "$STAGE1" \
     --steps 12000 --lr 5e-4 --lr-schedule cosine --lr-decay-start 6000 --lr-min-ratio 0.05 \
     --loss-pose-noise 0.05 --loss-rigidity 3 --loss-separation-delta 0.3 --val-every 1000 --seed 2
-stage stage5 --data cars_train "${NET[@]}" --loss-pose 1.0 --onet-kind classifier --onet-mode pretrained \
-    --onet-checkpoint onet_shipped/model.safetensors --init-checkpoint stage3/model.safetensors \
-    --steps 12000 --lr 2.5e-4 --lr-schedule cosine --lr-decay-start 3000 --lr-min-ratio 0.05 \
-    --loss-pose-noise 0.05 --loss-rigidity 3 --loss-separation-delta 0.3 --val-every 1000 --seed 5
-stage stage6 --data cars_train "${NET[@]}" --loss-pose 1.0 --onet-kind classifier --onet-mode pretrained \
-    --onet-checkpoint onet_shipped/model.safetensors --init-checkpoint stage5/model.safetensors \
-    --steps 12000 --lr 2.5e-4 --lr-schedule cosine --lr-decay-start 3000 --lr-min-ratio 0.05 \
-    --loss-pose-noise 0.05 --loss-rigidity 3 --loss-separation-delta 0.3 --val-every 1000 --seed 6
+START=stage3
+for s in 5 6 7 8; do  # stage 3 trained on four times at half the rate, each stage from the one before
+    stage "stage$s" --data cars_train "${NET[@]}" --loss-pose 1.0 --onet-kind classifier --onet-mode pretrained \
+        --onet-checkpoint onet_shipped/model.safetensors --init-checkpoint "$START/model.safetensors" \
+        --steps 12000 --lr 2.5e-4 --lr-schedule cosine --lr-decay-start 3000 --lr-min-ratio 0.05 \
+        --loss-pose-noise 0.05 --loss-rigidity 3 --loss-separation-delta 0.3 --val-every 1000 --seed "$s"
+    START=stage$s
+done
 # the model card in one line, stored in the file (kpn calibrate --note)
 NOTE="shipped default (issues 9, 14): benchmarks/reproduce_default.sh (make model): the strided keypoint "
 NOTE+="network of car64-strided-points.safetensors, trained 12,000 more steps against a classifier O-Net "
 NOTE+="trained alone on 4,000 other procedural cars, frozen, with a 3D consistency term (weight 3), pose "
-NOTE+="noise 0.05 and separation threshold 0.3, then twice 12,000 more at half the learning rate against "
+NOTE+="noise 0.05 and separation threshold 0.3, then four times 12,000 more at half the learning rate against "
 NOTE+="another classifier O-Net, trained alone for 50,000 steps on 8,000 other cars (onet_from), which it "
 NOTE+="ships with; procedural cars on random real photographs, 64 px (docs/models.md)"
-[ -f default.safetensors ] || { step "calibrate"; "$KPN" calibrate stage6 --onet onet_shipped --data cars_val \
+[ -f default.safetensors ] || { step "calibrate"; "$KPN" calibrate "$START" --onet onet_shipped --data cars_val \
     --negatives pool/train --check-data cars_check --check-negatives pool/heldout --max-false-positive-rate 0.03 \
     --note "$NOTE" --out default.safetensors; }
 step "evaluate: this run's model against the shipped one"

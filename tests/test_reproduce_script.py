@@ -56,7 +56,7 @@ def runs(tmp_path: Path) -> Path:
 
 
 def test_a_new_stage_gets_the_recipe(runs, tmp_path):
-    onet, onet_shipped, train, stage5, stage6, calibrate = kpn_calls(runs, tmp_path)
+    onet, onet_shipped, train, *later, calibrate = kpn_calls(runs, tmp_path)
     assert onet[:3] == ["train", "--out", "onet"] and "--onet-only" in onet and "--init-checkpoint" not in onet
     assert onet_shipped[:5] == ["train", "--out", "onet_shipped", "--data", "cars_onet8k"]
     assert "--onet-only" in onet_shipped and "--steps 50000" in " ".join(onet_shipped)
@@ -66,15 +66,16 @@ def test_a_new_stage_gets_the_recipe(runs, tmp_path):
                  "--onet-checkpoint onet/model.safetensors", f"--init-checkpoint {STAGE1}",
                  "--loss-rigidity 3", "--loss-pose-noise 0.05", "--loss-separation-delta 0.3", "--seed 2"):  # fmt: skip
         assert flag in flags, flag
-    for call, start, seed in ((stage5, "stage3", 5), (stage6, "stage5", 6)):  # trained on twice, at half the rate
+    assert len(later) == 4
+    for call, start, seed in zip(later, ("stage3", "stage5", "stage6", "stage7"), (5, 6, 7, 8)):  # at half the rate
         assert call[:3] == ["train", "--out", f"stage{seed}"]
         flags = " ".join(call)
         for flag in ("--data cars_train", "--onet-mode pretrained", "--onet-checkpoint onet_shipped/model.safetensors",
                      f"--init-checkpoint {start}/model.safetensors", "--lr 2.5e-4", "--loss-rigidity 3",
                      f"--seed {seed}"):  # fmt: skip
             assert flag in flags, flag
-    assert all(c[-2:] == ["--threads", "2"] for c in (onet, onet_shipped, train, stage5, stage6))  # alone: every thread
-    assert calibrate[:4] == ["calibrate", "stage6", "--onet", "onet_shipped"]
+    assert all(c[-2:] == ["--threads", "2"] for c in (onet, onet_shipped, train, *later))  # alone: every thread
+    assert calibrate[:4] == ["calibrate", "stage8", "--onet", "onet_shipped"]
     # the script's file gets the shipped file's card line (the stand-in logs it split at its spaces)
     assert f"--note {read_header(ROOT / 'kpn_core' / 'models' / 'default.safetensors')[1]['note']} --out" in " ".join(
         calibrate
@@ -83,13 +84,14 @@ def test_a_new_stage_gets_the_recipe(runs, tmp_path):
 
 def test_from_scratch_the_onets_run_beside_stage_one(runs, tmp_path):
     calls = kpn_calls(runs, tmp_path, stage1=None)
-    outs = [c[2] for c in calls[:6]]
-    assert sorted(outs[:3]) == ["onet", "onet_shipped", "stage1"] and outs[3:] == ["stage3", "stage5", "stage6"]
-    assert calls[6][:2] == ["calibrate", "stage6"] and len(calls) == 7
+    outs = [c[2] for c in calls[:8]]
+    assert sorted(outs[:3]) == ["onet", "onet_shipped", "stage1"]
+    assert outs[3:] == ["stage3", "stage5", "stage6", "stage7", "stage8"]
+    assert calls[8][:2] == ["calibrate", "stage8"] and len(calls) == 9
     assert outs.index("onet") < outs.index("onet_shipped")  # one after the other, beside stage 1
     assert all(c[-2:] == ["--threads", "1"] for c in calls[:3])  # a thread each
     assert calls[3][-2:] == ["--threads", "2"] and "--init-checkpoint stage1/model.safetensors" in " ".join(calls[3])
-    assert calls[4][-2:] == calls[5][-2:] == ["--threads", "2"]
+    assert all(c[-2:] == ["--threads", "2"] for c in calls[4:8])
 
 
 def test_a_failed_stage_stops_the_one_beside_it(runs, tmp_path):
@@ -104,7 +106,7 @@ def test_a_failed_stage_stops_the_one_beside_it(runs, tmp_path):
         kpn_calls(runs, tmp_path, stage1=None, extra=extra)
     assert e.value.returncode == 1
     lines = (tmp_path / "calls.txt").read_text().splitlines()
-    later = ("stage3", "stage5", "stage6", "onet_shipped")
+    later = ("stage3", "stage5", "stage6", "stage7", "stage8", "onet_shipped")
     assert "stopped stage1" in lines and not any(s in line for line in lines for s in later)
     assert not (runs / "stage1" / "done").exists() and not (runs / "onet" / "done").exists()
 
@@ -112,12 +114,12 @@ def test_a_failed_stage_stops_the_one_beside_it(runs, tmp_path):
 def test_finished_steps_are_skipped_and_a_stopped_stage_resumes(runs, tmp_path):
     kpn_calls(runs, tmp_path)
     assert kpn_calls(runs, tmp_path) == []  # everything done
-    (runs / "stage6" / "done").unlink()
-    (runs / "stage6" / "config.json").write_text("{}")
+    (runs / "stage8" / "done").unlink()
+    (runs / "stage8" / "config.json").write_text("{}")
     (runs / "default.safetensors").unlink()
     train, calibrate = kpn_calls(runs, tmp_path)
-    assert train == ["train", "--out", "stage6", "--resume", "--threads", "2"]  # the run knows its data
-    assert calibrate[:2] == ["calibrate", "stage6"]
+    assert train == ["train", "--out", "stage8", "--resume", "--threads", "2"]  # the run knows its data
+    assert calibrate[:2] == ["calibrate", "stage8"]
 
 
 def test_a_stage_done_by_another_recipe_is_refused(runs, tmp_path):
