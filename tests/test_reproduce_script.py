@@ -66,8 +66,8 @@ def test_a_new_stage_gets_the_recipe(runs, tmp_path):
                  "--onet-checkpoint onet/model.safetensors", f"--init-checkpoint {STAGE1}",
                  "--loss-rigidity 3", "--loss-pose-noise 0.05", "--loss-separation-delta 0.3", "--seed 2"):  # fmt: skip
         assert flag in flags, flag
-    assert len(later) == 4
-    for call, start, seed in zip(later, ("stage3", "stage5", "stage6", "stage7"), (5, 6, 7, 8)):  # at half the rate
+    starts = ("stage3", "stage5", "stage6", "stage7")  # trained on four times at half the rate, each from the last
+    for call, start, seed in zip(later, starts, (5, 6, 7, 8), strict=True):
         assert call[:3] == ["train", "--out", f"stage{seed}"]
         flags = " ".join(call)
         for flag in ("--data cars_train", "--onet-mode pretrained", "--onet-checkpoint onet_shipped/model.safetensors",
