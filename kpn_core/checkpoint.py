@@ -29,6 +29,9 @@ log = logging.getLogger(__name__)
 ONET_FIELDS = frozenset({"onet_kind", "onet_widths", "onet_channels"})
 
 MODEL_SUFFIX = ".safetensors"
+#: The model kpn_core ships (package data, docs/models.md): what ``kpn predict``, ``kpn eval``,
+#: ``kpn finetune``, the demo and the ROS node use when no model is named.
+SHIPPED_MODEL = Path(__file__).resolve().parent / "models" / ("default" + MODEL_SUFFIX)
 
 
 class CheckpointError(ValueError):

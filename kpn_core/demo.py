@@ -29,11 +29,10 @@ from pathlib import Path
 
 from . import logs
 from .car_photos import DEFAULT_CACHE as PHOTO_CACHE
+from .checkpoint import SHIPPED_MODEL
 from .files import write_json
 from .render import RenderConfig, render_dataset
 from .shapes import LANDMARK_NAMES
-
-SHIPPED_MODEL = Path(__file__).parent / "models" / "default.safetensors"
 
 logger = logging.getLogger(__name__)
 

@@ -17,11 +17,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import kpn_core
 from kpn_core import fast
+from kpn_core.checkpoint import SHIPPED_MODEL  # the default of ``model`` when it exists
 
-#: The model kpn_core ships (package data); the default of ``model`` when it exists.
-SHIPPED_MODEL = Path(kpn_core.__file__).resolve().parent / "models" / "default.safetensors"
 #: Inference paths of kpn_core.fast; ``auto`` picks the fastest one for the device.
 PRECISIONS: tuple[str, ...] = tuple(getattr(fast, "PRECISIONS", ("fp32",)))
 DEFAULT_PRECISION = "auto" if "auto" in PRECISIONS else "fp32"

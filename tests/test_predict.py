@@ -10,7 +10,7 @@ import pytest
 import torch
 from helpers import SMALL_SIZE, small_model
 
-from kpn_core.checkpoint import save_model
+from kpn_core.checkpoint import SHIPPED_MODEL, save_model
 from kpn_core.cli import main
 from kpn_core.config import DEFAULT_FOV_DEG
 from kpn_core.crops import (
@@ -370,6 +370,24 @@ def test_cli_predict_K_file(model_file, tmp_path, capsys):
     bad = tmp_path / "K.json"
     bad.write_text("[[1, 2], [3, 4]]")
     assert main(["predict", "--ckpt", str(model_file), str(img), "--K", str(bad)]) == 2
+
+
+def test_cli_predict_without_ckpt_uses_the_shipped_model(tmp_path, capsys):
+    img = tmp_path / "a.png"
+    cv2.imwrite(str(img), random_image(48, 64))
+    assert main(["predict", str(img), "--json", "-"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["model"] == str(SHIPPED_MODEL)
+    ref = Detector.from_checkpoint(SHIPPED_MODEL)(cv2.cvtColor(cv2.imread(str(img)), cv2.COLOR_BGR2RGB))
+    np.testing.assert_allclose(doc["predictions"][0]["uv"], ref.uv, atol=1e-4)
+
+
+def test_eval_and_finetune_default_to_the_shipped_model_too():
+    from kpn_core.cli import build_parser
+
+    parser = build_parser()
+    assert parser.parse_args(["eval", "--data", "d", "--out", "o"]).ckpt == str(SHIPPED_MODEL)
+    assert parser.parse_args(["finetune", "--real", "d", "--out", "o"]).ckpt == str(SHIPPED_MODEL)
 
 
 @pytest.mark.parametrize("precision, tol_px", [("fp32-fast", 1e-3), ("onnx", 1e-3), ("bf16", 0.5), ("auto", 0.5)])
