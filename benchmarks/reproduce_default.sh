@@ -21,6 +21,7 @@
 # same command again; a finished stage's `done` file holds its command, and a run folder made by
 # another recipe is refused rather than mixed in. Nothing outside RUNS is written.
 set -euo pipefail
+{  # read whole before any of it runs: bash reads a script as it goes, so an edit made during a run would shift it
 
 ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 case ${1:-} in
@@ -143,3 +144,5 @@ step "evaluate: this run's model against the shipped one"
 "$PY" "$ROOT/benchmarks/eval_table.py" --models default.safetensors "$ROOT/kpn_core/models/default.safetensors" \
     --sets eval14 --out eval
 step "done: $RUNS/default.safetensors"
+exit
+}

@@ -29,7 +29,9 @@ FAKE_KPN = (  # logs its arguments and makes the --out folder (train) or file (c
 )
 
 
-def kpn_calls(runs: Path, tmp_path: Path, stage1: Path | None = STAGE1, extra: str = "") -> list[list[str]]:
+def kpn_calls(
+    runs: Path, tmp_path: Path, stage1: Path | None = STAGE1, extra: str = "", script: Path = SCRIPT
+) -> list[list[str]]:
     """Run the script on ``runs`` (from the shipped stage 1 unless ``stage1`` is None) and return the
     argument lists it gave kpn; ``extra``: shell lines the stand-in runs first, with ``$out`` set."""
     log = tmp_path / "calls.txt"
@@ -40,19 +42,22 @@ def kpn_calls(runs: Path, tmp_path: Path, stage1: Path | None = STAGE1, extra: s
     env.pop("STAGE1", None)
     if stage1 is not None:
         env["STAGE1"] = str(stage1)
-    subprocess.run(["bash", str(SCRIPT), str(runs)], env=env, check=True, capture_output=True, text=True, timeout=60)
+    subprocess.run(["bash", str(script), str(runs)], env=env, check=True, capture_output=True, text=True, timeout=60)
     calls = [line.split() for line in log.read_text().splitlines()] if log.exists() else []
     log.unlink(missing_ok=True)
     return calls
 
 
-@pytest.fixture
-def runs(tmp_path: Path) -> Path:
+def data_ready(r: Path) -> Path:
     """A run folder whose data exist, so that only the training stages and calibration are left."""
-    r = tmp_path / "runs"
     for d in ("pool", "cars_train", "cars_val", "cars_check", "cars_onet", "cars_onet8k", "eval14"):
         (r / d).mkdir(parents=True)
     return r
+
+
+@pytest.fixture
+def runs(tmp_path: Path) -> Path:
+    return data_ready(tmp_path / "runs")
 
 
 def test_a_new_stage_gets_the_recipe(runs, tmp_path):
@@ -120,6 +125,22 @@ def test_finished_steps_are_skipped_and_a_stopped_stage_resumes(runs, tmp_path):
     train, calibrate = kpn_calls(runs, tmp_path)
     assert train == ["train", "--out", "stage8", "--resume", "--threads", "2"]  # the run knows its data
     assert calibrate[:2] == ["calibrate", "stage8"]
+
+
+def test_an_edit_to_the_script_during_a_run_changes_nothing_in_it(runs, tmp_path):
+    """bash reads a script as it goes; this one is a single brace group, read whole before it runs. A
+    copy of it gets a longer header comment, written in place, while its stage 3 trains: the
+    stages after it are those of a run left alone."""
+    expected = kpn_calls(data_ready(tmp_path / "runs_alone"), tmp_path)
+    copy = tmp_path / "checkout" / "benchmarks" / SCRIPT.name
+    copy.parent.mkdir(parents=True)
+    copy.write_text(SCRIPT.read_text())
+    edit = (  # `>` truncates the same file: the inode bash has open
+        f'[ "$out" = stage3 ] && {{ c=$(cat {shlex.quote(str(copy))}); '
+        f'printf "%s\\n" "$c" | sed "2s/^#/# (a comment made longer)/" > {shlex.quote(str(copy))}; }}\n'
+    )
+    assert kpn_calls(runs, tmp_path, extra=edit, script=copy) == expected
+    assert "(a comment made longer)" in copy.read_text().splitlines()[1]
 
 
 def test_a_stage_done_by_another_recipe_is_refused(runs, tmp_path):
