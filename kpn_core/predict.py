@@ -43,7 +43,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from .checkpoint import load_model
+from .checkpoint import SHIPPED_MODEL, load_model
 from .confidence import ConfidenceModel, output_features
 from .config import DEFAULT_FOV_DEG
 from .crops import (  # square_box_around: documented as kpn_core.predict.square_box_around (docs/usage.md)
@@ -224,13 +224,14 @@ class Detector:
     @classmethod
     def from_checkpoint(
         cls,
-        path: str | os.PathLike,
+        path: str | os.PathLike = SHIPPED_MODEL,
         device: str | torch.device = "cpu",
         precision: str = "auto",
         batch_size: int = 16,
         onet_mirror: bool = False,
     ) -> Detector:
-        """Load ``RUN/model``, ``RUN/model.safetensors`` or a run directory ``RUN``."""
+        """Load ``RUN/model``, ``RUN/model.safetensors`` or a run directory ``RUN`` (default: the shipped
+        car model, kpn_core/models/default.safetensors)."""
         model, info = load_model(path, device="cpu")
         return cls(model, info, device=device, precision=precision, batch_size=batch_size, onet_mirror=onet_mirror)
 

@@ -372,13 +372,13 @@ def test_cli_predict_K_file(model_file, tmp_path, capsys):
     assert main(["predict", "--ckpt", str(model_file), str(img), "--K", str(bad)]) == 2
 
 
-def test_cli_predict_without_ckpt_uses_the_shipped_model(tmp_path, capsys):
+def test_without_a_model_cli_and_detector_use_the_shipped_one(tmp_path, capsys):
     img = tmp_path / "a.png"
     cv2.imwrite(str(img), random_image(48, 64))
     assert main(["predict", str(img), "--json", "-"]) == 0
     doc = json.loads(capsys.readouterr().out)
     assert doc["model"] == str(SHIPPED_MODEL)
-    ref = Detector.from_checkpoint(SHIPPED_MODEL)(cv2.cvtColor(cv2.imread(str(img)), cv2.COLOR_BGR2RGB))
+    ref = Detector.from_checkpoint()(cv2.cvtColor(cv2.imread(str(img)), cv2.COLOR_BGR2RGB))  # the library's default
     np.testing.assert_allclose(doc["predictions"][0]["uv"], ref.uv, atol=1e-4)
 
 
