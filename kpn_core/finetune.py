@@ -64,7 +64,9 @@ def finetune_config(
             flags); ignored for a model without an O-Net.
         overrides: any other TrainConfig field (batch_size, precision, seed, ...).
     Returns:
-        the run's configuration, initialised from ``model_path``.
+        the run's configuration, initialised from ``model_path``: the base run's configuration with
+        the fields above, and its augmentation less the background compositing (real pairs have
+        their own backgrounds).
     """
     if onet not in ONET_MODES:
         raise ValueError(f"onet must be one of {', '.join(ONET_MODES)}, got {onet!r}")
@@ -88,6 +90,9 @@ def finetune_config(
         trainable=trainable,
         flag_switch_fraction=1.0 if onet == "vote" else 0.0,  # vote: the keypoint net gets the voted flags
         flag_switch_accuracy=None,
+        # real pairs have their own backgrounds: no photo is composited behind them (the base run's
+        # pool is a path of its own machine anyway); the camera-side augmentation stays
+        augment=dataclasses.replace(base.augment, backgrounds="none", background_prob=0.0),
         checkpoint_every=min(base.checkpoint_every, 250),
         val_every=min(base.val_every, 250),
         log_every=min(base.log_every, 25),

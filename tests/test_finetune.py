@@ -11,7 +11,7 @@ import torch
 from helpers import tiny_config, write_tiny_dataset
 from safetensors.torch import load_file
 
-from kpn_core.checkpoint import save_model
+from kpn_core.checkpoint import SHIPPED_MODEL, read_header, save_model
 from kpn_core.cli import main as kpn_main
 from kpn_core.config import ModelConfig, to_dict, validate_config
 from kpn_core.dataset import load_dataset
@@ -88,6 +88,21 @@ def test_finetuned_model_takes_the_fine_tuning_camera_as_its_own(base, tmp_path)
     expected[0, 2] = (K[0, 2] + 0.5) * size / w - 0.5  # pixel-centre convention (geometry.scale_intrinsics)
     expected[1, 2] = (K[1, 2] + 0.5) * size / h - 0.5
     np.testing.assert_allclose(Detector.from_checkpoint(result.model_path).K_model, expected, atol=1e-5)
+
+
+def test_the_shipped_model_finetunes_anywhere_without_its_background_pool(base, tmp_path, monkeypatch):
+    """The shipped model was trained compositing photos from its run's pool/train, a path relative to
+    where that run was: `kpn finetune` without --ckpt starts from it in any folder, composites nothing
+    behind real pairs, and keeps the camera-side augmentation."""
+    _, real = base
+    base_augment = read_header(SHIPPED_MODEL)[1]["train_config"]["augment"]
+    assert base_augment["backgrounds"] != "none"  # what failed: a folder that is not here
+    cfg = finetune_config(SHIPPED_MODEL)
+    assert not cfg.augment.composites and cfg.augment.jitter_prob == base_augment["jitter_prob"] > 0
+    monkeypatch.chdir(tmp_path)
+    rc = kpn_main(["finetune", "--real", str(real), "--out", "ft", "--steps", "2", "--batch", "2", "--workers", "0",
+                   "--onet", "frozen", "--threads", "1", "--no-progress"])  # fmt: skip
+    assert rc == 0 and (tmp_path / "ft" / "model.safetensors").is_file()
 
 
 def test_vote_trains_the_onet_on_voted_frames_and_leaves_nothing_behind(base, tmp_path):
