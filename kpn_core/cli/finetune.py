@@ -1,4 +1,4 @@
-"""``kpn finetune --real DATA --ckpt MODEL --out RUN``: adapt a model to a real camera."""
+"""``kpn finetune --real DATA [--ckpt MODEL] --out RUN``: adapt a model (default: the shipped one) to a camera."""
 from __future__ import annotations
 
 import argparse
