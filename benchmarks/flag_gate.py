@@ -19,7 +19,7 @@ from pathlib import Path
 import torch
 
 from kpn_core.calibrate import view_features
-from kpn_core.checkpoint import load_model
+from kpn_core.checkpoint import SHIPPED_MODEL, load_model
 from kpn_core.confidence import ConfidenceModel
 from kpn_core.dataset import load_dataset
 from kpn_core.fast import compile_for_inference
@@ -53,7 +53,7 @@ def gate_rows(model_path: Path, render_set: Path, floors: list[float], views: in
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--model", type=Path, default=Path("kpn_core/models/default.safetensors"))
+    ap.add_argument("--model", type=Path, default=SHIPPED_MODEL)
     ap.add_argument("--sets", type=Path, nargs="+", required=True, help="render dataset directories")
     ap.add_argument("--min-flag-score", type=float, nargs="+", default=[0.0, 0.7, 0.8, 0.9])
     ap.add_argument("--views", type=int, default=400, help="views per set, evenly spaced (default 400)")

@@ -44,7 +44,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from kpn_core.checkpoint import load_model
+from kpn_core.checkpoint import SHIPPED_MODEL, load_model
 from kpn_core.dataset import load_dataset
 from kpn_core.eval import at_view_focal, predict_views
 from kpn_core.fast import compile_for_inference
@@ -200,7 +200,7 @@ def error_parts(model_path: Path, render_set: Path, estimators: bool = False) ->
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--model", type=Path, default=Path("kpn_core/models/default.safetensors"))
+    p.add_argument("--model", type=Path, default=SHIPPED_MODEL)
     p.add_argument("--sets", type=Path, nargs="+", required=True, help="render sets in the canonical frame")
     p.add_argument("--estimators", action="store_true", help="also the rows of other pose estimators (slower)")
     args = p.parse_args()
