@@ -18,8 +18,8 @@
 # beside stage 1, a thread each (docs/models.md); with STAGE1 given,
 # every stage runs alone on THREADS threads. Every step whose output exists is skipped and a stage
 # that was stopped resumes, so after a stop (Ctrl-C stops every stage, each after saving) run the
-# same command again; a finished stage's `done` file holds its command, and a run folder made by
-# another recipe is refused rather than mixed in. Nothing outside RUNS is written.
+# same command again; a finished stage's `done` file holds its command (default.done the calibration's),
+# and a run folder made by another recipe is refused rather than mixed in. Nothing outside RUNS is written.
 set -euo pipefail
 {  # read whole before any of it runs: bash reads a script as it goes, so an edit made during a run would shift it
 
@@ -92,6 +92,22 @@ side_by_side() {  # wait for the background jobs PIDS...; a stop or a failure st
 NET=(--preset small --keypoints 12 --stride 2 --dilations 1,2,4,8,1,2,4,8 --augment-backgrounds pool/train
      --val cars_val --val-pairs 100 --workers 1)
 
+STAGES=(5 6 7 8)  # stage 3 trained on at half the rate, each stage from the one before
+LAST=stage${STAGES[-1]}  # what default.safetensors is calibrated from
+# the model card in one line, stored in the file (kpn calibrate --note)
+NOTE="shipped default (issues 9, 14): benchmarks/reproduce_default.sh (make model): the strided keypoint "
+NOTE+="network of car64-strided-points.safetensors, trained 12,000 more steps against a classifier O-Net "
+NOTE+="trained alone on 4,000 other procedural cars, frozen, with a 3D consistency term (weight 3), pose "
+NOTE+="noise 0.05 and separation threshold 0.3, then four times 12,000 more at half the learning rate against "
+NOTE+="another classifier O-Net, trained alone for 50,000 steps on 8,000 other cars (onet_from), which it "
+NOTE+="ships with; procedural cars on random real photographs, 64 px (docs/models.md)"
+CALIBRATE=(calibrate "$LAST" --onet onet_shipped --data cars_val --negatives pool/train --check-data cars_check
+           --check-negatives pool/heldout --max-false-positive-rate 0.03 --note "$NOTE" --out default.safetensors)
+if [ -f default.safetensors ] && [ "$(cat default.done 2>/dev/null)" != "${CALIBRATE[*]}" ]; then  # before hours of training
+    echo "reproduce_default.sh: $RUNS/default.safetensors was made by another recipe than this script's: use a new run folder" >&2
+    exit 2
+fi
+
 [ -d pool ] || { step "background pool"; "$KPN" backgrounds fetch --out pool; }
 render cars_train --models 300 --pairs-per-model 20 --seed 1 --backgrounds none --roll-deg -20 20
 render cars_val --models 30 --pairs-per-model 10 --seed 1001 --backgrounds pool/heldout
@@ -123,23 +139,14 @@ stage stage3 --data cars_train "${NET[@]}" --loss-pose 1.0 --onet-kind classifie
     --steps 12000 --lr 5e-4 --lr-schedule cosine --lr-decay-start 6000 --lr-min-ratio 0.05 \
     --loss-pose-noise 0.05 --loss-rigidity 3 --loss-separation-delta 0.3 --val-every 1000 --seed 2
 START=stage3
-for s in 5 6 7 8; do  # stage 3 trained on four times at half the rate, each stage from the one before
+for s in "${STAGES[@]}"; do
     stage "stage$s" --data cars_train "${NET[@]}" --loss-pose 1.0 --onet-kind classifier --onet-mode pretrained \
         --onet-checkpoint onet_shipped/model.safetensors --init-checkpoint "$START/model.safetensors" \
         --steps 12000 --lr 2.5e-4 --lr-schedule cosine --lr-decay-start 3000 --lr-min-ratio 0.05 \
         --loss-pose-noise 0.05 --loss-rigidity 3 --loss-separation-delta 0.3 --val-every 1000 --seed "$s"
     START=stage$s
 done
-# the model card in one line, stored in the file (kpn calibrate --note)
-NOTE="shipped default (issues 9, 14): benchmarks/reproduce_default.sh (make model): the strided keypoint "
-NOTE+="network of car64-strided-points.safetensors, trained 12,000 more steps against a classifier O-Net "
-NOTE+="trained alone on 4,000 other procedural cars, frozen, with a 3D consistency term (weight 3), pose "
-NOTE+="noise 0.05 and separation threshold 0.3, then four times 12,000 more at half the learning rate against "
-NOTE+="another classifier O-Net, trained alone for 50,000 steps on 8,000 other cars (onet_from), which it "
-NOTE+="ships with; procedural cars on random real photographs, 64 px (docs/models.md)"
-[ -f default.safetensors ] || { step "calibrate"; "$KPN" calibrate "$START" --onet onet_shipped --data cars_val \
-    --negatives pool/train --check-data cars_check --check-negatives pool/heldout --max-false-positive-rate 0.03 \
-    --note "$NOTE" --out default.safetensors; }
+[ -f default.safetensors ] || { step "calibrate"; "$KPN" "${CALIBRATE[@]}"; printf '%s\n' "${CALIBRATE[*]}" > default.done; }
 step "evaluate: this run's model against the shipped one"
 "$PY" "$ROOT/benchmarks/eval_table.py" --models default.safetensors "$ROOT/kpn_core/models/default.safetensors" \
     --sets eval14 --out eval

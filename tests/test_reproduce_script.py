@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 import shlex
+import shutil
 import subprocess
 from pathlib import Path
 
@@ -150,6 +151,24 @@ def test_a_stage_done_by_another_recipe_is_refused(runs, tmp_path):
         kpn_calls(runs, tmp_path)
     assert e.value.returncode == 2 and "onet was made by another recipe" in e.value.stderr
     assert not (tmp_path / "calls.txt").exists()  # nothing ran
+
+
+def test_a_model_calibrated_by_another_recipe_is_refused_before_any_training(runs, tmp_path):
+    """A folder an older recipe finished (its stages match, its calibrated file is another stage's)
+    is refused at once, not after hours of the stages it lacks."""
+    kpn_calls(runs, tmp_path)
+    assert (runs / "default.done").read_text().startswith("calibrate stage8 ")
+    for stage in ("stage7", "stage8"):  # the six-stage recipe had neither
+        shutil.rmtree(runs / stage)
+    for record in ("calibrate stage6 --onet onet_shipped\n", None):  # another stage's, and none at all
+        if record is None:
+            (runs / "default.done").unlink()
+        else:
+            (runs / "default.done").write_text(record)
+        with pytest.raises(subprocess.CalledProcessError) as e:
+            kpn_calls(runs, tmp_path)
+        assert e.value.returncode == 2 and "default.safetensors was made by another recipe" in e.value.stderr
+        assert not (tmp_path / "calls.txt").exists()  # nothing trained
 
 
 def test_the_two_default_files_get_two_labels():
