@@ -171,6 +171,14 @@ def test_a_model_calibrated_by_another_recipe_is_refused_before_any_training(run
         assert not (tmp_path / "calls.txt").exists()  # nothing trained
 
 
+def test_help_prints_the_header_and_an_unknown_option_is_refused(tmp_path):
+    run = subprocess.run(["bash", str(SCRIPT), "--help"], capture_output=True, text=True, timeout=30, cwd=tmp_path)
+    assert run.returncode == 0 and run.stdout.startswith("Reproduce kpn_core/models/default.safetensors")
+    assert "eight training stages" in run.stdout and "set -euo" not in run.stdout
+    bad = subprocess.run(["bash", str(SCRIPT), "--fast"], capture_output=True, text=True, timeout=30, cwd=tmp_path)
+    assert bad.returncode == 2 and "unknown option --fast" in bad.stderr and list(tmp_path.iterdir()) == []
+
+
 def test_the_two_default_files_get_two_labels():
     """The script's last step tables RUNS/default.safetensors against the shipped default.safetensors."""
     import importlib.util
