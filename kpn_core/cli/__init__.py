@@ -32,6 +32,14 @@ SUBCOMMANDS = ("render", "backgrounds", "train", "calibrate", "eval", "predict",
 USER_ERRORS = (DatasetError, CheckpointError, FileExistsError, FileNotFoundError, ValueError)
 
 
+def add_model_flag(p: argparse.ArgumentParser, what: str = "model file") -> None:
+    """``--ckpt``, defaulting to the shipped model (kpn_core.checkpoint.SHIPPED_MODEL)."""
+    from ..checkpoint import SHIPPED_MODEL
+
+    p.add_argument("--ckpt", default=str(SHIPPED_MODEL), help=f"{what}: RUN/model, RUN/model.safetensors or RUN "
+                   "(default: the shipped model, kpn_core/models/default.safetensors)")
+
+
 def add_inference_flags(p: argparse.ArgumentParser, precision: str, batch: int, what: str) -> None:
     """``--device``, ``--precision`` and ``--batch`` of the commands that run a model (eval, predict)."""
     from ..fast import PRECISIONS

@@ -5,11 +5,11 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from ..checkpoint import SHIPPED_MODEL, load_model, resolve_model_path
+from ..checkpoint import load_model, resolve_model_path
 from ..eval import evaluate
 from ..hardware import resolve_device
 from ..report import check_report_dir, write_report
-from . import add_inference_flags
+from . import add_inference_flags, add_model_flag
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -20,8 +20,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         "relative rotation by Procrustes and compare it with the true one. Writes REPORT/metrics.json, pairs.csv, "
         "errors_hist.png and keypoints_grid.png.",
     )
-    p.add_argument("--ckpt", default=str(SHIPPED_MODEL), help="model file: RUN/model, RUN/model.safetensors or RUN "
-                   "(default: the shipped model, kpn_core/models/default.safetensors)")
+    add_model_flag(p)
     p.add_argument("--data", required=True, help="test dataset directory (kpn dataset format)")
     p.add_argument("--out", required=True, metavar="REPORT", help="report directory")
     add_inference_flags(p, precision="fp32", batch=32, what="views")

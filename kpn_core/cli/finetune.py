@@ -4,9 +4,9 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from ..checkpoint import SHIPPED_MODEL
 from ..config import TRAINABLE
 from ..finetune import DEFAULT_LR, DEFAULT_ONET, DEFAULT_STEPS, DEFAULT_TRAINABLE, ONET_MODES
+from . import add_model_flag
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -28,8 +28,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         metavar="DATA",
         help="dataset of real labelled pairs (sfm-labels build --out)",
     )
-    p.add_argument("--ckpt", default=str(SHIPPED_MODEL), help="render-trained model: RUN/model, RUN/model.safetensors "
-                   "or RUN (default: the shipped model, kpn_core/models/default.safetensors)")
+    add_model_flag(p, "render-trained model")
     p.add_argument("--out", required=True, type=Path, help="run directory for the fine-tuned model")
     p.add_argument(
         "--val", type=Path, default=None, help="held-out real pairs: validation figure (step 0 = the base model)"

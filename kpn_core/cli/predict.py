@@ -14,12 +14,12 @@ from pathlib import Path
 
 import numpy as np
 
-from ..checkpoint import SHIPPED_MODEL, resolve_model_path
+from ..checkpoint import resolve_model_path
 from ..data import read_rgb
 from ..files import write_text
 from ..predict import Detector
 from ..viz import draw_points, save_png
-from . import add_inference_flags
+from . import add_inference_flags, add_model_flag
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -30,8 +30,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         "cut to a centred square (or --crop) and resized to the model; keypoints are reported in input pixels.",
     )
     p.add_argument("images", nargs="+", metavar="IMAGE", help="image files (PNG, JPEG, ...)")
-    p.add_argument("--ckpt", default=str(SHIPPED_MODEL), help="model file: RUN/model, RUN/model.safetensors or RUN "
-                   "(default: the shipped model, kpn_core/models/default.safetensors)")
+    add_model_flag(p)
     p.add_argument("--json", metavar="OUT", help="write all predictions to this JSON file ('-' for stdout)")
     p.add_argument(
         "--overlay", metavar="DIR", help="write each image with its keypoints drawn to DIR/<name>_keypoints.png"
