@@ -3,9 +3,9 @@
 # the shipped one's: the data, eight training stages, calibration and an evaluation table.
 #
 #   make model                                   # = bash benchmarks/reproduce_default.sh runs/default
-#   bash benchmarks/reproduce_default.sh RUNS    # about 5.3 hours on 2 CPU cores, from car32-black
+#   bash benchmarks/reproduce_default.sh RUNS    # about 6.3 hours on 2 CPU cores, from car32-black
 #   STAGE1=kpn_core/models/car64-strided-points.safetensors bash benchmarks/reproduce_default.sh RUNS
-#                                                # stage 1 as shipped: about 5.0 hours
+#                                                # stage 1 as shipped: about 5.6 hours
 #
 # Stages: 1. the strided keypoint network with a joint O-Net, from car32-black (18,000 steps);
 # 2. a classifier O-Net trained alone on 4,000 other procedural cars (20,000 steps); 3. the keypoint
