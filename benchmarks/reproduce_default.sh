@@ -6,6 +6,8 @@
 #   bash benchmarks/reproduce_default.sh RUNS    # about 6.3 hours on 2 CPU cores, from car32-black
 #   STAGE1=kpn_core/models/car64-strided-points.safetensors bash benchmarks/reproduce_default.sh RUNS
 #                                                # stage 1 as shipped: about 5.6 hours
+#   SUPERVISED=1 bash benchmarks/reproduce_default.sh RUNS
+#                                                # and the supervised baseline: about 3.2 hours more
 #
 # Stages: 1. the strided keypoint network with a joint O-Net, from car32-black (18,000 steps);
 # 2. a classifier O-Net trained alone on 4,000 other procedural cars (20,000 steps); 3. the keypoint
@@ -20,6 +22,9 @@
 # that was stopped resumes, so after a stop (Ctrl-C stops every stage, each after saving) run the
 # same command again; a finished stage's `done` file holds its command (default.done the calibration's),
 # and a run folder made by another recipe is refused rather than mixed in. Nothing outside RUNS is written.
+# With SUPERVISED set, the supervised baseline trained alike follows: stages 3 and 5 to 8 again, in
+# RUNS/supervised/, with --supervised (the 12 keypoints regressed to the renders' 12 landmarks, L2,
+# instead of the unsupervised losses) and every other flag the same; its stage 8 joins the table.
 set -euo pipefail
 {  # read whole before any of it runs: bash reads a script as it goes, so an edit made during a run would shift it
 
@@ -134,22 +139,32 @@ if [ -z "${STAGE1:-}" ]; then
 else
     onets
 fi
-stage stage3 --data cars_train "${NET[@]}" --loss-pose 1.0 --onet-kind classifier --onet-mode pretrained \
-    --onet-checkpoint onet/model.safetensors --init-checkpoint "$STAGE1" \
-    --steps 12000 --lr 5e-4 --lr-schedule cosine --lr-decay-start 6000 --lr-min-ratio 0.05 \
-    --loss-pose-noise 0.05 --loss-rigidity 3 --loss-separation-delta 0.3 --val-every 1000 --seed 2
-START=stage3
-for s in "${STAGES[@]}"; do
-    stage "stage$s" --data cars_train "${NET[@]}" --loss-pose 1.0 --onet-kind classifier --onet-mode pretrained \
-        --onet-checkpoint onet_shipped/model.safetensors --init-checkpoint "$START/model.safetensors" \
-        --steps 12000 --lr 2.5e-4 --lr-schedule cosine --lr-decay-start 3000 --lr-min-ratio 0.05 \
-        --loss-pose-noise 0.05 --loss-rigidity 3 --loss-separation-delta 0.3 --val-every 1000 --seed "$s"
-    START=stage$s
-done
+keypoint_stages() {  # PREFIX EXTRA...: stage 3 from stage 1, then stages 5 to 8 each from the one before, in PREFIX
+    local pre=$1 start s
+    shift
+    stage "${pre}stage3" --data cars_train "${NET[@]}" --loss-pose 1.0 --onet-kind classifier --onet-mode pretrained \
+        --onet-checkpoint onet/model.safetensors --init-checkpoint "$STAGE1" \
+        --steps 12000 --lr 5e-4 --lr-schedule cosine --lr-decay-start 6000 --lr-min-ratio 0.05 \
+        --loss-pose-noise 0.05 --loss-rigidity 3 --loss-separation-delta 0.3 --val-every 1000 --seed 2 "$@"
+    start=${pre}stage3
+    for s in "${STAGES[@]}"; do
+        stage "${pre}stage$s" --data cars_train "${NET[@]}" --loss-pose 1.0 --onet-kind classifier --onet-mode pretrained \
+            --onet-checkpoint onet_shipped/model.safetensors --init-checkpoint "$start/model.safetensors" \
+            --steps 12000 --lr 2.5e-4 --lr-schedule cosine --lr-decay-start 3000 --lr-min-ratio 0.05 \
+            --loss-pose-noise 0.05 --loss-rigidity 3 --loss-separation-delta 0.3 --val-every 1000 --seed "$s" "$@"
+        start=${pre}stage$s
+    done
+}
+keypoint_stages ""
 [ -f default.safetensors ] || { step "calibrate"; "$KPN" "${CALIBRATE[@]}"; printf '%s\n' "${CALIBRATE[*]}" > default.done; }
+BASELINE=()
+if [ -n "${SUPERVISED:-}" ]; then  # the same stages, the keypoints regressed to the landmarks instead
+    keypoint_stages supervised/ --supervised
+    BASELINE=("supervised/$LAST/model.safetensors")
+fi
 step "evaluate: this run's model against the shipped one"
 "$PY" "$ROOT/benchmarks/eval_table.py" --models default.safetensors "$ROOT/kpn_core/models/default.safetensors" \
-    --sets eval14 --out eval
+    "${BASELINE[@]}" --sets eval14 --out eval
 step "done: $RUNS/default.safetensors"
 exit
 }

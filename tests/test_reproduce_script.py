@@ -31,16 +31,22 @@ FAKE_KPN = (  # logs its arguments and makes the --out folder (train) or file (c
 
 
 def kpn_calls(
-    runs: Path, tmp_path: Path, stage1: Path | None = STAGE1, extra: str = "", script: Path = SCRIPT
+    runs: Path,
+    tmp_path: Path,
+    stage1: Path | None = STAGE1,
+    extra: str = "",
+    script: Path = SCRIPT,
+    env: dict[str, str] | None = None,
 ) -> list[list[str]]:
     """Run the script on ``runs`` (from the shipped stage 1 unless ``stage1`` is None) and return the
-    argument lists it gave kpn; ``extra``: shell lines the stand-in runs first, with ``$out`` set."""
+    argument lists it gave kpn; ``extra``: shell lines the stand-in runs first, with ``$out`` set;
+    ``env``: more environment (the script's own variables are cleared otherwise)."""
     log = tmp_path / "calls.txt"
     fake = tmp_path / "kpn"
     fake.write_text(FAKE_KPN.format(log=shlex.quote(str(log)), extra=extra))
     fake.chmod(0o755)
-    env = {**os.environ, "KPN": str(fake), "PY": "true"}
-    env.pop("STAGE1", None)
+    env = {**{k: v for k, v in os.environ.items() if k not in ("STAGE1", "SUPERVISED")}, **(env or {})}
+    env.update(KPN=str(fake), PY="true")
     if stage1 is not None:
         env["STAGE1"] = str(stage1)
     subprocess.run(["bash", str(script), str(runs)], env=env, check=True, capture_output=True, text=True, timeout=60)
@@ -98,6 +104,27 @@ def test_from_scratch_the_onets_run_beside_stage_one(runs, tmp_path):
     assert all(c[-2:] == ["--threads", "1"] for c in calls[:3])  # a thread each
     assert calls[3][-2:] == ["--threads", "2"] and "--init-checkpoint stage1/model.safetensors" in " ".join(calls[3])
     assert all(c[-2:] == ["--threads", "2"] for c in calls[4:8])
+
+
+def test_the_supervised_baseline_is_trained_as_the_keypoint_network_was(runs, tmp_path):
+    """SUPERVISED=1: after the default's stages and calibration, stages 3 and 5 to 8 again in
+    supervised/, each call the default's own with --supervised and its starts moved into supervised/."""
+    calls = kpn_calls(runs, tmp_path, env={"SUPERVISED": "1"})
+    outs = [c[2] for c in calls if c[0] == "train"]
+    ours = ["stage3", "stage5", "stage6", "stage7", "stage8"]
+    assert outs == ["onet", "onet_shipped", *ours, *(f"supervised/{o}" for o in ours)]
+    assert [c[0] for c in calls].index("calibrate") == 7  # the default is calibrated before the baseline trains
+    by_out = {c[2]: c for c in calls if c[0] == "train"}
+    for ours_out in ours:
+        theirs = by_out[f"supervised/{ours_out}"]
+        assert theirs[-3:] == ["--supervised", "--threads", "2"]
+        expected = [a.replace("stage", "supervised/stage") if a.endswith("/model.safetensors") else a
+                    for a in by_out[ours_out]]  # fmt: skip
+        assert theirs[3:-3] == expected[3:-2], ours_out  # the same flags, stage 3 from the same stage 1
+    assert f"--init-checkpoint {STAGE1}" in " ".join(by_out["supervised/stage3"])
+    assert "--init-checkpoint supervised/stage7/model.safetensors" in " ".join(by_out["supervised/stage8"])
+    assert kpn_calls(runs, tmp_path, env={"SUPERVISED": "1"}) == []  # all done: nothing again
+    assert not any(c[0] == "train" and "supervised" in c[2] for c in kpn_calls(data_ready(tmp_path / "r2"), tmp_path))
 
 
 def test_a_failed_stage_stops_the_one_beside_it(runs, tmp_path):
