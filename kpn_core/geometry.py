@@ -106,14 +106,15 @@ def relative_pose(cam_from_world_a: Tensor, cam_from_world_b: Tensor) -> Tensor:
 
 
 @_numpy_io
-def project(points_cam: Tensor, K: Tensor, eps: float = 1e-6) -> Tensor:
+def project(points_cam: Tensor, K: Tensor, eps: float | Tensor = 1e-6) -> Tensor:
     """Pinhole projection of camera-frame points to pixels (no distortion).
 
     Args:
         points_cam: (*, N, 3) points in the camera frame (z > 0 in front).
         K: (*, 3, 3) intrinsics in pixels.
         eps: depths are clamped to at least ``eps`` so points on or behind the
-            image plane give large but finite coordinates.
+            image plane give large but finite coordinates; a tensor broadcasts
+            against the depths, shape (*, N, 1).
     Returns:
         (*, N, 2) pixel coordinates (u, v).
     """

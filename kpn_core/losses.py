@@ -55,6 +55,10 @@ def keypoints_3d(uv: Tensor, z: Tensor, K: Tensor) -> Tensor:
 # ----------------------------------------------------------------------------- losses
 
 
+#: consistency_loss projects points from no nearer than this share of the view's mean depth.
+MIN_DEPTH_RATIO = 0.1
+
+
 def consistency_loss(
     uv_a: Tensor,
     z_a: Tensor,
@@ -71,7 +75,11 @@ def consistency_loss(
     known ``T_b_a`` and projected; their squared distance to view b's keypoints is
     averaged over keypoints and the batch. The same is done from b to a and the two
     directions are summed (as the reference code). No stop-gradients: both views'
-    predictions receive gradient from both directions.
+    predictions receive gradient from both directions. A point lifted to (or behind) the
+    other camera's image plane is projected from a tenth of that view's mean depth
+    (per pair)
+    (:data:`MIN_DEPTH_RATIO`), so that a wild depth costs a large but bounded error
+    instead of one that swamps the step's gradient; in front of it nothing changes.
 
     Args:
         uv_a, uv_b: (B, N, 2) pixels; z_a, z_b: (B, N) depths.
@@ -82,8 +90,10 @@ def consistency_loss(
     """
     scale = half_size(*image_hw, like=uv_a)
     T_a_b = invert_rigid(T_b_a)
-    a_in_b = project(transform_points(T_b_a, unproject(uv_a, z_a, K_a)), K_b)
-    b_in_a = project(transform_points(T_a_b, unproject(uv_b, z_b, K_b)), K_a)
+    near_b = MIN_DEPTH_RATIO * z_b.detach().mean(-1)[:, None, None]  # (B, 1, 1), against (B, N, 1) depths
+    near_a = MIN_DEPTH_RATIO * z_a.detach().mean(-1)[:, None, None]
+    a_in_b = project(transform_points(T_b_a, unproject(uv_a, z_a, K_a)), K_b, eps=near_b)
+    b_in_a = project(transform_points(T_a_b, unproject(uv_b, z_b, K_b)), K_a, eps=near_a)
     err_b = (((a_in_b - uv_b) / scale) ** 2).sum(-1).mean()
     err_a = (((b_in_a - uv_a) / scale) ** 2).sum(-1).mean()
     return err_a + err_b

@@ -34,7 +34,11 @@ from .geometry import pixel_grid
 
 class DilatedBackbone(nn.Sequential):
     """conv3x3(dilation d, no bias) -> BatchNorm -> LeakyReLU, once per dilation, on the input
-    folded by ``cfg.stride`` (:func:`to_backbone`): (B, C_in, H, W) -> (B, channels, H/s, W/s)."""
+    folded by ``cfg.stride`` (:func:`to_backbone`): (B, C_in, H, W) -> (B, channels, H/s, W/s).
+
+    The batch norm has a learned scale and shift (PyTorch's default), where the reference code's
+    has a shift only; the scale is redundant with the next convolution, and it is what
+    ``--trainable bn`` fine-tunes."""
 
     def __init__(self, in_channels: int, channels: int, cfg: ModelConfig):
         layers: list[nn.Module] = []
@@ -304,8 +308,10 @@ def forward_pair(model: nn.Module, batch: dict[str, Tensor], true_flag: bool) ->
     """Run both views of a batch through the network in one call.
 
     One forward of 2B images (rather than two of B) halves the kernel launches and
-    keeps DistributedDataParallel to one forward per backward. Outputs are cast to
-    float32 so that the losses never see autocast's bf16.
+    keeps DistributedDataParallel to one forward per backward; so batch norm's training
+    statistics are over both views together (the reference code normalises each view's B
+    apart). Outputs are cast to float32 so that the losses get float32 tensors (under bf16
+    autocast the heads' maps were computed in bf16).
 
     Returns:
         (out_a, out_b): KeypointNet output dicts with batch size B each.

@@ -124,6 +124,32 @@ def test_consistency_is_resolution_independent():
     assert float(big) == pytest.approx(float(small), rel=1e-9)
 
 
+def test_consistency_of_a_depth_that_puts_a_keypoint_behind_the_other_camera_is_bounded():
+    """Two nearly opposite views, view b's keypoints exact: a depth error in view a that lifts a keypoint
+    behind camera b costs a large but bounded error (projected from a tenth of view b's depth), where
+    the plain projection's 1e-6 depth floor gives an error of about 1e13 and a gradient to match."""
+    K = intrinsics_from_fov(20.0, 64, 64)[None].to(D)
+    up = torch.tensor([0.0, 0.0, 1.0], dtype=D)
+    cam_a = look_at(torch.tensor([7.0, 0.0, 0.5], dtype=D), torch.zeros(3, dtype=D), up)
+    cam_b = look_at(torch.tensor([-7.0, 0.3, 0.5], dtype=D), torch.zeros(3, dtype=D), up)
+    T_b_a = relative_pose(cam_a, cam_b)[None]
+    world = torch.tensor([[[0.4, 0.1, 0.2], [-0.3, -0.2, 0.1]]], dtype=D)
+    pa, pb = transform_points(cam_a[None], world), transform_points(cam_b[None], world)
+    uv_a, uv_b = project(pa, K), project(pb, K)
+    exact = consistency_loss(uv_a, pa[..., 2], uv_b, pb[..., 2], K, K, T_b_a, (64, 64))
+    assert float(exact) < 1e-12
+    z_a = pa[..., 2].clone()
+    z_a[0, 0] = 14.5  # 7.5 units too deep: past camera b, 7 units behind view a's car
+    z_a.requires_grad_()
+    wild = consistency_loss(uv_a, z_a, uv_b, pb[..., 2], K, K, T_b_a, (64, 64))
+    wild.backward()
+    behind = transform_points(T_b_a, unproject(uv_a, z_a.detach(), K))[0, 0, 2]
+    assert float(behind) < 0  # the premise: the lifted keypoint is behind camera b
+    plain = (((project(transform_points(T_b_a, unproject(uv_a, z_a.detach(), K)), K) - uv_b) / 32) ** 2).sum(-1).mean()
+    assert float(plain) > 1e10  # what the 1e-6 floor would cost
+    assert 1.0 < float(wild.detach()) < 1e4 and torch.isfinite(z_a.grad).all()
+
+
 def test_consistency_gradients_reach_both_views():
     p = rigid_pair(seed=4)
     uv_a = p["uv_a"].clone().requires_grad_()
