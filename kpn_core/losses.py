@@ -75,11 +75,10 @@ def consistency_loss(
     known ``T_b_a`` and projected; their squared distance to view b's keypoints is
     averaged over keypoints and the batch. The same is done from b to a and the two
     directions are summed (as the reference code). No stop-gradients: both views'
-    predictions receive gradient from both directions. A point lifted to (or behind) the
-    other camera's image plane is projected from a tenth of that view's mean depth
-    (per pair)
-    (:data:`MIN_DEPTH_RATIO`), so that a wild depth costs a large but bounded error
-    instead of one that swamps the step's gradient; in front of it nothing changes.
+    predictions receive gradient from both directions. A point lifted nearer to the other
+    camera than a tenth of that view's mean depth in the pair (:data:`MIN_DEPTH_RATIO`), or
+    behind it, is projected from that depth, so that a wild depth costs a large but bounded
+    error instead of one that swamps the step's gradient; farther points are untouched.
 
     Args:
         uv_a, uv_b: (B, N, 2) pixels; z_a, z_b: (B, N) depths.
