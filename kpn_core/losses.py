@@ -74,7 +74,7 @@ def consistency_loss(
     View a's keypoints are lifted with their depth, moved into camera b with the
     known ``T_b_a`` and projected; their squared distance to view b's keypoints is
     averaged over keypoints and the batch. The same is done from b to a and the two
-    directions are summed (as the reference code). No stop-gradients: both views'
+    directions are summed (as the reference code: twice the paper's ``1 / (2N)`` form). No stop-gradients: both views'
     predictions receive gradient from both directions. A point lifted nearer to the other
     camera than a tenth of that view's mean depth in the pair (:data:`MIN_DEPTH_RATIO`), or
     behind it, is projected from that depth, so that a wild depth costs a large but bounded
@@ -239,7 +239,8 @@ def separation_loss(points: Tensor, delta: float) -> Tensor:
 
     ``sum_{i != j} max(0, delta - ||x_i - x_j||^2) / (2 N)``, averaged over the batch.
     The normalisation is the reference code's (which also counted the constant
-    i = j terms, left out here since they carry no gradient). No sqrt, so collapsed
+    i = j terms, left out here since they carry no gradient): N / 2 times the paper's
+    ``1 / N^2`` form, so the paper's weight here is the reference code's. No sqrt, so collapsed
     keypoints have a finite (zero) gradient.
 
     Args:
