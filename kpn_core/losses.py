@@ -240,7 +240,7 @@ def separation_loss(points: Tensor, delta: float) -> Tensor:
     ``sum_{i != j} max(0, delta - ||x_i - x_j||^2) / (2 N)``, averaged over the batch.
     The normalisation is the reference code's (which also counted the constant
     i = j terms, left out here since they carry no gradient): N / 2 times the paper's
-    ``1 / N^2`` form, so the paper's weight here is the reference code's. No sqrt, so collapsed
+    ``1 / N^2`` form, so a weight here means what the reference code's does. No sqrt, so collapsed
     keypoints have a finite (zero) gradient.
 
     Args:
