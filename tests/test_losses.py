@@ -143,9 +143,9 @@ def test_consistency_of_a_depth_that_puts_a_keypoint_behind_the_other_camera_is_
     z_a.requires_grad_()
     wild = consistency_loss(uv_a, z_a, uv_b, pb[..., 2], K, K, T_b_a, (64, 64))
     wild.backward()
-    behind = transform_points(T_b_a, unproject(uv_a, z_a.detach(), K))[0, 0, 2]
-    assert float(behind) < 0  # the premise: the lifted keypoint is behind camera b
-    plain = (((project(transform_points(T_b_a, unproject(uv_a, z_a.detach(), K)), K) - uv_b) / 32) ** 2).sum(-1).mean()
+    lifted = transform_points(T_b_a, unproject(uv_a, z_a.detach(), K))
+    assert float(lifted[0, 0, 2]) < 0  # the premise: the lifted keypoint is behind camera b
+    plain = (((project(lifted, K) - uv_b) / 32) ** 2).sum(-1).mean()
     assert float(plain) > 1e10  # what the 1e-6 floor would cost
     assert 1.0 < float(wild.detach()) < 1e4 and torch.isfinite(z_a.grad).all()
 
