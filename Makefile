@@ -39,7 +39,7 @@ bench: $(STAMP)
 	$(PY) benchmarks/sfm.py --threads 2
 	$(PY) benchmarks/node_latency.py
 
-# The shipped model from scratch, about 6.3 hours on 2 cores; run it again to resume (docs/models.md).
+# The shipped model, rebuilt from car32-black in about 6.3 hours on 2 cores; run it again to resume (docs/models.md).
 RUNS ?= runs/default
 model: $(STAMP)
 	bash benchmarks/reproduce_default.sh $(RUNS)
